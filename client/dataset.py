@@ -1,0 +1,812 @@
+"""Reader for LeRobot datasets (layouts v3.0 and v2.1), torch-free.
+
+A dataset root holds ``meta/info.json``. Episodes are listed from ``meta/episodes/*/*.parquet`` (v3.0)
+or ``meta/episodes.jsonl`` (v2.1). Tabular columns come from the data parquet files; camera and tactile
+streams are decoded with PyAV, lazily, one frame at a time, so a long episode never has to sit in RAM.
+
+A :class:`FeatureMap` says which dataset key feeds which protocol camera (``base_0_rgb``,
+``left_wrist_0_rgb``, ``right_wrist_0_rgb``), which tactile view (``left_wrist_left`` ...) and which
+column is the state and the action. Defaults are guessed from key names; every entry can be overridden.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+PROTOCOL_CAMERAS: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+TACTILE_VIEWS: tuple[str, ...] = (
+    "left_wrist_left",
+    "left_wrist_right",
+    "right_wrist_left",
+    "right_wrist_right",
+)
+
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PARQUET_PATH = "meta/tasks.parquet"
+EPISODES_DIR = "meta/episodes"
+LEGACY_EPISODES_PATH = "meta/episodes.jsonl"
+LEGACY_TASKS_PATH = "meta/tasks.jsonl"
+
+# Columns every LeRobot frame carries; they are bookkeeping, not observations.
+DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is missing something or does not match what its metadata declares."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Small file helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _load_json(path: Path) -> Any:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def _load_jsonl(path: Path) -> list[dict]:
+    rows = []
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line_number, line in enumerate(f, start=1):
+                if not line.strip():
+                    continue
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    raise DatasetError(f"{path}:{line_number}: not valid JSON ({exc})") from exc
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    return rows
+
+
+def find_nested_dataset_roots(root: Path, max_depth: int = 3) -> list[Path]:
+    """Directories below ``root`` (not ``root`` itself) that hold their own ``meta/info.json``."""
+    found = []
+    root = Path(root)
+    for depth in range(1, max_depth + 1):
+        pattern = "/".join(["*"] * depth) + "/" + INFO_PATH
+        for info in sorted(root.glob(pattern)):
+            candidate = info.parent.parent
+            # Skip staging areas of an in-progress recording.
+            if any(part.startswith(".") for part in candidate.relative_to(root).parts):
+                continue
+            found.append(candidate)
+    return found
+
+
+def dataset_version(info: Mapping[str, Any], where: Path | str = INFO_PATH) -> str:
+    version = info.get("codebase_version")
+    if not isinstance(version, str):
+        raise DatasetError(f"{where}: field 'codebase_version' missing; expected one of {SUPPORTED_VERSIONS}")
+    if version not in SUPPORTED_VERSIONS:
+        raise DatasetError(
+            f"{where}: codebase_version {version!r} is not supported; expected one of {SUPPORTED_VERSIONS}"
+        )
+    return version
+
+
+def is_visual_feature(spec: Mapping[str, Any]) -> bool:
+    return spec.get("dtype") in ("video", "image")
+
+
+def feature_image_shape(key: str, spec: Mapping[str, Any]) -> tuple[int, int]:
+    """(height, width) of an image/video feature, whichever axis order its 'names' declare."""
+    shape = list(spec.get("shape") or [])
+    names = list(spec.get("names") or [])
+    if len(shape) != 3:
+        raise DatasetError(f"{INFO_PATH}: feature {key!r}: expected a 3-d image shape, got {shape}")
+    if names and len(names) == 3 and names[0] in ("channels", "channel", "c"):
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+# --------------------------------------------------------------------------------------------------
+# Feature map
+# --------------------------------------------------------------------------------------------------
+
+_BASE_CAMERA_WORDS = (
+    "base",
+    "high",
+    "front",
+    "top",
+    "head",
+    "main",
+    "scene",
+    "third",
+    "exterior",
+    "global",
+    "overhead",
+    "agentview",
+    "static",
+    "table",
+    "room",
+)
+_WRIST_WORDS = ("wrist", "hand", "gripper", "eye_in_hand", "arm")
+_TACTILE_WORDS = ("tactile", "tactil", "gelsight", "digit", "visuotactile")
+
+
+def _key_tokens(key: str) -> list[str]:
+    tail = key
+    for prefix in ("observation.images.", "observation.image.", "observation.tactile.", "observation."):
+        if tail.startswith(prefix):
+            tail = tail[len(prefix) :]
+            break
+    return [t for t in re.split(r"[._\-/ ]+", tail.lower()) if t]
+
+
+def _is_tactile_key(key: str) -> bool:
+    lowered = key.lower()
+    return any(word in lowered for word in _TACTILE_WORDS)
+
+
+def _side_words(tokens: list[str]) -> list[str]:
+    sides = []
+    for token in tokens:
+        for side in ("left", "right"):
+            if token == side or token.startswith(side) or token.endswith(side):
+                sides.append(side)
+                break
+    return sides
+
+
+def _guess_tactile_view(key: str) -> str | None:
+    tokens = _key_tokens(key)
+    joined = "_".join(tokens)
+    for view in TACTILE_VIEWS:
+        if view in joined:
+            return view
+    sides = _side_words(tokens)
+    if len(sides) >= 2:  # "<arm side> ... <finger side>", e.g. left_arm_right_finger
+        return f"{sides[0]}_wrist_{sides[1]}"
+    return None
+
+
+def _guess_camera(key: str) -> str | None:
+    tokens = _key_tokens(key)
+    joined = "_".join(tokens)
+    for camera in PROTOCOL_CAMERAS:
+        if camera in joined:
+            return camera
+    is_wrist = any(word in joined for word in _WRIST_WORDS)
+    sides = _side_words(tokens)
+    if is_wrist:
+        return "right_wrist_0_rgb" if sides and sides[0] == "right" else "left_wrist_0_rgb"
+    if any(word in tokens for word in _BASE_CAMERA_WORDS) or tokens in (["image"], ["rgb"]):
+        return "base_0_rgb"
+    return None
+
+
+@dataclass
+class FeatureMap:
+    """Which dataset key feeds each protocol camera, tactile view, the state and the action.
+
+    ``cameras`` maps protocol camera name -> dataset key, ``tactile`` maps tactile view -> dataset key.
+    ``unmapped`` lists visual keys the guess could not place (they are not decoded).
+    """
+
+    cameras: dict[str, str] = field(default_factory=dict)
+    tactile: dict[str, str] = field(default_factory=dict)
+    state: str | None = None
+    action: str | None = None
+    unmapped: list[str] = field(default_factory=list)
+
+    @classmethod
+    def guess(
+        cls,
+        features: Mapping[str, Mapping[str, Any]],
+        *,
+        cameras: Mapping[str, str | None] | None = None,
+        tactile: Mapping[str, str | None] | None = None,
+        state: str | None = None,
+        action: str | None = None,
+    ) -> FeatureMap:
+        """Guess the map from key names, then apply overrides.
+
+        An override maps a protocol name to a dataset key, or to ``None`` to leave that slot empty.
+        Overridden keys are removed from any slot the guess had put them in.
+        """
+        visual = [k for k, spec in features.items() if is_visual_feature(spec)]
+        fmap = cls()
+        tactile_keys = [k for k in visual if _is_tactile_key(k)]
+        camera_keys = [k for k in visual if k not in tactile_keys]
+
+        leftover_tactile = []
+        for key in tactile_keys:
+            view = _guess_tactile_view(key)
+            if view is not None and view not in fmap.tactile:
+                fmap.tactile[view] = key
+            else:
+                leftover_tactile.append(key)
+        # Keys without arm/finger words (e.g. left_tactile, right_tactile) fill free views in canonical
+        # order: a single-arm robot's two fingers land in the first (left-arm) slot.
+        free_views = [v for v in TACTILE_VIEWS if v not in fmap.tactile]
+        for key in sorted(leftover_tactile, key=_tactile_sort_key):
+            if free_views:
+                fmap.tactile[free_views.pop(0)] = key
+            else:
+                fmap.unmapped.append(key)
+
+        leftover_cameras = []
+        for key in camera_keys:
+            camera = _guess_camera(key)
+            if camera is not None and camera not in fmap.cameras:
+                fmap.cameras[camera] = key
+            else:
+                leftover_cameras.append(key)
+        # A single unrecognised camera with no base camera found is the base camera.
+        if "base_0_rgb" not in fmap.cameras and len(leftover_cameras) == 1:
+            fmap.cameras["base_0_rgb"] = leftover_cameras.pop()
+        fmap.unmapped.extend(leftover_cameras)
+
+        non_visual = [k for k in features if not is_visual_feature(features[k]) and k not in DEFAULT_COLUMNS]
+        if "observation.state" in features:
+            fmap.state = "observation.state"
+        else:
+            fmap.state = next((k for k in non_visual if k.startswith("observation.state")), None)
+        fmap.action = next((k for k in ("action", "actions") if k in features), None)
+
+        fmap._apply_overrides(features, cameras or {}, tactile or {}, state, action)
+        return fmap
+
+    def _apply_overrides(
+        self,
+        features: Mapping[str, Mapping[str, Any]],
+        cameras: Mapping[str, str | None],
+        tactile: Mapping[str, str | None],
+        state: str | None,
+        action: str | None,
+    ) -> None:
+        for kind, overrides, allowed, slots in (
+            ("camera", cameras, PROTOCOL_CAMERAS, self.cameras),
+            ("tactile view", tactile, TACTILE_VIEWS, self.tactile),
+        ):
+            for name, key in overrides.items():
+                if name not in allowed:
+                    raise DatasetError(f"feature map: unknown {kind} {name!r}; expected one of {allowed}")
+                if key is None:
+                    slots.pop(name, None)
+                    continue
+                if key not in features or not is_visual_feature(features[key]):
+                    visual = sorted(k for k, s in features.items() if is_visual_feature(s))
+                    raise DatasetError(
+                        f"feature map: {kind} {name!r} -> {key!r}: not an image/video feature of this "
+                        f"dataset; visual features are {visual}"
+                    )
+                self._forget_key(key)
+                slots[name] = key
+        for name, key in (("state", state), ("action", action)):
+            if key is None:
+                continue
+            if key not in features or is_visual_feature(features[key]):
+                raise DatasetError(f"feature map: {name} -> {key!r}: not a numeric feature of this dataset")
+            setattr(self, name, key)
+
+    def _forget_key(self, key: str) -> None:
+        for slots in (self.cameras, self.tactile):
+            for name in [n for n, k in slots.items() if k == key]:
+                del slots[name]
+        if key in self.unmapped:
+            self.unmapped.remove(key)
+
+    def visual_keys(self) -> list[str]:
+        return list(self.cameras.values()) + list(self.tactile.values())
+
+
+def _tactile_sort_key(key: str) -> tuple[int, str]:
+    # "left" before "right" so left_tactile -> left finger.
+    sides = _side_words(_key_tokens(key))
+    return (0 if sides[:1] == ["left"] else 1 if sides[:1] == ["right"] else 2, key)
+
+
+# --------------------------------------------------------------------------------------------------
+# Video decoding
+# --------------------------------------------------------------------------------------------------
+
+# Software decoders FFmpeg can use per codec; FFmpeg's native "av1" decoder needs a hardware accelerator.
+_SOFTWARE_DECODERS = {"av1": ("libdav1d", "libaom-av1"), "h264": ("h264",), "hevc": ("hevc",)}
+
+
+def _import_av():
+    try:
+        import av
+    except ImportError as exc:  # pragma: no cover - av is a declared robot-side dependency
+        raise DatasetError("decoding videos needs PyAV: pip install av") from exc
+    return av
+
+
+def require_decoder(codec_name: str, path: Path | str) -> None:
+    """Raise a DatasetError naming the file when this PyAV build cannot decode ``codec_name``."""
+    av = _import_av()
+    candidates = _SOFTWARE_DECODERS.get(codec_name, (codec_name,))
+    for name in candidates:
+        try:
+            av.codec.Codec(name, "r")
+            return
+        except Exception:  # UnknownCodecError, or a decoder registered under another name
+            continue
+    raise DatasetError(
+        f"{path}: video codec {codec_name!r} cannot be decoded by this PyAV build (looked for decoders "
+        f"{list(candidates)}); install a PyAV wheel whose FFmpeg includes one of them"
+    )
+
+
+class VideoStreamReader:
+    """Sequential frame access to one video file, matching frames to requested timestamps."""
+
+    def __init__(self, path: Path, tolerance_s: float | None = None):
+        av = _import_av()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DatasetError(f"{self.path}: video file not found")
+        try:
+            self._container = av.open(str(self.path))
+        except Exception as exc:
+            raise DatasetError(f"{self.path}: cannot open video ({exc})") from exc
+        if not self._container.streams.video:
+            self._container.close()
+            raise DatasetError(f"{self.path}: no video stream")
+        self._stream = self._container.streams.video[0]
+        require_decoder(self._stream.codec.canonical_name, self.path)
+        self._time_base = float(self._stream.time_base)
+        self.tolerance_s = tolerance_s if tolerance_s is not None else max(1e-4, self._time_base)
+        self._frames: Iterator | None = None
+        self._pending: tuple[float, Any] | None = None
+
+    def close(self) -> None:
+        self._container.close()
+
+    def seek(self, time_s: float) -> None:
+        """Position just before ``time_s`` (at the preceding keyframe); decoding then moves forward."""
+        self._pending = None
+        if time_s > 0:
+            self._container.seek(
+                max(0, int(time_s / self._time_base) - 1), stream=self._stream, backward=True, any_frame=False
+            )
+        else:
+            self._container.seek(0, stream=self._stream, backward=True)
+        self._frames = self._decode()
+
+    def _decode(self) -> Iterator[tuple[float, Any]]:
+        try:
+            for frame in self._container.decode(self._stream):
+                if frame.pts is None:
+                    continue
+                yield frame.pts * self._time_base, frame
+        except Exception as exc:
+            raise DatasetError(f"{self.path}: video decoding failed ({type(exc).__name__}: {exc})") from exc
+
+    def read_at(self, time_s: float) -> np.ndarray:
+        """The frame shown at ``time_s`` (HxWx3 uint8); times must be requested in increasing order."""
+        if self._frames is None:
+            self.seek(time_s)
+        assert self._frames is not None
+        while True:
+            if self._pending is None:
+                try:
+                    self._pending = next(self._frames)
+                except StopIteration:
+                    raise DatasetError(
+                        f"{self.path}: video ends before t={time_s:.4f}s "
+                        "(truncated or shorter than the episode)"
+                    ) from None
+            frame_time, frame = self._pending
+            if frame_time < time_s - self.tolerance_s:
+                self._pending = None
+                continue
+            if abs(frame_time - time_s) > self.tolerance_s:
+                raise DatasetError(
+                    f"{self.path}: no frame within {self.tolerance_s:.2e}s of t={time_s:.4f}s "
+                    f"(next frame at {frame_time:.4f}s)"
+                )
+            self._pending = None
+            return frame.to_ndarray(format="rgb24")
+
+
+# --------------------------------------------------------------------------------------------------
+# Dataset and episode
+# --------------------------------------------------------------------------------------------------
+
+
+def _decode_image_cell(cell: Any, where: str) -> np.ndarray:
+    import cv2
+
+    if isinstance(cell, dict):
+        data = cell.get("bytes")
+        if data is None and cell.get("path"):
+            data = Path(cell["path"]).read_bytes()
+    else:
+        data = cell
+    if not isinstance(data, (bytes, bytearray)):
+        raise DatasetError(f"{where}: expected encoded image bytes, got {type(data).__name__}")
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DatasetError(f"{where}: image bytes could not be decoded")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def _column_to_numpy(column: Any, key: str, where: str) -> np.ndarray:
+    """A parquet column (scalar, fixed-size list, or nested list) as a dense numpy array."""
+    import pyarrow as pa
+
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    depth = 0
+    values = column
+    shape_tail: list[int] = []
+    while (
+        pa.types.is_list(values.type)
+        or pa.types.is_fixed_size_list(values.type)
+        or pa.types.is_large_list(values.type)
+    ):
+        if values.null_count:
+            raise DatasetError(f"{where}: column {key!r} has null entries")
+        if pa.types.is_fixed_size_list(values.type):
+            width = values.type.list_size
+            values = values.flatten()
+        else:
+            offsets = np.asarray(values.offsets)
+            lengths = np.diff(offsets)
+            if len(lengths) and not np.all(lengths == lengths[0]):
+                raise DatasetError(f"{where}: column {key!r} has rows of different lengths")
+            width = int(lengths[0]) if len(lengths) else 0
+            values = values.flatten()
+        shape_tail.append(width)
+        depth += 1
+    array = values.to_numpy(zero_copy_only=False)
+    return array.reshape(len(column), *shape_tail)
+
+
+@dataclass
+class _VideoRef:
+    path: Path
+    from_timestamp: float
+
+
+class Episode:
+    """One episode: tabular columns read eagerly (they are small), images decoded lazily."""
+
+    def __init__(self, dataset: LeRobotDataset, index: int, meta: Mapping[str, Any]):
+        self.dataset = dataset
+        self.index = index
+        self.meta = dict(meta)
+        self.length = int(meta["length"])
+        self._table = dataset._read_episode_table(index, self.meta)
+        self.timestamps = self._numeric("timestamp").astype(np.float64).reshape(-1)
+        self.frame_indices = self._numeric("frame_index").astype(np.int64).reshape(-1)
+        task_index = (
+            self._numeric("task_index").astype(np.int64).reshape(-1)
+            if "task_index" in (self._table.column_names)
+            else np.zeros(self.length, dtype=np.int64)
+        )
+        self.task_indices = task_index
+        tasks = meta.get("tasks")
+        if isinstance(tasks, str):
+            tasks = [tasks]
+        if tasks:
+            self.tasks = [str(t) for t in tasks]
+        else:
+            self.tasks = [dataset.tasks.get(int(i), "") for i in dict.fromkeys(task_index.tolist())]
+        # The task of the first frame is the episode's instruction.
+        first = int(task_index[0]) if self.length else 0
+        self.task: str = dataset.tasks.get(first, self.tasks[0] if self.tasks else "")
+        fmap = dataset.feature_map
+        self.state = self._numeric(fmap.state).astype(np.float32) if fmap.state else None
+        self.actions = self._numeric(fmap.action).astype(np.float32) if fmap.action else None
+
+    def __repr__(self) -> str:
+        return f"Episode(index={self.index}, length={self.length}, task={self.task!r})"
+
+    @property
+    def columns(self) -> list[str]:
+        return list(self._table.column_names)
+
+    def _numeric(self, key: str) -> np.ndarray:
+        if key not in self._table.column_names:
+            raise DatasetError(f"{self.dataset._data_file(self.index, self.meta)}: column {key!r} missing")
+        return _column_to_numpy(
+            self._table.column(key), key, str(self.dataset._data_file(self.index, self.meta))
+        )
+
+    def column(self, key: str) -> np.ndarray:
+        """Any non-visual column of this episode as a numpy array (T, ...)."""
+        if key in self.dataset.features and is_visual_feature(self.dataset.features[key]):
+            raise DatasetError(f"column {key!r} is an image/video feature; use frames() to decode it")
+        return self._numeric(key)
+
+    def video_ref(self, key: str) -> _VideoRef:
+        return self.dataset._video_ref(self.index, self.meta, key)
+
+    def _visual_sources(self, keys: list[str]) -> dict[str, Any]:
+        sources: dict[str, Any] = {}
+        for key in keys:
+            dtype = self.dataset.features[key]["dtype"]
+            if dtype == "video":
+                sources[key] = self.video_ref(key)
+            else:  # images stored in the parquet file
+                sources[key] = self.dataset._read_episode_table(self.index, self.meta, columns=[key]).column(
+                    key
+                )
+        return sources
+
+    def frames(
+        self,
+        *,
+        start: int = 0,
+        stop: int | None = None,
+        decode: bool = True,
+        tolerance_s: float | None = None,
+    ) -> Iterator[dict[str, Any]]:
+        """Frames ``start..stop-1`` in order, one at a time.
+
+        Each frame is ``{"index", "timestamp", "task", "state", "action", "cameras": {camera: HxWx3 uint8},
+        "tactile": {view: HxWx3 uint8}, "data": {column: value}}``; with ``decode=False`` images are skipped.
+        """
+        stop = self.length if stop is None else min(stop, self.length)
+        if not 0 <= start <= stop:
+            raise IndexError(f"episode {self.index}: frame range {start}:{stop} outside 0:{self.length}")
+        fmap = self.dataset.feature_map
+        keys = fmap.visual_keys() if decode else []
+        sources = self._visual_sources(keys)
+        readers: dict[str, VideoStreamReader] = {}
+        try:
+            for key, source in sources.items():
+                if isinstance(source, _VideoRef):
+                    reader = VideoStreamReader(source.path, tolerance_s)
+                    reader.seek(source.from_timestamp + float(self.timestamps[start]) if self.length else 0.0)
+                    readers[key] = reader
+            extra = [c for c in self._table.column_names if c not in keys]
+            for i in range(start, stop):
+                images: dict[str, np.ndarray] = {}
+                for key, source in sources.items():
+                    if isinstance(source, _VideoRef):
+                        images[key] = readers[key].read_at(source.from_timestamp + float(self.timestamps[i]))
+                    else:
+                        images[key] = _decode_image_cell(source[i].as_py(), f"{key} frame {i}")
+                yield self._frame_dict(i, images, extra)
+        finally:
+            for reader in readers.values():
+                reader.close()
+
+    def frame(self, i: int, *, tolerance_s: float | None = None) -> dict[str, Any]:
+        """One frame by index (seeks to the preceding keyframe of every video)."""
+        if not 0 <= i < self.length:
+            raise IndexError(f"episode {self.index}: frame {i} outside 0:{self.length}")
+        return next(self.frames(start=i, stop=i + 1, tolerance_s=tolerance_s))
+
+    def _frame_dict(self, i: int, images: dict[str, np.ndarray], extra: list[str]) -> dict[str, Any]:
+        fmap = self.dataset.feature_map
+        data = {}
+        for column in extra:
+            if column in self.dataset.features and is_visual_feature(self.dataset.features[column]):
+                continue
+            data[column] = self._cached_column(column)[i]
+        return {
+            "index": i,
+            "timestamp": float(self.timestamps[i]),
+            "task": self.dataset.tasks.get(int(self.task_indices[i]), self.task),
+            "state": None if self.state is None else self.state[i],
+            "action": None if self.actions is None else self.actions[i],
+            "cameras": {name: images[key] for name, key in fmap.cameras.items() if key in images},
+            "tactile": {view: images[key] for view, key in fmap.tactile.items() if key in images},
+            "data": data,
+        }
+
+    def _cached_column(self, column: str) -> np.ndarray:
+        cache = self.__dict__.setdefault("_column_cache", {})
+        if column not in cache:
+            cache[column] = self._numeric(column)
+        return cache[column]
+
+
+class LeRobotDataset:
+    """A LeRobot dataset on disk (v3.0 or v2.1 layout)."""
+
+    def __init__(self, root: Path | str, feature_map: FeatureMap | None = None):
+        self.root = Path(root)
+        info_path = self.root / INFO_PATH
+        if not info_path.is_file():
+            nested = find_nested_dataset_roots(self.root)
+            hint = f"; datasets found nested below it: {[str(p) for p in nested]}" if nested else ""
+            raise DatasetError(f"{self.root}: not a LeRobot dataset root ({INFO_PATH} missing){hint}")
+        self.info: dict[str, Any] = _load_json(info_path)
+        self.version = dataset_version(self.info, info_path)
+        fps = self.info.get("fps")
+        if not isinstance(fps, (int, float)) or fps <= 0:
+            raise DatasetError(f"{info_path}: field 'fps' must be a positive number, got {fps!r}")
+        self.fps = float(fps)
+        features = self.info.get("features")
+        if not isinstance(features, dict) or not features:
+            raise DatasetError(f"{info_path}: field 'features' must be a non-empty mapping")
+        self.features: dict[str, dict[str, Any]] = features
+        for key in ("data_path",):
+            if not isinstance(self.info.get(key), str):
+                raise DatasetError(f"{info_path}: field {key!r} missing")
+        if self.video_keys and not isinstance(self.info.get("video_path"), str):
+            raise DatasetError(f"{info_path}: video features {self.video_keys} but no 'video_path' template")
+        self.chunks_size = int(self.info.get("chunks_size", 1000))
+        self.feature_map = feature_map if feature_map is not None else FeatureMap.guess(features)
+        self.tasks: dict[int, str] = self._load_tasks()
+        self._episode_meta: dict[int, dict[str, Any]] = self._load_episode_meta()
+        self.episodes: list[int] = sorted(self._episode_meta)
+
+    def __repr__(self) -> str:
+        return f"LeRobotDataset({str(self.root)!r}, version={self.version}, episodes={len(self.episodes)})"
+
+    @property
+    def is_legacy(self) -> bool:
+        return self.version != "v3.0"
+
+    @property
+    def video_keys(self) -> list[str]:
+        return [k for k, spec in self.features.items() if spec.get("dtype") == "video"]
+
+    @property
+    def image_keys(self) -> list[str]:
+        return [k for k, spec in self.features.items() if spec.get("dtype") == "image"]
+
+    @property
+    def num_frames(self) -> int:
+        return sum(int(m["length"]) for m in self._episode_meta.values())
+
+    def episode_meta(self, index: int) -> dict[str, Any]:
+        if index not in self._episode_meta:
+            raise KeyError(f"{self.root}: no episode {index}; episodes are {self.episodes[:10]}...")
+        return dict(self._episode_meta[index])
+
+    def episode(self, index: int) -> Episode:
+        return Episode(self, index, self.episode_meta(index))
+
+    def load_stats(self) -> dict[str, dict[str, np.ndarray]] | None:
+        path = self.root / STATS_PATH
+        if not path.is_file():
+            return None
+        raw = _load_json(path)
+        return {
+            key: {name: np.asarray(value, dtype=np.float64) for name, value in stats.items()}
+            for key, stats in raw.items()
+            if isinstance(stats, dict)
+        }
+
+    # -- metadata ------------------------------------------------------------------------------------
+
+    def _load_tasks(self) -> dict[int, str]:
+        if self.is_legacy:
+            rows = _load_jsonl(self.root / LEGACY_TASKS_PATH)
+            try:
+                return {int(r["task_index"]): str(r["task"]) for r in rows}
+            except KeyError as exc:
+                raise DatasetError(f"{self.root / LEGACY_TASKS_PATH}: row without field {exc}") from None
+        import pyarrow.parquet as pq
+
+        path = self.root / TASKS_PARQUET_PATH
+        if not path.is_file():
+            raise DatasetError(f"{path}: file not found")
+        table = pq.read_table(path)
+        if "task_index" not in table.column_names:
+            raise DatasetError(f"{path}: column 'task_index' missing")
+        # pandas writes the task strings as the index column ('task' or '__index_level_0__').
+        name_column = next((c for c in ("task", "__index_level_0__") if c in table.column_names), None)
+        if name_column is None:
+            raise DatasetError(f"{path}: no 'task' column holding the task strings")
+        names = table.column(name_column).to_pylist()
+        indices = table.column("task_index").to_pylist()
+        return {int(i): str(t) for i, t in zip(indices, names, strict=True)}
+
+    def _load_episode_meta(self) -> dict[int, dict[str, Any]]:
+        if self.is_legacy:
+            rows = _load_jsonl(self.root / LEGACY_EPISODES_PATH)
+            episodes = {}
+            for row in rows:
+                if "episode_index" not in row or "length" not in row:
+                    raise DatasetError(
+                        f"{self.root / LEGACY_EPISODES_PATH}: rows need episode_index and length"
+                    )
+                episodes[int(row["episode_index"])] = row
+            return episodes
+        import pyarrow.parquet as pq
+
+        files = sorted((self.root / EPISODES_DIR).glob("*/*.parquet"))
+        if not files:
+            raise DatasetError(f"{self.root / EPISODES_DIR}: no episode metadata parquet files")
+        episodes: dict[int, dict[str, Any]] = {}
+        required = ("episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index")
+        for path in files:
+            try:
+                schema = pq.read_schema(path)
+                columns = [c for c in schema.names if not c.startswith("stats/")]
+                table = pq.read_table(path, columns=columns)
+            except Exception as exc:
+                raise DatasetError(f"{path}: cannot read episode metadata ({exc})") from exc
+            missing = [c for c in required if c not in table.column_names]
+            if missing:
+                raise DatasetError(f"{path}: episode metadata columns missing: {missing}")
+            for row in table.to_pylist():
+                episodes[int(row["episode_index"])] = row
+        return episodes
+
+    # -- file locations ------------------------------------------------------------------------------
+
+    def _data_file(self, index: int, meta: Mapping[str, Any]) -> Path:
+        template = self.info["data_path"]
+        if self.is_legacy:
+            rel = template.format(episode_chunk=index // self.chunks_size, episode_index=index)
+        else:
+            rel = template.format(
+                chunk_index=int(meta["data/chunk_index"]), file_index=int(meta["data/file_index"])
+            )
+        return self.root / rel
+
+    def _video_ref(self, index: int, meta: Mapping[str, Any], key: str) -> _VideoRef:
+        if key not in self.video_keys:
+            raise DatasetError(f"{key!r} is not a video feature of {self.root}")
+        template = self.info["video_path"]
+        if self.is_legacy:
+            rel = template.format(episode_chunk=index // self.chunks_size, episode_index=index, video_key=key)
+            return _VideoRef(self.root / rel, 0.0)
+        try:
+            chunk = int(meta[f"videos/{key}/chunk_index"])
+            file = int(meta[f"videos/{key}/file_index"])
+            start = float(meta[f"videos/{key}/from_timestamp"])
+        except KeyError as exc:
+            raise DatasetError(f"{self.root / EPISODES_DIR}: episode {index} has no column {exc}") from None
+        rel = template.format(video_key=key, chunk_index=chunk, file_index=file)
+        return _VideoRef(self.root / rel, start)
+
+    def video_path(self, index: int, key: str) -> Path:
+        return self._video_ref(index, self.episode_meta(index), key).path
+
+    def _read_episode_table(self, index: int, meta: Mapping[str, Any], columns: list[str] | None = None):
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+
+        path = self._data_file(index, meta)
+        if not path.is_file():
+            raise DatasetError(f"{path}: data file of episode {index} not found")
+        if columns is None:
+            schema = pq.read_schema(path)
+            visual = {k for k in self.features if is_visual_feature(self.features[k])}
+            columns = [c for c in schema.names if c not in visual and not c.startswith("__")]
+        wanted = [*columns, "episode_index"]
+        if "frame_index" in self.features:
+            wanted.append("frame_index")
+        try:
+            table = pq.read_table(path, columns=list(dict.fromkeys(wanted)))
+        except Exception as exc:
+            raise DatasetError(f"{path}: cannot read data parquet ({exc})") from exc
+        if not self.is_legacy:
+            table = table.filter(pc.equal(table.column("episode_index"), index))
+        if table.num_rows != int(meta["length"]):
+            raise DatasetError(
+                f"{path}: episode {index} has {table.num_rows} rows, "
+                f"its metadata says length {meta['length']}"
+            )
+        if "frame_index" in table.column_names:
+            order = np.argsort(np.asarray(table.column("frame_index")), kind="stable")
+            if not np.all(order == np.arange(len(order))):
+                table = table.take(order)
+        return table
+
+
+def open_dataset(root: Path | str, feature_map: FeatureMap | None = None) -> LeRobotDataset:
+    """Open a LeRobot dataset root (v3.0 or v2.1)."""
+    return LeRobotDataset(root, feature_map=feature_map)
