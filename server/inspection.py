@@ -1,0 +1,191 @@
+"""Rerun logging of what the policy saw and planned, off the inference path.
+
+`Inspector.submit()` never blocks: records go through a bounded queue to one logging thread, and
+when that thread falls behind, records are dropped and counted (`dropped`, reported by `info`).
+One recording stream per session (recording id = session id); timelines `step` (the request index
+in the episode) and `wall_time`.
+
+Entity layout (documented in docs/inspection.md):
+
+    cameras/<camera>                   Image     camera frame as received (RGB)
+    tactile/<view>                     Image     contact difference, mid-grey = no change
+    state                              BarChart  the 32-d state container
+    world/arm<k>/state                 Points3D  end-effector position at the request (arm base frame)
+    world/arm<k>/chunk                 LineStrips3D  predicted end-effector path, absolute (H points)
+    chunk/arm<k>/gripper               BarChart  gripper channel over the chunk (H values)
+    timing/<field>                     Scalars   decode_ms, queue_ms, preprocess_ms, infer_ms, total_ms
+    probe/latent_divergence            Scalars   cosine distance of mean-pooled z, with vs touch removed
+    probe/action_divergence            BarChart  per-step L2 distance of the two chunks (H values)
+    prompt                             TextLog   the task prompt, when it changes
+    warnings                           TextLog   e.g. a state whose rotation is not a pose
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kinematics.layout import GRIPPER, SLOT_DIM, infer_num_arms
+from kinematics.relative import to_absolute
+
+log = logging.getLogger("n0.inspection")
+
+# Contact differences live in [-2, 2]; most contact signal is a small fraction of that range,
+# so the picture is amplified before mapping to [0, 255] around mid-grey.
+TACTILE_GAIN = 4.0
+
+
+@dataclass
+class _CloseMarker:
+    session: str
+
+
+@dataclass
+class InspectionRecord:
+    session: str
+    step: int
+    wall_time: float
+    cameras: dict[str, np.ndarray]  # camera -> HxWx3 uint8
+    tactile_diff: dict[str, np.ndarray]  # view -> (3, S, S) float32 in [-2, 2]
+    state: np.ndarray  # (32,) float32, zero padded
+    actions: np.ndarray  # (H, 32) chunk-relative, unnormalized
+    action_convention: str
+    timing: dict[str, float]
+    prompt: str = ""
+    probe: dict[str, object] | None = None
+
+
+def tactile_picture(diff: np.ndarray) -> np.ndarray:
+    """(3, S, S) difference in [-2, 2] -> SxSx3 uint8, mid-grey where nothing changed."""
+    img = 127.5 + np.transpose(diff, (1, 2, 0)) * (127.5 / 2.0) * TACTILE_GAIN
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+class Inspector:
+    """Rerun sink: `spawn`, `save:DIR` (one DIR/<session>.rrd per session) or `connect:URL`."""
+
+    def __init__(self, spec: str, app_id: str = "n0-vtla", queue_size: int = 256) -> None:
+        import rerun  # imported here: the server runs without it when inspection is off
+
+        self._rr = rerun
+        kind, _, arg = spec.partition(":")
+        if kind not in ("spawn", "save", "connect") or (kind == "save" and not arg):
+            raise ValueError(f"--rerun: expected spawn, save:DIR or connect:URL, got {spec!r}")
+        self.kind, self.arg, self.app_id = kind, arg, app_id
+        if kind == "save":
+            Path(arg).mkdir(parents=True, exist_ok=True)
+        if kind == "spawn":
+            rerun.spawn(connect=False)  # one viewer for all sessions; streams connect to it below
+        self._queue: queue.Queue[InspectionRecord | _CloseMarker | None] = queue.Queue(maxsize=queue_size)
+        self._streams: dict[str, object] = {}
+        self._last_prompt: dict[str, str] = {}
+        self.logged = 0
+        self.dropped = 0
+        self.failed = 0
+        self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
+        self._thread.start()
+
+    # -- called from the inference worker: must not block --------------------------------------
+    def submit(self, record: InspectionRecord) -> None:
+        try:
+            self._queue.put_nowait(record)
+        except queue.Full:
+            self.dropped += 1
+            if self.dropped == 1 or self.dropped % 100 == 0:
+                log.warning("rerun logging falls behind: %d records dropped so far", self.dropped)
+
+    def close_session(self, session: str) -> None:
+        """Flush and close the session's stream (its .rrd file is complete afterwards)."""
+        try:
+            self._queue.put(_CloseMarker(session), timeout=1.0)
+        except queue.Full:
+            log.warning("rerun queue full: stream of session %r stays open until shutdown", session)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+    def stats(self) -> dict[str, int]:
+        return {"logged": self.logged, "dropped": self.dropped, "failed": self.failed,
+                "queued": self._queue.qsize()}
+
+    # -- logging thread ------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            record = self._queue.get()
+            if record is None:
+                break
+            if isinstance(record, _CloseMarker):
+                self._close_stream(record.session)
+                continue
+            try:
+                self._log(record)
+                self.logged += 1
+            except Exception:  # a logging failure must never reach inference; it is counted and shown
+                self.failed += 1
+                log.exception("rerun logging failed for session %r step %d", record.session, record.step)
+        for session in list(self._streams):
+            self._close_stream(session)
+
+    def _stream(self, session: str):
+        rec = self._streams.get(session)
+        if rec is None:
+            rr = self._rr
+            rec = rr.RecordingStream(self.app_id, recording_id=session)
+            if self.kind == "save":
+                rec.save(str(Path(self.arg) / f"{_safe_name(session)}.rrd"))
+            elif self.kind == "connect":
+                rec.connect_grpc(self.arg)
+            else:
+                rec.connect_grpc()
+            self._streams[session] = rec
+        return rec
+
+    def _close_stream(self, session: str) -> None:
+        rec = self._streams.pop(session, None)
+        self._last_prompt.pop(session, None)
+        if rec is not None:
+            rec.flush()
+            rec.disconnect()
+
+    def _log(self, r: InspectionRecord) -> None:
+        rr = self._rr
+        rec = self._stream(r.session)
+        rec.set_time("step", sequence=r.step)
+        rec.set_time("wall_time", timestamp=r.wall_time)
+        if r.prompt != self._last_prompt.get(r.session):
+            rec.log("prompt", rr.TextLog(r.prompt))
+            self._last_prompt[r.session] = r.prompt
+        for name, frame in r.cameras.items():
+            rec.log(f"cameras/{name}", rr.Image(frame))
+        for view, diff in r.tactile_diff.items():
+            rec.log(f"tactile/{view}", rr.Image(tactile_picture(diff)))
+        rec.log("state", rr.BarChart(r.state.astype(np.float64)))
+        num_arms = infer_num_arms(r.state)
+        try:
+            path = to_absolute(r.actions, r.state, r.action_convention, num_arms=num_arms)  # (H, 32)
+        except ValueError as exc:  # the state's rotation is not a valid rot6d: show the relative chunk
+            rec.log("warnings", rr.TextLog(f"chunk shown relative to the state pose: {exc}", level="WARN"))
+            path = r.actions
+        for arm in range(num_arms):
+            base = arm * SLOT_DIM
+            rec.log(f"world/arm{arm}/state", rr.Points3D(r.state[None, base:base + 3]))
+            rec.log(f"world/arm{arm}/chunk", rr.LineStrips3D([path[:, base:base + 3]]))
+            rec.log(f"chunk/arm{arm}/gripper", rr.BarChart(path[:, base + GRIPPER].astype(np.float64)))
+        for key, value in r.timing.items():
+            rec.log(f"timing/{key}", rr.Scalars([float(value)]))
+        if r.probe is not None:
+            rec.log("probe/latent_divergence", rr.Scalars([float(r.probe["latent_divergence"])]))
+            rec.log("probe/action_divergence",
+                    rr.BarChart(np.asarray(r.probe["action_divergence"], dtype=np.float64)))
+
+
+def _safe_name(session: str) -> str:
+    keep = "".join(c if c.isalnum() or c in "-_." else "_" for c in session)
+    return keep[:100] or "session"
+

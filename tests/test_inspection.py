@@ -1,0 +1,98 @@
+"""The Rerun inspector writes the documented entities, per session, with the right steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinematics.layout import pack
+from kinematics.se3 import exp_so3, pose_matrix
+from server.inspection import InspectionRecord, Inspector, tactile_picture
+from tests.rrd import read_rrd, recording_ids
+
+H = 50
+
+
+def _state(num_arms: int) -> np.ndarray:
+    poses = [pose_matrix(np.array([0.4, 0.1 * k, 0.3]), exp_so3(np.array([0.1, 0.2, 0.3 * k])))
+             for k in range(num_arms)]
+    return pack(poses, [0.5] * num_arms).astype(np.float32)
+
+
+def _record(session: str, step: int, num_arms: int, probe: bool) -> InspectionRecord:
+    rng = np.random.default_rng(step)
+    actions = np.zeros((H, 32), np.float32)
+    identity6 = np.array([1, 0, 0, 0, 1, 0], np.float32)
+    for arm in range(num_arms):
+        base = 10 * arm
+        actions[:, base:base + 3] = np.linspace(0, 0.05, H)[:, None] * np.array([1, 0, 0])
+        actions[:, base + 3:base + 9] = identity6
+        actions[:, base + 9] = np.linspace(0.0, 1.0, H)
+    diff = np.zeros((3, 16, 16), np.float32)
+    diff[:, 4:8, 4:8] = 0.3
+    return InspectionRecord(
+        session=session, step=step, wall_time=1.7e9 + step,
+        cameras={"base_0_rgb": rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)},
+        tactile_diff={"left_wrist_left": diff},
+        state=_state(num_arms), actions=actions, action_convention="world_delta",
+        timing={"infer_ms": 10.0 + step, "total_ms": 12.0 + step}, prompt="pick up the cup",
+        probe={"latent_divergence": 0.25, "action_divergence": np.linspace(0, 1, H)} if probe else None,
+    )
+
+
+def test_saved_recording_has_documented_entities(tmp_path):
+    inspector = Inspector(f"save:{tmp_path}")
+    for step in range(3):
+        inspector.submit(_record("robot-a", step, num_arms=1, probe=True))
+        inspector.submit(_record("dual-b", step, num_arms=2, probe=False))
+    inspector.close()
+    assert inspector.stats()["logged"] == 6 and inspector.stats()["dropped"] == 0
+
+    assert recording_ids(tmp_path / "robot-a.rrd") == ["robot-a"]
+    single = read_rrd(tmp_path / "robot-a.rrd")
+    for entity in ("/cameras/base_0_rgb", "/tactile/left_wrist_left", "/state", "/world/arm0/state",
+                   "/world/arm0/chunk", "/chunk/arm0/gripper", "/timing/infer_ms", "/timing/total_ms",
+                   "/probe/latent_divergence", "/probe/action_divergence"):
+        assert sorted(single[entity]) == [0, 1, 2], entity
+    assert "/world/arm1/chunk" not in single
+    strip = single["/world/arm0/chunk"][2]["LineStrips3D:strips"][0]
+    assert len(strip) == H
+    # world_delta: the path starts at the state position and moves +5 cm in x
+    np.testing.assert_allclose(strip[0], [0.4, 0.0, 0.3], atol=1e-6)
+    np.testing.assert_allclose(strip[-1], [0.45, 0.0, 0.3], atol=1e-6)
+    assert single["/timing/infer_ms"][1]["Scalars:scalars"] == [11.0]
+    assert single["/probe/latent_divergence"][0]["Scalars:scalars"] == [0.25]
+    image = single["/cameras/base_0_rgb"][0]["Image:format"][0]
+    assert (image["width"], image["height"]) == (32, 24)
+
+    dual = read_rrd(tmp_path / "dual-b.rrd")
+    assert sorted(dual["/world/arm1/chunk"]) == [0, 1, 2]
+    arm1 = dual["/world/arm1/chunk"][0]["LineStrips3D:strips"][0]
+    np.testing.assert_allclose(arm1[0], [0.4, 0.1, 0.3], atol=1e-6)
+    assert "/probe/action_divergence" not in dual
+
+
+def test_tactile_picture_is_mid_grey_without_contact():
+    diff = np.zeros((3, 8, 8), np.float32)
+    diff[0, 0, 0] = 2.0
+    picture = tactile_picture(diff)
+    assert picture.shape == (8, 8, 3) and picture.dtype == np.uint8
+    assert picture[4, 4].tolist() == [127, 127, 127]
+    assert picture[0, 0, 0] == 255
+
+
+def test_full_queue_drops_and_counts(tmp_path):
+    inspector = Inspector(f"save:{tmp_path}", queue_size=1)
+    # The logging thread is slower than a tight loop of submits: some records must be dropped,
+    # none may block, and every record is either logged or counted as dropped.
+    for step in range(200):
+        inspector.submit(_record("s", step, num_arms=1, probe=False))
+    inspector.close()
+    stats = inspector.stats()
+    assert stats["dropped"] > 0
+    assert stats["logged"] + stats["dropped"] == 200
+
+
+def test_bad_spec_is_rejected():
+    with pytest.raises(ValueError, match="--rerun"):
+        Inspector("file:/tmp/x")
