@@ -79,6 +79,7 @@ class TactileConfig:
     predictor_ff_mult: int = 4
     z_gate: bool = False  # optional learned scalar gate on z_proj(z)
     recon_field: int = 8  # Stage-1 reconstruction head predicts an 8x8 contact-change field
+    recon_head: bool = False  # build tactile_recon_head (Stage-1 training only; unused when serving)
 
     @property
     def tokens_per_view(self) -> int:

@@ -7,7 +7,7 @@ import pytest
 
 from kinematics.layout import pack
 from kinematics.se3 import exp_so3, pose_matrix
-from server.inspection import InspectionRecord, Inspector, tactile_picture
+from client.inspection import InspectionRecord, Inspector, tactile_picture
 from tests.rrd import read_rrd, recording_ids
 
 H = 50

@@ -5,7 +5,7 @@ when that thread falls behind, records are dropped and counted (`dropped`, repor
 One recording stream per session (recording id = session id); timelines `step` (the request index
 in the episode) and `wall_time`.
 
-Entity layout (documented in docs/inspection.md):
+Entity layout (documented in docs/inspection.md; used by the server and by n0-replay):
 
     cameras/<camera>                   Image     camera frame as received (RGB)
     tactile/<view>                     Image     contact difference, mid-grey = no change
