@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from client.inspection import InspectionRecord, Inspector, tactile_picture
 from kinematics.layout import pack
 from kinematics.se3 import exp_so3, pose_matrix
-from client.inspection import InspectionRecord, Inspector, tactile_picture
 from tests.rrd import read_rrd, recording_ids
 
 H = 50

@@ -1,0 +1,475 @@
+"""`N0Client`: the thin, torch-free client of an `n0-serve` policy server.
+
+One DEALER socket, one request in flight at a time, every wait bounded:
+
+* Each attempt waits at most `timeout_s` for its reply (poll, never a blocking recv).
+* On a timeout the socket is closed with linger 0 and a fresh one is connected (the ZeroMQ
+  guide's Lazy Pirate pattern); the same request, with the same session id and request id, is
+  sent again, up to `retries` more times. Then `Timeout` is raised. A request therefore returns
+  or raises within about `(retries + 1) * timeout_s`; restoring a lost session (see below) adds
+  a reset and one more predict, each with the same bound.
+* Every request carries an `id` that the server echoes; a reply with a different id (a stale
+  answer to an earlier request) is discarded and the wait continues.
+* Sessions are named by a client-chosen string, so a new socket keeps its session. But after a
+  reconnect the client cannot tell a slow server from a restarted one (nor whether a copy of the
+  request that was lost on the way already re-captured the baselines), and a predict reply that
+  says `implicit_reset` for an episode this client started means the server lost the session
+  (restart, expiry). In both cases the client re-issues the episode's `reset` (same robot,
+  prompt and tactile views) and asks again, so the chunk comes from a session in a known state.
+  The result says so (`session_reset`, and `baseline_recaptured` once the episode had been
+  running): the control loop learns that the tactile zero-contact baseline was captured again
+  from the current frames, mid-episode. Set `timeout_s` above the server's worst latency so a
+  healthy server never triggers this.
+
+Not thread-safe: use one client per control loop.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+import uuid
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zmq
+
+from client import codec, protocol
+
+logger = logging.getLogger(__name__)
+
+CONTAINER_DIM = 32
+ENVELOPES = ("delimited", "bare")
+
+
+class N0ClientError(Exception):
+    """Base class of the errors `N0Client` raises."""
+
+
+class ServerError(N0ClientError, protocol.ServerError):
+    """The server answered with `status: error`; carries its `code`, `message` and `field`.
+
+    Also a `client.protocol.ServerError`, so code written against the protocol module catches it.
+    """
+
+    def __init__(self, cmd: str, code: str, message: str, field: str | None) -> None:
+        where = f" (field {field!r})" if field else ""
+        Exception.__init__(self, f"{cmd}: server error {code}{where}: {message}")
+        self.cmd = cmd
+        self.code = code
+        self.message = message
+        self.field = field
+
+
+class Timeout(N0ClientError):
+    """No reply within the timeout, on every attempt."""
+
+    def __init__(self, cmd: str, attempts: int, timeout_s: float, address: str) -> None:
+        super().__init__(f"{cmd}: no reply from {address} after {attempts} attempt(s) of "
+                         f"{timeout_s:.3g} s each")
+        self.cmd = cmd
+        self.attempts = attempts
+        self.timeout_s = timeout_s
+        self.address = address
+
+
+class MalformedReply(N0ClientError):
+    """A reply that is not what the protocol promises (undecodable, missing or malformed field)."""
+
+    def __init__(self, cmd: str, message: str, field: str = "") -> None:
+        where = f" (field {field!r})" if field else ""
+        super().__init__(f"{cmd}: malformed reply{where}: {message}")
+        self.cmd = cmd
+        self.field = field
+
+
+@dataclass(frozen=True)
+class PredictResult:
+    """One predicted chunk and what happened while getting it."""
+
+    actions: np.ndarray  # (H, 32) float32, chunk-relative, unnormalized
+    step: int  # the server's episode step counter for this request
+    baseline_captured: tuple[str, ...]  # tactile views whose baseline this request captured
+    implicit_reset: bool  # the server reset the session itself (it did not know it)
+    timing: dict[str, float]  # the server's timing fields + roundtrip_ms, client_overhead_ms, call_ms
+    probe: dict[str, Any] | None = None
+    reconnected: bool = False  # at least one attempt timed out and a new socket was opened
+    # The client re-issued the episode's reset during this call: the server had lost the session
+    # (restart, expiry) or a reconnect left its state unknown.
+    session_reset: bool = False
+    baseline_recaptured: bool = False  # ... after the episode had started: baselines captured again
+    attempts: int = 1  # requests sent for this call (resends and restore included)
+    extra: dict[str, Any] = field(default_factory=dict)  # reply fields not listed above
+
+
+@dataclass
+class _Reply:
+    body: dict[str, Any]
+    roundtrip_ms: float
+    decode_ms: float
+    attempts: int
+    reconnected: bool
+
+
+def _check_image(kind: str, name: Any, frame: Any) -> Any:
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"{kind}: view names must be non-empty strings, got {name!r}")
+    if isinstance(frame, (bytes, bytearray)):
+        if not codec.is_compressed_image(bytes(frame)):
+            raise ValueError(f"{kind}.{name}: bytes must be PNG or JPEG data")
+        return bytes(frame)
+    if not isinstance(frame, np.ndarray):
+        raise ValueError(f"{kind}.{name}: expected an HxWx3 uint8 array or PNG/JPEG bytes, got "
+                         f"{type(frame).__name__}")
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"{kind}.{name}: expected HxWx3 uint8, got {frame.shape} {frame.dtype}")
+    return np.ascontiguousarray(frame)
+
+
+def _check_views(kind: str, views: Mapping[str, Any] | None) -> dict[str, Any]:
+    if views is None:
+        return {}
+    if not isinstance(views, Mapping):
+        raise ValueError(f"{kind}: expected a mapping of view name -> image, got {type(views).__name__}")
+    return {name: _check_image(kind, name, frame) for name, frame in views.items()}
+
+
+class N0Client:
+    """Client of one `n0-serve` server, holding one session.
+
+    address: ZeroMQ endpoint, e.g. "tcp://127.0.0.1:5556".
+    session: the session name (default: a random one per client).
+    timeout_s: how long one attempt waits for its reply.
+    retries: how many times a request is re-sent on a fresh socket after a timeout.
+    robot: the robot / norm-stat schema name sent with reset and predict (None: server default).
+    envelope: "delimited" sends an empty delimiter frame before the body (what REQ sends; also
+        understood by plain REP servers), "bare" sends the body alone. The server accepts both.
+    curve: optional (client_keys, server_public_key) for an encrypted, authenticated transport
+        (see client.security).
+    """
+
+    def __init__(self, address: str, session: str | None = None, timeout_s: float = 5.0,
+                 retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
+                 curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None) -> None:
+        if not isinstance(address, str) or "://" not in address:
+            raise ValueError(f"address: expected a ZeroMQ endpoint like 'tcp://host:port', got {address!r}")
+        if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
+            raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
+        if not (isinstance(retries, int) and retries >= 0):
+            raise ValueError(f"retries: expected an int >= 0, got {retries!r}")
+        if session is not None and (not isinstance(session, str) or not session):
+            raise ValueError(f"session: expected a non-empty string or None, got {session!r}")
+        if envelope not in ENVELOPES:
+            raise ValueError(f"envelope: expected one of {ENVELOPES}, got {envelope!r}")
+        self.address = address
+        self.session = session or f"n0-{uuid.uuid4().hex[:16]}"
+        self.timeout_s = float(timeout_s)
+        self.retries = retries
+        self.robot = robot
+        self.envelope = envelope
+        self._curve = curve
+        self._own_context = context is None
+        self._context = context or zmq.Context()
+        self._socket: zmq.Socket | None = None
+        self._ids = itertools.count(1)
+        self._closed = False
+        self.server_info: dict[str, Any] | None = None
+        # Episode bookkeeping, to recognise and repair a session the server lost.
+        self._episode_reset: dict[str, Any] | None = None  # the arguments of the last reset
+        self._session_known = False  # the server has (or had) this session through this client
+        self._predicts_since_reset = 0
+        self._session_uncertain = False  # a reconnect happened since the server last confirmed it
+        # Counters for monitoring.
+        self.reconnects = 0
+        self.discarded_replies = 0
+        self.session_resets = 0  # times the client re-issued the episode's reset by itself
+
+    # -- socket management ----------------------------------------------------------------------
+
+    def _open_socket(self) -> zmq.Socket:
+        sock = self._context.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        if self._curve is not None:
+            from client.security import apply_client_keys
+
+            keys, server_public = self._curve
+            apply_client_keys(sock, keys, server_public)
+        sock.connect(self.address)
+        return sock
+
+    def _drop_socket(self) -> None:
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+
+    def _send_frames(self, sock: zmq.Socket, body: bytes, deadline: float) -> bool:
+        frames = [b"", body] if self.envelope == "delimited" else [body]
+        while True:
+            try:
+                sock.send_multipart(frames, flags=zmq.NOBLOCK)
+                return True
+            except zmq.Again:  # outgoing queue full: wait for room, bounded by the attempt
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not sock.poll(remaining * 1e3, zmq.POLLOUT):
+                    return False
+
+    def _request(self, message: dict[str, Any]) -> _Reply:
+        """Send one request and wait for its reply, with Lazy-Pirate reconnects. Raises on error."""
+        cmd = message["cmd"]
+        if self._closed:
+            raise N0ClientError(f"{cmd}: the client is closed")
+        request_id = next(self._ids)
+        body = codec.packb({**message, "id": request_id})
+        reconnected = False
+        for attempt in range(1, self.retries + 2):
+            if self._socket is None:
+                self._socket = self._open_socket()
+            sock = self._socket
+            sent_at = time.perf_counter()
+            deadline = time.monotonic() + self.timeout_s
+            reply = None
+            if self._send_frames(sock, body, deadline):
+                reply = self._await_reply(cmd, sock, request_id, deadline)
+            if reply is not None:
+                roundtrip_ms = (time.perf_counter() - sent_at) * 1e3
+                decoded, decode_ms = reply
+                return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt, reconnected)
+            # No reply in time: the socket may hold a half-delivered request or a late answer.
+            # Throw it away and start clean; the session lives on because it is named by string.
+            self._drop_socket()
+            # Unanswered, the request may still have reached the server: its session state is
+            # unknown until the next reset.
+            self._session_uncertain = self._session_known
+            if attempt <= self.retries:
+                reconnected = True
+                self.reconnects += 1
+                logger.warning("%s: no reply from %s within %.3g s, reconnecting (retry %d of %d)",
+                               cmd, self.address, self.timeout_s, attempt, self.retries)
+        raise Timeout(cmd, self.retries + 1, self.timeout_s, self.address)
+
+    def _await_reply(self, cmd: str, sock: zmq.Socket, request_id: int,
+                     deadline: float) -> tuple[dict[str, Any], float] | None:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not sock.poll(remaining * 1e3, zmq.POLLIN):
+                return None
+            frames = sock.recv_multipart(flags=zmq.NOBLOCK)
+            while frames and frames[0] == b"":  # the empty delimiter, when the server sent one
+                frames = frames[1:]
+            if len(frames) != 1:
+                raise MalformedReply(cmd, f"expected one body frame after the envelope, got {len(frames)}")
+            decode_start = time.perf_counter()
+            try:
+                reply = codec.unpackb(frames[0])
+            except codec.DecodeError as exc:
+                raise MalformedReply(cmd, f"not a valid message: {exc.message}", exc.field) from None
+            decode_ms = (time.perf_counter() - decode_start) * 1e3
+            if not isinstance(reply, dict):
+                raise MalformedReply(cmd, f"expected a map, got {type(reply).__name__}")
+            # A reply without an id is accepted: one request is in flight per socket, and a server
+            # that could not read the request (so cannot echo its id) still answers it.
+            if "id" in reply and reply["id"] != request_id:
+                self.discarded_replies += 1
+                logger.info("%s: discarding a stale reply (id %r, waiting for %r)", cmd, reply["id"],
+                            request_id)
+                continue
+            return reply, decode_ms
+
+    def _call(self, message: dict[str, Any]) -> _Reply:
+        cmd = message["cmd"]
+        reply = self._request(message)
+        body = reply.body
+        status = body.get("status")
+        if status == "error":
+            raise ServerError(cmd, str(body.get("code", "unknown")), str(body.get("message", "")),
+                              body.get("field") or None)
+        if status != "ok":
+            raise MalformedReply(cmd, f"status: expected 'ok' or 'error', got {status!r}", "status")
+        return reply
+
+    # -- commands -------------------------------------------------------------------------------
+
+    def info(self) -> dict[str, Any]:
+        """The server's model metadata (cached in `server_info`)."""
+        body = dict(self._call(protocol.info_request()).body)
+        for key, kind in (("action_horizon", int), ("action_dim", int)):
+            if not isinstance(body.get(key), kind):
+                raise MalformedReply("info", f"{key}: expected {kind.__name__}, got {body.get(key)!r}", key)
+        self.server_info = body
+        return body
+
+    def ping(self) -> dict[str, Any]:
+        """Round trip to the server; returns its reply (with the server time) plus `roundtrip_ms`."""
+        reply = self._call(protocol.ping_request())
+        return {**reply.body, "roundtrip_ms": reply.roundtrip_ms}
+
+    def reset(self, prompt: str | None = None, robot: str | None = None,
+              tactile_views: list[str] | None = None) -> dict[str, Any]:
+        """Start an episode: the server clears this session's tactile baselines and step counter.
+
+        The first predict afterwards captures every present tactile view as its zero-contact
+        reference, so call this while the gripper is open and out of contact.
+        """
+        if prompt is not None and not isinstance(prompt, str):
+            raise ValueError(f"prompt: expected a string, got {type(prompt).__name__}")
+        if tactile_views is not None and (not isinstance(tactile_views, (list, tuple)) or not all(
+                isinstance(v, str) and v for v in tactile_views)):
+            raise ValueError(f"tactile_views: expected a list of view names, got {tactile_views!r}")
+        args = {"prompt": prompt, "robot": robot if robot is not None else self.robot,
+                "tactile_views": list(tactile_views) if tactile_views is not None else None}
+        body = self._send_reset(args)
+        self._episode_reset = args
+        self._predicts_since_reset = 0
+        return body
+
+    def _send_reset(self, args: dict[str, Any]) -> dict[str, Any]:
+        body = self._call(protocol.reset_request(self.session, **args)).body
+        self._session_known = True
+        self._session_uncertain = False
+        return body
+
+    def predict(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
+                prompt: str | None = None, noise: np.ndarray | None = None,
+                probe: bool = False) -> PredictResult:
+        """Ask for one chunk of actions.
+
+        images: camera name -> HxWx3 uint8 (or PNG/JPEG bytes); tactile: view -> HxWx3 uint8;
+        state: the 32-d container (or its first <= 32 entries) of the current end-effector poses;
+        prompt: the task (default: the prompt given at reset); noise: (H, 32) float32 for a
+        reproducible chunk; probe: also return the touch-removed divergence probe.
+        """
+        started = time.perf_counter()
+        payload = self._predict_payload(images, tactile, state, prompt, noise, probe)
+        prepare_ms = (time.perf_counter() - started) * 1e3
+        attempts, reconnected, session_reset = 0, False, False
+        if self._session_uncertain:
+            # An earlier call had to reconnect: the session may be gone; start it again first.
+            attempts += self._restore_session("a previous request had to reconnect")
+            session_reset = True
+        reply = self._call(payload)
+        attempts += reply.attempts
+        reconnected = reply.reconnected
+        lost = reply.body.get("implicit_reset") is True and self._session_known
+        if (reply.reconnected and self._session_known) or lost:
+            # Either the server answered from a fresh session (it restarted, or ours expired), or
+            # the request had to be re-sent on a new socket: then the protocol cannot tell a slow
+            # server from a restarted one, nor whether a lost copy already re-captured the
+            # baselines. Re-issue the episode's reset (same robot, prompt, tactile views) and ask
+            # again, so the chunk comes from a session in a known state.
+            why = "the server did not know the session" if lost else "the request had to be re-sent"
+            attempts += self._restore_session(why)
+            session_reset = True
+            reply = self._call(payload)
+            attempts += reply.attempts
+            reconnected = True if reconnected else reply.reconnected
+            if reply.reconnected:
+                self._session_uncertain = True  # restored once per call; the next call restores again
+        result = self._predict_result(reply, prepare_ms, started, attempts, reconnected, session_reset)
+        self._session_known = True
+        self._predicts_since_reset += 1
+        return result
+
+    def _restore_session(self, why: str) -> int:
+        """Re-issue the episode's reset; returns the number of requests it took."""
+        self.session_resets += 1
+        logger.warning("predict: %s (server %s, session %r); re-issuing the episode's reset, the tactile "
+                       "baseline is captured again from this observation", why, self.address, self.session)
+        args = self._episode_reset or {"prompt": None, "robot": self.robot, "tactile_views": None}
+        reply = self._call(protocol.reset_request(self.session, **args))
+        self._session_known = True
+        self._session_uncertain = False  # a reset that got through, even re-sent, is a known state
+        return reply.attempts
+
+    def _predict_payload(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
+                         prompt: str | None, noise: np.ndarray | None, probe: bool) -> dict[str, Any]:
+        image_views = _check_views("images", images)
+        if not image_views:
+            raise ValueError("images: expected at least one camera image")
+        state_arr = np.asarray(state, dtype=np.float32)
+        if state_arr.ndim != 1 or not 0 < state_arr.shape[0] <= CONTAINER_DIM:
+            raise ValueError(f"state: expected a 1-d vector of at most {CONTAINER_DIM} floats, got shape "
+                             f"{state_arr.shape}")
+        if not np.all(np.isfinite(state_arr)):
+            raise ValueError(f"state: expected finite numbers, got {state_arr}")
+        if prompt is None and self._episode_reset is not None:
+            prompt = self._episode_reset.get("prompt")
+        if prompt is not None and not isinstance(prompt, str):
+            raise ValueError(f"prompt: expected a string, got {type(prompt).__name__}")
+        robot = self._episode_reset.get("robot") if self._episode_reset else self.robot
+        if noise is not None:
+            noise = np.asarray(noise)
+            if noise.dtype != np.float32 or noise.ndim != 2 or noise.shape[1] != CONTAINER_DIM:
+                raise ValueError(f"noise: expected (H, {CONTAINER_DIM}) float32, got {noise.shape} "
+                                 f"{noise.dtype}")
+            if not np.all(np.isfinite(noise)):
+                raise ValueError("noise: expected finite numbers")
+        if not isinstance(probe, bool):
+            raise ValueError(f"probe: expected a bool, got {type(probe).__name__}")
+        return protocol.predict_request(self.session, images=image_views, state=state_arr,
+                                        tactile=_check_views("tactile", tactile), prompt=prompt,
+                                        robot=robot, noise=noise, probe=probe)
+
+    def _predict_result(self, reply: _Reply, prepare_ms: float, started: float, attempts: int,
+                        reconnected: bool, session_reset: bool) -> PredictResult:
+        check_start = time.perf_counter()
+        body = reply.body
+        actions = body.get("actions")
+        if not isinstance(actions, np.ndarray) or actions.ndim != 2 or actions.shape[1] != CONTAINER_DIM:
+            got = (f"{actions.shape} {actions.dtype}" if isinstance(actions, np.ndarray)
+                   else type(actions).__name__)
+            raise MalformedReply("predict", f"expected an (H, {CONTAINER_DIM}) array, got {got}", "actions")
+        horizon = (self.server_info or {}).get("action_horizon")
+        if horizon is not None and actions.shape[0] != horizon:
+            raise MalformedReply("predict", f"expected {horizon} steps (info.action_horizon), got "
+                                f"{actions.shape[0]}", "actions")
+        step = body.get("step")
+        if not isinstance(step, int) or isinstance(step, bool):
+            raise MalformedReply("predict", f"expected an int, got {step!r}", "step")
+        captured = body.get("baseline_captured", [])
+        if not isinstance(captured, list) or not all(isinstance(v, str) for v in captured):
+            raise MalformedReply("predict", f"expected a list of view names, got {captured!r}",
+                                "baseline_captured")
+        server_timing = body.get("timing", {})
+        if not isinstance(server_timing, dict):
+            raise MalformedReply("predict", f"expected a map, got {server_timing!r}", "timing")
+        known = {"status", "id", "actions", "step", "baseline_captured", "implicit_reset", "timing", "probe"}
+        actions = np.array(actions, dtype=np.float32)  # own, writable copy
+        overhead_ms = prepare_ms + reply.decode_ms + (time.perf_counter() - check_start) * 1e3
+        timing = {**{k: float(v) for k, v in server_timing.items() if isinstance(v, (int, float))},
+                  "roundtrip_ms": reply.roundtrip_ms, "client_overhead_ms": overhead_ms,
+                  "call_ms": (time.perf_counter() - started) * 1e3}
+        return PredictResult(
+            actions=actions, step=step, baseline_captured=tuple(captured),
+            implicit_reset=body.get("implicit_reset") is True, timing=timing, probe=body.get("probe"),
+            reconnected=reconnected, session_reset=session_reset,
+            baseline_recaptured=session_reset and self._predicts_since_reset > 0, attempts=attempts,
+            extra={k: v for k, v in body.items() if k not in known})
+
+    def close(self) -> None:
+        """Drop the session on the server (one attempt) and close the socket. Idempotent."""
+        if self._closed:
+            return
+        try:
+            if self._session_known:
+                saved_retries, self.retries = self.retries, 0
+                try:
+                    self._call(protocol.close_request(self.session))
+                finally:
+                    self.retries = saved_retries
+        except N0ClientError as exc:
+            # The session expires on the server by itself; closing must not hang or fail the caller.
+            logger.warning("close: could not drop session %r on %s: %s", self.session, self.address, exc)
+        finally:
+            self._closed = True
+            self._drop_socket()
+            if self._own_context:
+                self._context.term()
+
+    def __enter__(self) -> N0Client:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

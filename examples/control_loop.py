@@ -1,0 +1,126 @@
+"""Example control loop: a simulated arm driven by an `n0-serve` policy server.
+
+    n0-serve --preset tiny --bind tcp://127.0.0.1:5556 &
+    python examples/control_loop.py --server tcp://127.0.0.1:5556 --platform ur5e --chunks 3
+
+The loop is what a robot's loop looks like: read sensors, `step()`, send the command, every
+control tick. `PlatformClient.step` asks the server for a chunk only when the previous one has
+been executed to its last step, and checks each chunk before any of its commands comes out.
+
+The `tiny` preset serves random weights: its chunk-relative offsets are of order a metre and
+its gripper channel is unbounded, which the safety layer rightly refuses. Against that preset
+this example therefore shrinks the motion (`--action-scale`, default 0.002 for `tiny`) and
+widens the accepted gripper range; both are printed. Against a trained checkpoint neither is
+applied (scale 1.0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import time
+
+import numpy as np
+
+from client.n0_client import N0Client, N0ClientError
+from client.platforms import get_platform, platform_names
+from client.robot_client import PlatformClient
+from client.safety import SafetyViolation
+from client.sim import SimRobot
+
+UNTRAINED_PRESETS = ("tiny", "mid", "n0-vtla", "pi05")  # presets without a checkpoint: random weights
+UNTRAINED_ACTION_SCALE = 0.002
+UNTRAINED_GRIPPER_RANGE = (-6.0, 6.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--server", default="tcp://127.0.0.1:5556", help="n0-serve endpoint")
+    parser.add_argument("--platform", default="ur5e", choices=platform_names())
+    parser.add_argument("--chunks", type=int, default=3, help="chunks to execute, each to its last step")
+    parser.add_argument("--prompt", default="pick up the red cube")
+    parser.add_argument("--state-source", choices=("commanded", "measured"), default=None,
+                        help="state sent with each request (default: the platform's, 'commanded')")
+    parser.add_argument("--action-scale", type=float, default=None,
+                        help="shrink chunk-relative motion (default: 1.0, or 0.002 for an untrained preset)")
+    parser.add_argument("--max-observation-age", type=float, default=None,
+                        help="refuse chunks computed from observations older than this, in seconds "
+                             "(default: the platform's, 0.5)")
+    parser.add_argument("--timeout", type=float, default=10.0, help="seconds per request attempt")
+    parser.add_argument("--retries", type=int, default=3, help="re-sends on a fresh socket after a timeout")
+    parser.add_argument("--realtime", action="store_true",
+                        help="pace the loop at the platform's control rate")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+
+    with N0Client(args.server, timeout_s=args.timeout, retries=args.retries) as client:
+        try:
+            info = client.info()
+        except N0ClientError as exc:
+            print(f"cannot reach the server: {exc}", file=sys.stderr)
+            return 3
+        platform = get_platform(args.platform)
+        if args.state_source:
+            platform = platform.replace(state_source=args.state_source)
+        if args.max_observation_age is not None:
+            platform = platform.replace(max_observation_age_s=args.max_observation_age)
+        untrained = info.get("model") in UNTRAINED_PRESETS
+        scale = args.action_scale if args.action_scale is not None else (
+            UNTRAINED_ACTION_SCALE if untrained else 1.0)
+        if untrained:
+            lo, hi = UNTRAINED_GRIPPER_RANGE
+            arms = tuple(dataclasses.replace(a, gripper=dataclasses.replace(a.gripper, container_closed=lo,
+                                                                            container_open=hi))
+                         for a in platform.arms)
+            platform = platform.replace(arms=arms)
+            print(f"note: server model {info.get('model')!r} is an untrained preset: chunk-relative motion "
+                  f"scaled by {scale}, gripper container range widened to {UNTRAINED_GRIPPER_RANGE}")
+        platform = platform.replace(action_scale=scale)
+        print(f"server {args.server}: model {info.get('model')!r}, horizon {info['action_horizon']}, "
+              f"convention {info.get('action_convention')!r}, device {info.get('device')}")
+        print(f"platform {platform.name}: {platform.num_arms} arm(s) {[a.robot for a in platform.arms]}, "
+              f"{platform.control_hz:g} Hz, state {platform.state_source}")
+
+        robot = SimRobot(platform)
+        start = [p[:3, 3] for p in robot.ee_poses()]
+        policy = PlatformClient(platform, client)
+        policy.start_episode(args.prompt)  # grippers open, no contact: the baseline is captured next
+        period = platform.control_period_s
+        next_tick = time.monotonic()
+        try:
+            while policy.executor.chunks_completed < args.chunks:
+                observation = robot.observe()
+                command = policy.step(observation)
+                robot.apply(command)
+                if command.new_chunk:
+                    chunk = policy.last_chunk
+                    timing = chunk.result.timing
+                    note = " (tactile baseline re-captured: the server lost the session)" \
+                        if command.baseline_recaptured else ""
+                    print(f"chunk {command.chunk_index}: server step {chunk.result.step}, "
+                          f"infer {timing.get('infer_ms', float('nan')):.1f} ms, roundtrip "
+                          f"{timing['roundtrip_ms']:.1f} ms, plan {chunk.plan_ms:.1f} ms, max IK error "
+                          f"{max(float(e.max()) for e in chunk.ik_pos_err) * 1e3:.3f} mm, baseline captured "
+                          f"{list(chunk.result.baseline_captured)}{note}")
+                if args.realtime:
+                    next_tick += period
+                    time.sleep(max(0.0, next_tick - time.monotonic()))
+        except SafetyViolation as exc:
+            print(f"safety stop ({exc.kind}): {exc}", file=sys.stderr)
+            return 2
+        except N0ClientError as exc:
+            print(f"server unavailable: {exc}", file=sys.stderr)
+            return 3
+
+    moved = [round(float(np.linalg.norm(p[:3, 3] - s)) * 1e3, 1) for p, s in zip(robot.ee_poses(), start,
+                                                                                  strict=True)]
+    print(f"done: {policy.executor.tick} ticks, {policy.executor.chunks_completed} chunks, every step "
+          f"executed; end-effector moved {moved} mm from where it started")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,169 @@
+"""Full control loops against a real `n0-serve --preset tiny`, on simulated robots.
+
+What is and is not checked: the tiny preset has random weights, so its chunks mean nothing and
+their chunk-relative offsets are of order 1 (metres, and arbitrary rotations). The test platforms
+therefore shrink the chunk-relative motion with `action_scale` (a knob a deployed platform
+leaves at 1.0) and accept the random gripper channel's wider range in their gripper mapping.
+With that, these tests check the pipeline, not the policy: requests built from simulated
+sensors reach the server; chunks are mapped to absolute poses under the server's convention and
+chained from the commanded (or measured) state; PlaCo IK follows them within tolerance and
+within the joint velocity limits; every step of every chunk is executed before the next
+request; and the unscaled random chunk is refused by the safety layer with nothing sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from client.executor import EarlyRequeryError
+from client.n0_client import N0Client
+from client.platforms import PlatformConfig, get_platform
+from client.robot_client import PlatformClient
+from client.safety import SafetyViolation
+from client.sim import SimRobot
+from kinematics import layout, se3
+from tests.conftest import REPO, start_server
+
+H = 50
+CHUNKS = 3
+# Test knobs for the random-weight model (see the module docstring).
+TEST_ACTION_SCALE = 0.002
+RANDOM_GRIPPER_RANGE = (-6.0, 6.0)  # container values mapped onto the device's stroke
+# CPU inference on a shared test machine can take longer than the 0.5 s default allows a GPU
+# server; the age check itself is tested in test_safety.py.
+OBSERVATION_AGE_S = 5.0
+
+
+@pytest.fixture(scope="module")
+def server():
+    proc = start_server("--preset", "tiny")
+    yield proc
+    proc.stop()
+
+
+def scaled_platform(name: str, **changes) -> PlatformConfig:
+    base = get_platform(name)
+    lo, hi = RANDOM_GRIPPER_RANGE
+    arms = tuple(dataclasses.replace(arm, gripper=dataclasses.replace(arm.gripper, container_closed=lo,
+                                                                      container_open=hi))
+                 for arm in base.arms)
+    return base.replace(arms=arms, action_scale=TEST_ACTION_SCALE, max_observation_age_s=OBSERVATION_AGE_S,
+                        **changes)
+
+
+def run_loop(server_address: str, platform: PlatformConfig, prompt: str = "pick up the cube"):
+    sim = SimRobot(platform)
+    with N0Client(server_address, timeout_s=30.0, retries=1) as client:
+        pc = PlatformClient(platform, client)
+        pc.start_episode(prompt)
+        chunks, observations = [], []
+        for _ in range(CHUNKS * H):
+            obs = sim.observe()
+            observations.append(obs)
+            command = pc.step(obs)
+            if command.new_chunk:
+                chunks.append(pc.last_chunk)
+            sim.apply(command)
+        return sim, pc, chunks, observations
+
+
+@pytest.mark.parametrize(("name", "state_source"), [("ur5e", "commanded"), ("dual_piper", "commanded"),
+                                                    ("ur5e", "measured")])
+def test_three_full_chunks(server, name, state_source):
+    platform = scaled_platform(name, state_source=state_source)
+    sim, pc, chunks, observations = run_loop(server.address, platform)
+    limits = pc.limits
+
+    # Three requests, each after the previous chunk's last step; every step went to the arm.
+    assert [c.result.step for c in chunks] == [0, 1, 2]
+    assert pc.executor.tick == CHUNKS * H and pc.executor.chunks_completed == CHUNKS
+    assert pc.executor.needs_chunk and len(sim.applied) == CHUNKS * H
+    assert [(c.chunk_index, c.step_index) for c in sim.applied] == [(i, k) for i in range(CHUNKS)
+                                                                     for k in range(H)]
+    # The first request captured every tactile view of the platform as its baseline, once.
+    assert sorted(chunks[0].result.baseline_captured) == sorted(platform.tactile_views)
+    assert all(c.result.baseline_captured == () for c in chunks[1:])
+
+    for i, chunk in enumerate(chunks):
+        # The state sent: the measured pose at the start, then the last commanded target
+        # (commanded) or the FK of the joints reached (measured).
+        obs = observations[i * H]
+        if i == 0 or state_source == "measured":
+            np.testing.assert_allclose(chunk.state, pc.measured_state(obs), atol=1e-9)
+        else:
+            np.testing.assert_array_equal(chunk.state, chunks[i - 1].commands[-1].container)
+        # world_delta: absolute position = reference + scaled chunk-relative offset, per slot.
+        raw = chunk.result.actions.astype(np.float64)
+        for arm in platform.arms:
+            dims = layout.slot_slice(arm.slot)
+            offset = chunk.absolute[:, dims][:, :3] - chunk.state[dims][:3]
+            np.testing.assert_allclose(offset, TEST_ACTION_SCALE * raw[:, dims][:, :3], atol=1e-9)
+
+    # Independent checks on what the arm actually received (FK of the commanded joints).
+    for a, arm in enumerate(platform.arms):
+        q = np.array([c.joints[a] for c in sim.applied])
+        q_prev = np.vstack([observations[0].joints[a][None], q[:-1]])
+        assert np.all(np.abs(q - q_prev) <= limits.max_step(a) + 1e-9)
+        assert np.all(q >= limits.arms[a].q_min - 1e-9) and np.all(q <= limits.arms[a].q_max + 1e-9)
+        reached = sim.fk[a].forward_kinematics(q)
+        targets = np.array([c.target_poses[a] for c in sim.applied])
+        pos_err = np.linalg.norm(reached[:, :3, 3] - targets[:, :3, 3], axis=1)
+        rot_err = se3.rotation_error(reached[:, :3, :3], targets[:, :3, :3])
+        assert pos_err.max() <= platform.ik_position_tolerance_m and rot_err.max() <= 0.02
+        world = (arm.base_pose @ reached)[:, :3, 3]
+        assert np.all(world >= np.array(arm.workspace_min)) and np.all(world <= np.array(arm.workspace_max))
+        grip = np.array([c.grippers[a] for c in sim.applied])
+        assert np.all((grip >= arm.gripper.device_min) & (grip <= arm.gripper.device_max))
+        assert sim.grippers[a] == sim.applied[-1].grippers[a]
+    # The arms actually moved (the chunks were not empty motions).
+    moved = [np.linalg.norm(sim.ee_poses()[a][:3, 3] - sim.fk[a].forward_kinematics(
+        observations[0].joints[a])[:3, 3]) for a in range(platform.num_arms)]
+    assert all(m > 1e-3 for m in moved), moved
+
+
+def test_early_requery_is_refused_and_sends_nothing(server):
+    platform = scaled_platform("ur5e")
+    sim = SimRobot(platform)
+    with N0Client(server.address, timeout_s=30.0, retries=0) as client:
+        pc = PlatformClient(platform, client)
+        pc.start_episode("stack the blocks")
+        for _ in range(20):
+            sim.apply(pc.step(sim.observe()))
+        with pytest.raises(EarlyRequeryError, match=r"chunk 0 has 30 of 50 steps left"):
+            pc.request_chunk(sim.observe())
+        for _ in range(30):
+            sim.apply(pc.step(sim.observe()))
+        command = pc.step(sim.observe())
+        # The refused request never reached the server: this is its second predict, step 1.
+        assert command.new_chunk and pc.last_chunk.result.step == 1 and command.chunk_index == 1
+
+
+def test_unscaled_random_chunk_is_refused_and_nothing_reaches_the_arm(server):
+    # The raw random-weight output (offsets of order a metre, random rotations, grippers outside
+    # [0, 1]) is what a broken checkpoint would send: the safety layer must stop it.
+    for name in ("ur5e", "dual_piper"):
+        platform = get_platform(name, max_observation_age_s=OBSERVATION_AGE_S)
+        sim = SimRobot(platform)
+        with N0Client(server.address, timeout_s=30.0, retries=0) as client:
+            pc = PlatformClient(platform, client)
+            pc.start_episode("pick up the cube")
+            with pytest.raises(SafetyViolation) as info:
+                pc.step(sim.observe())
+            assert info.value.kind in ("workspace", "gripper", "ik") and info.value.step is not None
+            assert f"step {info.value.step}" in str(info.value)
+            assert sim.applied == [] and pc.executor.chunks_loaded == 0
+
+
+def test_example_control_loop_runs(server):
+    script = str(REPO / "examples" / "control_loop.py")
+    out = subprocess.run([sys.executable, script, "--server", server.address, "--platform", "dual_piper",
+                          "--chunks", "2", "--max-observation-age", str(OBSERVATION_AGE_S)],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "done: 100 ticks, 2 chunks, every step executed" in out.stdout
+    assert "untrained preset" in out.stdout  # the test knobs it applied are announced
