@@ -1,0 +1,262 @@
+"""`n0-replay`: replay logged LeRobot episodes against a running `n0-serve`.
+
+Per episode: `reset`, then `predict` at frames 0, H, 2H, ... (the full-chunk contract: the next
+chunk is asked for only when the previous one has been executed). Each chunk is mapped back to
+absolute end-effector poses through the state pose it was asked at, and compared with the logged
+absolute actions of the next H frames: position error (mm), rotation error (degrees), gripper
+error (container units). Latency statistics come from the client's and the server's timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from client.n0_client import N0Client, N0ClientError
+from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
+from kinematics.relative import to_absolute
+from kinematics.se3 import rotation_error
+
+log = logging.getLogger("n0.replay")
+
+
+@dataclass
+class ChunkErrors:
+    """Errors of one predicted chunk against the logged actions it covers (per step, per arm)."""
+
+    frame: int
+    steps: int  # logged frames the chunk covers (H, fewer at the episode end)
+    pos_err_mm: np.ndarray  # (steps, arms)
+    rot_err_deg: np.ndarray  # (steps, arms)
+    gripper_err: np.ndarray  # (steps, arms)
+
+
+def compare_chunk(predicted_abs: np.ndarray, logged_abs: np.ndarray, num_arms: int,
+                  frame: int) -> ChunkErrors:
+    """Predicted absolute chunk (H, 32) against logged absolute actions (steps <= H, 32)."""
+    steps = len(logged_abs)
+    pred = predicted_abs[:steps]
+    pos, rot, grip = [], [], []
+    for slot in range(num_arms):
+        tp, tl = slot_poses(pred, slot), slot_poses(logged_abs, slot)
+        pos.append(np.linalg.norm(tp[:, :3, 3] - tl[:, :3, 3], axis=-1) * 1e3)
+        rot.append(np.degrees(rotation_error(tp[:, :3, :3], tl[:, :3, :3])))
+        grip.append(np.abs(slot_gripper(pred, slot) - slot_gripper(logged_abs, slot)))
+    return ChunkErrors(frame, steps, np.stack(pos, 1), np.stack(rot, 1), np.stack(grip, 1))
+
+
+def _summary(values: Iterable[float]) -> dict[str, float]:
+    v = np.asarray(list(values), dtype=np.float64)
+    if v.size == 0:
+        return {"count": 0}
+    return {"count": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+@dataclass
+class EpisodeReport:
+    episode: int
+    task: str
+    frames: int
+    chunks: list[ChunkErrors] = field(default_factory=list)
+    latency_ms: dict[str, list[float]] = field(default_factory=dict)
+    error: str | None = None
+
+    def errors(self, name: str) -> np.ndarray:
+        parts = [getattr(c, name).ravel() for c in self.chunks]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episode": self.episode, "task": self.task, "frames": self.frames, "chunks": len(self.chunks),
+            "per_chunk": [{"frame": c.frame, "steps": c.steps, "pos_err_mm": float(c.pos_err_mm.mean()),
+                           "rot_err_deg": float(c.rot_err_deg.mean()),
+                           "gripper_err": float(c.gripper_err.mean())} for c in self.chunks],
+            "pos_err_mm": _summary(self.errors("pos_err_mm")),
+            "rot_err_deg": _summary(self.errors("rot_err_deg")),
+            "gripper_err": _summary(self.errors("gripper_err")),
+            "latency_ms": {k: _summary(v) for k, v in self.latency_ms.items()},
+            "error": self.error,
+        }
+
+
+def _reference_pose(state: np.ndarray, episode: int, frame: int) -> np.ndarray:
+    """The state as a 32-d pose container: the pose each chunk is relative to."""
+    if state.shape[-1] > CONTAINER_DIM:
+        raise ValueError(f"episode {episode} frame {frame}: state has {state.shape[-1]} dims, "
+                         f"expected at most {CONTAINER_DIM}")
+    ref = np.zeros(CONTAINER_DIM, np.float64)
+    ref[: state.shape[-1]] = state
+    return ref
+
+
+def chunk_noise(seed: int, episode: int, frame: int, horizon: int) -> np.ndarray:
+    """The sampling noise of one replayed chunk: reproducible from (seed, episode, frame)."""
+    rng = np.random.default_rng([seed, episode, frame])
+    return rng.standard_normal((horizon, CONTAINER_DIM)).astype(np.float32)
+
+
+def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, convention: str,
+                   robot: str | None = None, prompt: str | None = None, probe: bool = False,
+                   seed: int | None = None, inspector: Any = None) -> EpisodeReport:
+    """Replay one episode; protocol errors end the episode and are recorded in the report.
+
+    With `seed`, each chunk's noise is `chunk_noise(seed, episode, frame)`: the replay is
+    reproducible and comparable across checkpoints."""
+    episode = dataset.episode(index)
+    if episode.state is None or episode.actions is None:
+        raise ValueError(f"episode {index}: the dataset has no state or action column "
+                         f"(feature map: {dataset.feature_map})")
+    task = prompt if prompt is not None else episode.task
+    report = EpisodeReport(index, task, episode.length)
+    num_arms = infer_num_arms(_reference_pose(episode.state[0], index, 0))
+    baselines: dict[str, np.ndarray] = {}  # first frame of each tactile view, for the Rerun picture
+    try:
+        client.reset(prompt=task, robot=robot)
+        for frame in episode.frames():
+            i = frame["index"]
+            if i % horizon:
+                continue
+            state = np.asarray(frame["state"], np.float32)
+            noise = None if seed is None else chunk_noise(seed, index, i, horizon)
+            result = client.predict(frame["cameras"], frame["tactile"], state, prompt=task, noise=noise,
+                                    probe=probe)
+            for key in ("roundtrip_ms", "total_ms", "infer_ms", "queue_ms"):
+                if key in result.timing:
+                    report.latency_ms.setdefault(key, []).append(result.timing[key])
+            reference = _reference_pose(state, index, i)
+            predicted = to_absolute(result.actions, reference, convention, num_arms=num_arms)
+            logged = np.zeros((min(horizon, episode.length - i), CONTAINER_DIM))
+            logged[:, : episode.actions.shape[1]] = episode.actions[i : i + horizon]
+            report.chunks.append(compare_chunk(predicted, logged, num_arms, i))
+            if inspector is not None:
+                for view, image in frame["tactile"].items():
+                    baselines.setdefault(view, image.astype(np.float32))
+                diffs = {view: np.transpose((image - baselines[view]) / 127.5, (2, 0, 1))
+                         for view, image in frame["tactile"].items()}
+                inspector.submit(_inspection_record(client.session, result, frame, diffs, reference,
+                                                    convention, task))
+    except N0ClientError as exc:
+        report.error = f"{type(exc).__name__}: {exc}"
+        log.error("episode %d: %s", index, report.error)
+    return report
+
+
+def _inspection_record(session: str, result: Any, frame: dict, diffs: dict[str, np.ndarray],
+                       state: np.ndarray, convention: str, task: str) -> Any:
+    from client.inspection import InspectionRecord
+
+    return InspectionRecord(
+        session=session, step=result.step, wall_time=time.time(), cameras=frame["cameras"],
+        tactile_diff=diffs, state=state.astype(np.float32), actions=result.actions,
+        action_convention=convention, timing=result.timing, prompt=task, probe=result.probe)
+
+
+def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | None = None,
+           robot: str | None = None, prompt: str | None = None, timeout_s: float = 30.0,
+           probe: bool = False, seed: int | None = None, rerun: str | None = None,
+           progress: bool = True) -> dict[str, Any]:
+    """Replay episodes of a dataset against `server`; returns the JSON-ready report."""
+    from tqdm import tqdm
+
+    from client.dataset import open_dataset
+
+    dataset = open_dataset(dataset_root)
+    chosen = list(dataset.episodes if episodes is None else episodes)
+    missing = sorted(set(chosen) - set(dataset.episodes))
+    if missing:
+        raise ValueError(f"--episodes: {missing} not in the dataset (it has {dataset.episodes})")
+    inspector = None
+    if rerun:
+        from client.inspection import Inspector
+
+        inspector = Inspector(rerun, app_id="n0-replay")
+    reports: list[EpisodeReport] = []
+    started = time.perf_counter()
+    with N0Client(server, timeout_s=timeout_s, robot=robot) as client:
+        info = client.info()
+        horizon = int(info["action_horizon"])
+        convention = str(info.get("action_convention", "world_delta"))
+        for index in tqdm(chosen, desc="episodes", unit="ep", disable=not progress):
+            reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
+                                          robot=robot, prompt=prompt, probe=probe, seed=seed,
+                                          inspector=inspector))
+    wall_s = time.perf_counter() - started
+    if inspector is not None:
+        inspector.close()
+    frames = sum(r.frames for r in reports)
+    merged = EpisodeReport(-1, "", frames, [c for r in reports for c in r.chunks])
+    for r in reports:
+        for k, v in r.latency_ms.items():
+            merged.latency_ms.setdefault(k, []).extend(v)
+    overall = merged.to_dict()
+    overall.pop("episode"), overall.pop("task"), overall.pop("error")
+    return {
+        "dataset": str(dataset_root), "server": server, "model": info.get("model"),
+        "action_convention": convention, "action_horizon": horizon,
+        "episodes": [r.to_dict() for r in reports], "overall": overall,
+        "wall_s": wall_s, "frames_per_s": frames / wall_s if wall_s > 0 else 0.0,
+        "errors": [r.error for r in reports if r.error],
+    }
+
+
+def _episode_list(text: str) -> list[int]:
+    """'0,2,5-7' -> [0, 2, 5, 6, 7]."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            out.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"--episodes: expected e.g. '0,2,5-7', got {text!r}") from exc
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="n0-replay", description=__doc__.split("\n\n")[0])
+    parser.add_argument("dataset", help="LeRobot dataset root (v3.0 or v2.1)")
+    parser.add_argument("--server", default="tcp://127.0.0.1:5556", help="n0-serve address")
+    parser.add_argument("--episodes", type=_episode_list, default=None, help="e.g. '0,2,5-7' (default: all)")
+    parser.add_argument("--robot", default=None, help="robot / norm-stat schema name sent to the server")
+    parser.add_argument("--prompt", default=None, help="override the episodes' task prompts")
+    parser.add_argument("--timeout-s", type=float, default=30.0, help="per-request timeout")
+    parser.add_argument("--probe", action="store_true", help="ask for the touch-removed divergence probe")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="reproducible sampling noise per chunk (default: the server draws it)")
+    parser.add_argument("--rerun", default=None, help="log to Rerun: spawn | save:DIR | connect:URL")
+    parser.add_argument("--report", type=Path, default=None, help="write the JSON report here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        report = replay(args.dataset, args.server, episodes=args.episodes, robot=args.robot,
+                        prompt=args.prompt, timeout_s=args.timeout_s, probe=args.probe, seed=args.seed,
+                        rerun=args.rerun,
+                        progress=not args.no_progress)
+    except (ValueError, FileNotFoundError, N0ClientError) as exc:
+        print(f"n0-replay: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(report, indent=2)
+    if args.report:
+        args.report.write_text(text + "\n")
+    o = report["overall"]
+    print(f"{len(report['episodes'])} episodes, {o['chunks']} chunks, {report['frames_per_s']:.1f} frames/s; "
+          f"position error median {o['pos_err_mm'].get('median', float('nan')):.1f} mm, "
+          f"rotation {o['rot_err_deg'].get('median', float('nan')):.2f} deg")
+    if report["errors"]:
+        print("protocol errors:\n  " + "\n  ".join(report["errors"]), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
