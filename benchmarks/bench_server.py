@@ -1,0 +1,108 @@
+"""Per-request cost of `n0-serve`: round trip, server total, inference, and the overhead around it.
+
+    python benchmarks/bench_server.py                     # starts n0-serve --preset tiny itself
+    python benchmarks/bench_server.py --address tcp://127.0.0.1:5556 --requests 200
+
+Each request is a predict with 3 camera frames and 2 tactile frames (224x224 RGB, raw arrays)
+and a 10-d state, sent from one DEALER and answered before the next is sent (no batching).
+Printed per quantity: median, p99, mean, in milliseconds.
+  round_trip      client send -> reply decoded
+  total           server: message received -> reply ready (timing.total_ms)
+  infer           server: the forward pass (timing.infer_ms)
+  server_overhead total - infer: decode, validation, preprocessing, queueing, reply assembly
+  outside_infer   round_trip - infer: everything that is not the model, transport included
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zmq
+
+from client.codec import packb, unpackb
+from client.protocol import check_reply, predict_request, reset_request
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "--bind", "tcp://127.0.0.1:0", *args],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    line = proc.stdout.readline()
+    if not line.startswith("n0-serve listening on "):
+        proc.kill()
+        raise RuntimeError(f"n0-serve did not start (said {line!r})")
+    return proc, line.split()[-1]
+
+
+def request(sock: zmq.Socket, msg: dict, timeout_s: float = 120.0) -> dict:
+    sock.send(packb(msg))
+    if not sock.poll(int(timeout_s * 1000)):
+        raise TimeoutError("no reply")
+    return check_reply(unpackb(sock.recv()))
+
+
+def stats(values: list[float]) -> str:
+    a = np.asarray(values)
+    return f"median {np.median(a):8.2f}  p99 {np.percentile(a, 99):8.2f}  mean {a.mean():8.2f}"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--address", help="an already running server; default: start n0-serve here")
+    p.add_argument("--preset", default="tiny", help="preset of the server started here (default: tiny)")
+    p.add_argument("--requests", type=int, default=100)
+    p.add_argument("--warmup", type=int, default=5)
+    args = p.parse_args()
+
+    proc = None
+    address = args.address
+    if address is None:
+        proc, address = start_server(["--preset", args.preset, "--batch-wait-ms", "0",
+                                      "--log-level", "WARNING"])
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(address)
+    try:
+        request(sock, {"cmd": "ping"})
+        rng = np.random.default_rng(0)
+        images = {cam: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
+                  for cam in ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")}
+        tactile = {v: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
+                   for v in ("left_wrist_left", "left_wrist_right")}
+        state = rng.uniform(-1, 1, 10).astype(np.float32)
+        request(sock, reset_request("bench"))
+        rows: dict[str, list[float]] = {k: [] for k in ("round_trip", "total", "infer", "server_overhead",
+                                                        "outside_infer")}
+        for i in range(args.warmup + args.requests):
+            msg = predict_request("bench", images=images, tactile=tactile, state=state)
+            started = time.perf_counter()
+            reply = request(sock, msg)
+            round_trip = (time.perf_counter() - started) * 1000.0
+            if i < args.warmup:
+                continue
+            t = reply["timing"]
+            rows["round_trip"].append(round_trip)
+            rows["total"].append(t["total_ms"])
+            rows["infer"].append(t["infer_ms"])
+            rows["server_overhead"].append(t["total_ms"] - t["infer_ms"])
+            rows["outside_infer"].append(round_trip - t["infer_ms"])
+        info = request(sock, {"cmd": "info"})
+        print(f"n0-serve {info['model']} on {info['device']} ({info['dtype']}), {args.requests} sequential "
+              "predicts, 3 cameras + 2 tactile views at 224x224 (ms):")
+        for name, values in rows.items():
+            print(f"  {name:16s} {stats(values)}")
+    finally:
+        sock.close()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(30)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,305 @@
+"""Safe msgpack codec for the wire protocol (torch-free; shared by client and server).
+
+Encoding writes numpy arrays in msgpack-numpy's wire form
+``{b"nd": True, b"type": dtype.str, b"kind": b"", b"shape": [...], b"data": <bin>}`` so any
+msgpack-numpy peer can read them. Decoding is our own: it never unpickles (msgpack-numpy's own
+hook calls ``pickle.loads`` for object arrays), accepts only plain numeric dtypes, checks that
+the byte length matches the shape, and bounds message size, nesting depth, string, bin, array
+and map lengths, ndim and element counts. openpi's array form
+``{b"__ndarray__": True, b"data", b"dtype", b"shape"}`` is accepted too.
+
+Every decoding error is a `DecodeError` whose `field` is the dotted path of the offending value
+(e.g. ``tactile.left_wrist_left``), so a reply can say exactly what was wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import msgpack
+import numpy as np
+
+# Plain numeric dtypes only: no objects, no structured/void, no big-endian, no datetimes.
+ALLOWED_DTYPES: dict[str, np.dtype] = {
+    np.dtype(name).str: np.dtype(name)
+    for name in ("bool", "uint8", "int8", "int16", "uint16", "int32", "int64", "float16", "float32",
+                 "float64")
+}
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds applied while decoding one message."""
+
+    max_message_bytes: int = 64 << 20
+    max_depth: int = 32  # containers inside containers
+    max_str_len: int = 1 << 20
+    max_array_len: int = 1 << 22  # items in one msgpack array
+    max_map_len: int = 4096
+    max_ndim: int = 8
+    max_elements: int = 1 << 28  # elements in one numpy array
+    max_image_pixels: int = 4096 * 4096  # decoded PNG/JPEG width * height
+
+
+DEFAULT_LIMITS = Limits()
+
+
+class DecodeError(ValueError):
+    """A message or value that cannot be decoded; `field` names where ('' = the whole message)."""
+
+    def __init__(self, message: str, field: str = "") -> None:
+        super().__init__(message)
+        self.message = message
+        self.field = field
+
+
+class MessageTooLarge(DecodeError):
+    """The message is larger than the configured limit."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding
+
+
+def _encode_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.str not in ALLOWED_DTYPES:
+            raise TypeError(f"cannot encode array of dtype {obj.dtype} (allowed: "
+                            f"{sorted(str(d) for d in ALLOWED_DTYPES.values())})")
+        data = obj if obj.flags.c_contiguous else obj.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
+        # A byte view, not tobytes(): msgpack copies the buffer into its output once; an extra
+        # copy here costs ~1 ms per megabyte-sized request.
+        return {b"nd": True, b"type": data.dtype.str, b"kind": b"", b"shape": list(data.shape),
+                b"data": memoryview(data.reshape(-1)).cast("B") if data.size else b""}
+    if isinstance(obj, np.generic):  # numpy scalars travel as plain msgpack scalars
+        return obj.item()
+    raise TypeError(f"cannot encode {type(obj).__name__}")
+
+
+def packb(obj: Any) -> bytes:
+    """Encode a message (maps, lists, scalars, str, bytes, numpy arrays and scalars)."""
+    return msgpack.packb(obj, default=_encode_default, use_bin_type=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding
+
+
+def unpackb(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
+    """Decode one message safely; raises `DecodeError` (or `MessageTooLarge`)."""
+    if len(data) > limits.max_message_bytes:
+        raise MessageTooLarge(f"message is {len(data)} bytes, the limit is {limits.max_message_bytes}")
+    if not data:
+        raise DecodeError("empty message: expected one msgpack map")
+    unpacker = msgpack.Unpacker(
+        raw=False,
+        strict_map_key=False,  # keys are checked below (str or bytes only)
+        max_buffer_size=max(len(data), 1),
+        max_bin_len=limits.max_message_bytes,
+        max_str_len=limits.max_str_len,
+        max_array_len=limits.max_array_len,
+        max_map_len=limits.max_map_len,
+        max_ext_len=0,
+        ext_hook=_refuse_ext,
+    )
+    unpacker.feed(data)
+    try:
+        obj = unpacker.unpack()
+    except msgpack.OutOfData:
+        raise DecodeError("not valid msgpack: message ends early") from None
+    except DecodeError:
+        raise
+    except (ValueError, msgpack.UnpackException, TypeError, RecursionError) as exc:
+        detail = str(exc) or "malformed, or nested deeper than the decoder's stack"
+        raise DecodeError(f"not valid msgpack: {detail}") from None
+    if unpacker.tell() != len(data):
+        raise DecodeError(f"not valid msgpack: {len(data) - unpacker.tell()} bytes after the message")
+    return _convert(obj, "", 0, limits)
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise DecodeError(f"msgpack extension type {code} is not accepted")
+
+
+def _join(path: str, key: str | int) -> str:
+    key = str(key)
+    return f"{path}.{key}" if path else key
+
+
+def _convert(obj: Any, path: str, depth: int, limits: Limits) -> Any:
+    """Walk the raw msgpack tree: bound depth, check keys, turn array maps into numpy arrays."""
+    if isinstance(obj, dict):
+        if depth >= limits.max_depth:
+            raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
+        array = _as_array(obj, path, limits)
+        if array is not None:
+            return array
+        out: dict[Any, Any] = {}
+        for key, value in obj.items():
+            if isinstance(key, bytes):
+                try:
+                    key = key.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise DecodeError(f"map key {key[:32]!r} is not UTF-8", path) from None
+            elif not isinstance(key, str):
+                raise DecodeError(f"map key {key!r}: expected a string", path)
+            out[key] = _convert(value, _join(path, key), depth + 1, limits)
+        return out
+    if isinstance(obj, list):
+        if depth >= limits.max_depth:
+            raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
+        return [_convert(v, _join(path, i), depth + 1, limits) for i, v in enumerate(obj)]
+    return obj
+
+
+def _get(obj: dict, key: str) -> Any:
+    return obj[key] if key in obj else obj.get(key.encode())
+
+
+def _text(value: Any, what: str, path: str) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if not isinstance(value, str):
+        raise DecodeError(f"array {what}: expected a string, got {type(value).__name__}", path)
+    return value
+
+
+def _dtype(value: Any, path: str) -> np.dtype:
+    name = _text(value, "dtype", path)
+    dtype = ALLOWED_DTYPES.get(name)
+    if dtype is None:
+        raise DecodeError(f"array dtype {name!r} is not accepted; expected one of "
+                          f"{sorted(ALLOWED_DTYPES)} (little-endian plain numbers)", path)
+    return dtype
+
+
+def _shape(value: Any, path: str, limits: Limits) -> tuple[int, ...]:
+    if not isinstance(value, (list, tuple)) or not all(
+            isinstance(d, int) and not isinstance(d, bool) for d in value):
+        raise DecodeError(f"array shape: expected a list of integers, got {value!r:.80}", path)
+    if len(value) > limits.max_ndim:
+        raise DecodeError(f"array has {len(value)} dimensions, at most {limits.max_ndim} accepted", path)
+    if any(d < 0 for d in value):
+        raise DecodeError(f"array shape {list(value)} has a negative dimension", path)
+    count = math.prod(value)  # Python ints: an absurd shape cannot overflow
+    if count > limits.max_elements:
+        raise DecodeError(f"array shape {list(value)} has {count} elements, at most "
+                          f"{limits.max_elements} accepted", path)
+    return tuple(value)
+
+
+def _as_array(obj: dict, path: str, limits: Limits) -> np.ndarray | np.generic | None:
+    """The numpy value an array map stands for, or None when `obj` is an ordinary map."""
+    if _get(obj, "nd") is True:  # msgpack-numpy array
+        kind = _get(obj, "kind")
+        if kind not in (b"", "", None):
+            raise DecodeError(f"array kind {kind!r} is refused: object and structured arrays are never "
+                              "decoded (only plain numeric arrays)", path)
+        dtype = _dtype(_get(obj, "type"), path)
+        shape = _shape(_get(obj, "shape"), path, limits)
+        return _from_bytes(_get(obj, "data"), dtype, shape, path)
+    if _get(obj, "nd") is False:  # msgpack-numpy scalar
+        dtype = _dtype(_get(obj, "type"), path)
+        return _from_bytes(_get(obj, "data"), dtype, (), path)[()]
+    if _get(obj, "__ndarray__") is True:  # openpi array
+        dtype = _dtype(_get(obj, "dtype"), path)
+        shape = _shape(_get(obj, "shape"), path, limits)
+        return _from_bytes(_get(obj, "data"), dtype, shape, path)
+    if _get(obj, "__npgeneric__") is True:  # openpi scalar
+        dtype = _dtype(_get(obj, "dtype"), path)
+        value = _get(obj, "data")
+        if not isinstance(value, (bool, int, float)):
+            raise DecodeError("numpy scalar data: expected a number", path)
+        try:
+            return dtype.type(value)
+        except (OverflowError, ValueError) as exc:
+            raise DecodeError(f"numpy scalar {value!r} does not fit {dtype}: {exc}", path) from None
+    return None
+
+
+def _from_bytes(data: Any, dtype: np.dtype, shape: tuple[int, ...], path: str) -> np.ndarray:
+    if not isinstance(data, bytes):
+        raise DecodeError(f"array data: expected bytes, got {type(data).__name__}", path)
+    expected = math.prod(shape) * dtype.itemsize
+    if len(data) != expected:
+        raise DecodeError(f"array data is {len(data)} bytes, but shape {list(shape)} of {dtype} needs "
+                          f"{expected}", path)
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+# ---------------------------------------------------------------------------------------------
+# Compressed images
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers carry the frame size (all SOFn except DHT, JPG, DAC).
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def is_compressed_image(data: bytes) -> bool:
+    return data.startswith(_PNG_MAGIC) or data.startswith(b"\xff\xd8")
+
+
+def image_header_size(data: bytes) -> tuple[int, int]:
+    """(width, height) read from a PNG or JPEG header without decoding the pixels."""
+    if data.startswith(_PNG_MAGIC):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise ValueError("PNG without an IHDR header")
+        width, height = struct.unpack(">II", data[16:24])
+        return width, height
+    if data.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                raise ValueError("JPEG marker expected")
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", data[i + 2:i + 4])
+            if marker in _JPEG_SOF:
+                if i + 9 > len(data):
+                    break
+                height, width = struct.unpack(">HH", data[i + 5:i + 9])
+                return width, height
+            if marker == 0xDA:  # start of scan before any frame header
+                break
+            i += 2 + length
+        raise ValueError("JPEG without a frame header")
+    raise ValueError("neither PNG nor JPEG")
+
+
+def decode_image(data: bytes, field: str, limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
+    """PNG/JPEG bytes -> HxWx3 uint8 RGB; the header size is checked before any pixel is decoded."""
+    try:
+        width, height = image_header_size(data)
+    except ValueError as exc:
+        raise DecodeError(f"image bytes: {exc}; expected PNG or JPEG", field) from None
+    if width == 0 or height == 0 or width * height > limits.max_image_pixels:
+        raise DecodeError(f"image is {width}x{height} pixels, at most {limits.max_image_pixels} "
+                          "accepted", field)
+    frame = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if frame is None:
+        raise DecodeError("image bytes could not be decoded as PNG/JPEG", field)
+    if frame.shape[:2] != (height, width):
+        raise DecodeError(f"image decoded to {frame.shape[1]}x{frame.shape[0]}, header said "
+                          f"{width}x{height}", field)
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+
+def encode_image(frame: np.ndarray, fmt: str = ".png", quality: int = 90) -> bytes:
+    """HxWx3 uint8 RGB -> PNG (lossless, default) or JPEG bytes."""
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"encode_image: expected HxWx3 uint8, got {frame.shape} {frame.dtype}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if fmt in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(fmt, cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise ValueError(f"encode_image: OpenCV could not encode {fmt}")
+    return buf.tobytes()

@@ -1,0 +1,500 @@
+"""Wire protocol v1: request builders, request validation, replies, error codes.
+
+Torch-free and shared by both ends: a client builds requests with `*_request()` and checks
+replies with `check_reply()`; the server turns a received body into a typed request with
+`decode_message()` and `parse_request()`, which raise `ProtocolError` carrying the error code,
+a message saying what was expected, and the offending field, and answers with `ok_reply()` /
+`error_reply()`.
+
+The reference N0-VTLA ZeroMQ format (no `cmd` means predict, `observation/...` keys, nested
+lists, `infer_time_ms`) is translated here, at the boundary, by `from_reference()`, and its
+replies by `to_reference_reply()`; nothing past this module sees that format. The full
+reference is docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from client.codec import DEFAULT_LIMITS, DecodeError, Limits, MessageTooLarge, decode_image, unpackb
+
+PROTOCOL_VERSION = 1
+COMMANDS = ("info", "ping", "reset", "predict", "close")
+
+BAD_REQUEST = "bad_request"
+UNKNOWN_CMD = "unknown_cmd"
+TOO_LARGE = "too_large"
+OVERLOADED = "overloaded"
+NOT_READY = "not_ready"
+INTERNAL = "internal"
+ERROR_CODES = (BAD_REQUEST, UNKNOWN_CMD, TOO_LARGE, OVERLOADED, NOT_READY, INTERNAL)
+
+MAX_SESSION_LEN = 256
+MAX_ID_LEN = 256
+
+_COMMON_FIELDS = ("cmd", "id", "session")
+_FIELDS = {
+    "info": (),
+    "ping": (),
+    "reset": ("robot", "prompt", "tactile_views"),
+    "predict": ("images", "tactile", "state", "prompt", "robot", "noise", "probe"),
+    "close": (),
+}
+
+
+class ProtocolError(Exception):
+    """A request the server refuses; becomes an error reply."""
+
+    def __init__(self, code: str, message: str, field: str = "") -> None:
+        if code not in ERROR_CODES:
+            raise ValueError(f"unknown error code {code!r}")
+        super().__init__(f"{code}: {message}" + (f" (field {field!r})" if field else ""))
+        self.code = code
+        self.message = message
+        self.field = field
+
+    def reply(self, request_id: Any = None) -> dict[str, Any]:
+        return error_reply(self.code, self.message, self.field, request_id)
+
+
+class ServerError(RuntimeError):
+    """An error reply received by a client."""
+
+    def __init__(self, code: str, message: str, field: str = "") -> None:
+        super().__init__(f"{code}: {message}" + (f" (field {field!r})" if field else ""))
+        self.code = code
+        self.message = message
+        self.field = field
+
+
+def bad_request(message: str, field: str = "") -> ProtocolError:
+    return ProtocolError(BAD_REQUEST, message, field)
+
+
+# ---------------------------------------------------------------------------------------------
+# What the served model accepts
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """The names and sizes a request is validated against (the server's `info`)."""
+
+    cameras: tuple[str, ...]
+    tactile_views: tuple[str, ...]
+    state_dim: int = 32
+    action_horizon: int = 50
+    action_dim: int = 32
+    robots: tuple[str, ...] = ()  # empty: the model has no per-robot statistics to choose from
+
+    @classmethod
+    def from_info(cls, info: Mapping[str, Any]) -> ModelSpec:
+        return cls(cameras=tuple(info["cameras"]), tactile_views=tuple(info["tactile_views"]),
+                   state_dim=int(info["state_dim"]), action_horizon=int(info["action_horizon"]),
+                   action_dim=int(info["action_dim"]), robots=tuple(info["robots"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Typed requests (server side)
+
+
+@dataclass
+class Request:
+    cmd: str
+    id: Any = None
+    session: str | None = None  # None: the ZeroMQ routing identity names the session
+    reference: bool = False  # arrived in the reference N0-VTLA format
+
+
+@dataclass
+class ResetRequest(Request):
+    robot: str | None = None
+    prompt: str | None = None
+    tactile_views: tuple[str, ...] | None = None
+
+
+@dataclass
+class PredictRequest(Request):
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> HxWx3 uint8 RGB
+    tactile: dict[str, np.ndarray] = field(default_factory=dict)  # view -> HxWx3 uint8 RGB
+    state: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # (n <= state_dim,)
+    prompt: str | None = None
+    robot: str | None = None
+    noise: np.ndarray | None = None  # (H, action_dim) float32
+    probe: bool = False
+
+
+def decode_message(body: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
+    """Bytes received -> decoded message; codec errors become `ProtocolError`."""
+    try:
+        return unpackb(body, limits)
+    except MessageTooLarge as exc:
+        raise ProtocolError(TOO_LARGE, exc.message, exc.field) from None
+    except DecodeError as exc:
+        message = f"{exc.field}: {exc.message}" if exc.field else exc.message
+        raise bad_request(message, exc.field) from None
+
+
+def request_id_of(msg: Any) -> Any:
+    """The `id` to echo in a reply, when the message has a usable one."""
+    if isinstance(msg, dict):
+        value = msg.get("id")
+        if _valid_id(value):
+            return value
+    return None
+
+
+def parse_request(msg: Any, spec: ModelSpec, limits: Limits = DEFAULT_LIMITS) -> Request:
+    """Decoded message -> typed, validated request; raises `ProtocolError`."""
+    if not isinstance(msg, dict):
+        raise bad_request(f"expected a msgpack map, got {_kind(msg)}")
+    reference = is_reference(msg)
+    if reference:
+        msg = from_reference(msg, spec)
+    cmd = msg.get("cmd")
+    if not isinstance(cmd, str):
+        raise bad_request(f"cmd: expected a string, one of {list(COMMANDS)}, got {_kind(cmd)}", "cmd")
+    if cmd not in COMMANDS:
+        raise ProtocolError(UNKNOWN_CMD, f"unknown cmd {cmd[:64]!r}, expected one of {list(COMMANDS)}",
+                            "cmd")
+    allowed = _COMMON_FIELDS + _FIELDS[cmd]
+    for key in msg:
+        if key not in allowed:
+            raise bad_request(f"unexpected field {key[:64]!r} in {cmd}, expected only {list(allowed)}", key)
+    request_id = msg.get("id")
+    if not _valid_id(request_id):
+        raise bad_request(f"id: expected a string (at most {MAX_ID_LEN} characters) or an integer, "
+                          f"got {_kind(request_id)}", "id")
+    session = msg.get("session")
+    if session is not None and not (isinstance(session, str) and 0 < len(session) <= MAX_SESSION_LEN):
+        raise bad_request(f"session: expected a non-empty string of at most {MAX_SESSION_LEN} "
+                          f"characters, got {_kind(session)}", "session")
+    common = {"cmd": cmd, "id": request_id, "session": session, "reference": reference}
+    if cmd == "reset":
+        return ResetRequest(**common, robot=_robot(msg, spec), prompt=_optional_str(msg, "prompt"),
+                            tactile_views=_views(msg, spec))
+    if cmd == "predict":
+        return _predict(msg, spec, limits, common)
+    return Request(**common)
+
+
+def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> PredictRequest:
+    images = _frames(msg.get("images", {}), "images", spec.cameras, "camera", limits)
+    tactile = _frames(msg.get("tactile", {}), "tactile", spec.tactile_views, "tactile view", limits)
+    if "state" not in msg:
+        raise bad_request(f"state: required, expected up to {spec.state_dim} finite numbers", "state")
+    noise = msg.get("noise")
+    if noise is not None:
+        want = (spec.action_horizon, spec.action_dim)
+        if not (isinstance(noise, np.ndarray) and noise.dtype == np.float32 and noise.shape == want):
+            raise bad_request(f"noise: expected a {want[0]}x{want[1]} float32 array, got {_describe(noise)}",
+                              "noise")
+        if not np.all(np.isfinite(noise)):
+            raise bad_request("noise: expected finite numbers", "noise")
+        noise = np.array(noise)  # own writable copy
+    probe = msg.get("probe", False)
+    if not isinstance(probe, bool):
+        raise bad_request(f"probe: expected a bool, got {_kind(probe)}", "probe")
+    return PredictRequest(**common, images=images, tactile=tactile, state=_state(msg["state"], spec),
+                          prompt=_optional_str(msg, "prompt"), robot=_robot(msg, spec), noise=noise,
+                          probe=probe)
+
+
+def _frames(value: Any, name: str, expected: Sequence[str], what: str, limits: Limits) -> dict:
+    if not isinstance(value, dict):
+        raise bad_request(f"{name}: expected a map {{{what}: HxWx3 uint8}}, got {_kind(value)}", name)
+    frames = {}
+    for key, frame in value.items():
+        path = f"{name}.{key}"
+        if key not in expected:
+            raise bad_request(f"unknown {what} {key[:64]!r}, expected one of {list(expected)}", path)
+        frames[key] = _frame(frame, path, f"{what} {key!r}", limits)
+    return frames
+
+
+def _frame(value: Any, path: str, what: str, limits: Limits) -> np.ndarray:
+    if isinstance(value, bytes):
+        try:
+            return decode_image(value, path, limits)
+        except DecodeError as exc:
+            raise bad_request(f"{what}: {exc.message}", path) from None
+    if not (isinstance(value, np.ndarray) and value.dtype == np.uint8 and value.ndim == 3
+            and value.shape[2] == 3 and value.shape[0] > 0 and value.shape[1] > 0):
+        raise bad_request(f"{what}: expected HxWx3 uint8 (or PNG/JPEG bytes), got {_describe(value)}", path)
+    if value.shape[0] * value.shape[1] > limits.max_image_pixels:
+        raise bad_request(f"{what}: {value.shape[1]}x{value.shape[0]} pixels, at most "
+                          f"{limits.max_image_pixels} accepted", path)
+    return value
+
+
+def _state(value: Any, spec: ModelSpec) -> np.ndarray:
+    expected = f"expected a 1-D list or array of at most {spec.state_dim} finite numbers"
+    if isinstance(value, np.ndarray):
+        if value.ndim != 1 or value.dtype.kind not in "iuf":
+            raise bad_request(f"state: {expected}, got {_describe(value)}", "state")
+        wide = value.astype(np.float64)
+    elif isinstance(value, list):
+        bad = next((i for i, v in enumerate(value)
+                    if isinstance(v, bool) or not isinstance(v, (int, float))), None)
+        if bad is not None:
+            raise bad_request(f"state: {expected}, got {_kind(value[bad])} at index {bad}", "state")
+        try:
+            wide = np.asarray(value, dtype=np.float64).reshape(-1)
+        except OverflowError:
+            raise bad_request(f"state: {expected}, got an integer out of range", "state") from None
+    else:
+        raise bad_request(f"state: {expected}, got {_kind(value)}", "state")
+    if wide.shape[0] > spec.state_dim:
+        raise bad_request(f"state: got {wide.shape[0]} values, at most {spec.state_dim} accepted "
+                          "(never truncated)", "state")
+    # Finite in float32 too: a value beyond its range would become inf on the way in.
+    ok = np.isfinite(wide) & (np.abs(wide) <= np.finfo(np.float32).max)
+    if not ok.all():
+        i = int(np.argmin(ok))
+        raise bad_request(f"state: {expected}, got {wide[i]} at index {i}", "state")
+    return wide.astype(np.float32)
+
+
+def _optional_str(msg: dict, key: str) -> str | None:
+    value = msg.get(key)
+    if value is not None and not isinstance(value, str):
+        raise bad_request(f"{key}: expected a string, got {_kind(value)}", key)
+    return value
+
+
+def _robot(msg: dict, spec: ModelSpec) -> str | None:
+    robot = _optional_str(msg, "robot")
+    if robot is not None and spec.robots and robot not in spec.robots:
+        raise bad_request(f"robot: unknown {robot[:64]!r}, expected one of {list(spec.robots)}", "robot")
+    return robot
+
+
+def _views(msg: dict, spec: ModelSpec) -> tuple[str, ...] | None:
+    value = msg.get("tactile_views")
+    if value is None:
+        return None
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise bad_request(f"tactile_views: expected a list of view names from {list(spec.tactile_views)}, "
+                          f"got {_kind(value)}", "tactile_views")
+    for v in value:
+        if v not in spec.tactile_views:
+            raise bad_request(f"unknown tactile view {v[:64]!r}, expected one of {list(spec.tactile_views)}",
+                              "tactile_views")
+    if len(set(value)) != len(value):
+        raise bad_request("tactile_views: a view is named twice", "tactile_views")
+    return tuple(value)
+
+
+def _valid_id(value: Any) -> bool:
+    if value is None or (isinstance(value, int) and not isinstance(value, bool)):
+        return True
+    return isinstance(value, str) and len(value) <= MAX_ID_LEN
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return _describe(value)
+    if isinstance(value, str):
+        return f"str {value[:32]!r}"
+    return type(value).__name__ if value is not None else "nothing"
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"{tuple(value.shape)} {value.dtype}"
+    if isinstance(value, bytes):
+        return f"{len(value)} bytes"
+    return _kind(value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reference N0-VTLA format adapter
+
+REFERENCE_CAMERA_KEYS = ("observation/image", "observation/wrist_image", "observation/secondary_image")
+# The reference server's tactile wire names in its matching order; it feeds the i-th present
+# name (in this order) to model view i. Canonical model views also travel by their own name.
+REFERENCE_TACTILE_NAMES = ("left", "right", "left_wrist_left", "left_wrist_right", "right_wrist_left",
+                           "right_wrist_right")
+_REFERENCE_FIELDS = ("cmd", "id", "session", "state", "prompt")
+
+
+def is_reference(msg: Mapping[str, Any]) -> bool:
+    """A message in the reference format: no `cmd` (= predict), or `observation/...` keys."""
+    return "cmd" not in msg or any(isinstance(k, str) and k.startswith("observation/") for k in msg)
+
+
+def reference_camera_map(spec: ModelSpec) -> dict[str, str]:
+    """Reference camera key -> model camera (base, left wrist, right wrist, in the model's order)."""
+    return dict(zip(REFERENCE_CAMERA_KEYS, spec.cameras, strict=False))
+
+
+def reference_tactile_map(spec: ModelSpec) -> dict[str, str]:
+    """`observation/<name>_tactile` key -> model tactile view.
+
+    `left`/`right` (a single gripper's two sensors) are the model's first two views;
+    `left_wrist_left` ... `right_wrist_right` are views 0..3, which for the canonical view names
+    are the views of the same name. A model view's own name is always accepted."""
+    views = spec.tactile_views
+    table = {f"observation/{v}_tactile": v for v in views}
+    positions = {"left": 0, "right": 1, "left_wrist_left": 0, "left_wrist_right": 1, "right_wrist_left": 2,
+                 "right_wrist_right": 3}
+    for name in REFERENCE_TACTILE_NAMES:
+        key = f"observation/{name}_tactile"
+        if key not in table and positions[name] < len(views):
+            table[key] = views[positions[name]]
+    return table
+
+
+def from_reference(msg: Mapping[str, Any], spec: ModelSpec) -> dict[str, Any]:
+    """A reference-format message -> the same request in the v1 form."""
+    cameras = reference_camera_map(spec)
+    tactile_keys = reference_tactile_map(spec)
+    out: dict[str, Any] = {"cmd": msg.get("cmd", "predict")}
+    images: dict[str, Any] = {}
+    tactile: dict[str, Any] = {}
+    sources: dict[str, str] = {}
+    for key, value in msg.items():
+        if key in _REFERENCE_FIELDS:
+            if key == "prompt" and isinstance(value, bytes):
+                try:
+                    value = value.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise bad_request("prompt: expected UTF-8 text", "prompt") from None
+            if key == "cmd":
+                continue
+            out[key] = value
+        elif key in cameras:
+            images[cameras[key]] = _reference_frame(value, key)
+        elif key in tactile_keys:
+            view = tactile_keys[key]
+            if view in sources:
+                raise bad_request(f"{key} and {sources[view]} both name tactile view {view!r}", key)
+            sources[view] = key
+            tactile[view] = _reference_frame(value, key)
+        elif isinstance(key, str) and key.startswith("observation/"):
+            expected = [*cameras, *tactile_keys]
+            raise bad_request(f"unknown observation key {key[:64]!r}, expected one of {expected}", key)
+        else:
+            raise bad_request(f"unexpected field {str(key)[:64]!r} in a reference-format request, "
+                              f"expected only {[*_REFERENCE_FIELDS, 'observation/...']}", str(key))
+    if images or tactile or out["cmd"] == "predict":
+        out["images"] = images
+        out["tactile"] = tactile
+    return out
+
+
+def _reference_frame(value: Any, key: str) -> Any:
+    """Reference images: PNG/JPEG bytes, HWC/CHW uint8 arrays or nested lists of 0..255."""
+    if isinstance(value, list):
+        try:
+            arr = np.array(value)
+        except ValueError:
+            raise bad_request("image as nested lists: rows of unequal length", key) from None
+        if arr.dtype.kind not in "iu" or arr.size == 0 or arr.min() < 0 or arr.max() > 255:
+            raise bad_request(f"image as nested lists: expected integers 0..255, got {arr.dtype}", key)
+        value = arr.astype(np.uint8)
+    if isinstance(value, np.ndarray) and value.ndim == 3 and value.shape[0] == 3 and value.shape[2] != 3:
+        value = np.ascontiguousarray(value.transpose(1, 2, 0))  # CHW -> HWC
+    return value
+
+
+def to_reference_reply(reply: dict[str, Any]) -> dict[str, Any]:
+    """A v1 reply -> what reference clients read: nested-list actions and `infer_time_ms`."""
+    out = dict(reply)
+    if isinstance(out.get("actions"), np.ndarray):
+        out["actions"] = out["actions"].tolist()
+    if "timing" in out:
+        out["infer_time_ms"] = out["timing"]["total_ms"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Replies
+
+
+def ok_reply(request_id: Any = None, **fields: Any) -> dict[str, Any]:
+    reply: dict[str, Any] = {"status": "ok", **fields}
+    if request_id is not None:
+        reply["id"] = request_id
+    return reply
+
+
+def error_reply(code: str, message: str, field: str = "", request_id: Any = None) -> dict[str, Any]:
+    reply: dict[str, Any] = {"status": "error", "code": code, "message": message, "field": field}
+    if request_id is not None:
+        reply["id"] = request_id
+    return reply
+
+
+def check_reply(reply: Any) -> dict[str, Any]:
+    """Return an ok reply; raise `ServerError` for an error reply, ValueError for anything else."""
+    if not isinstance(reply, dict) or reply.get("status") not in ("ok", "error"):
+        raise ValueError(f"not a protocol reply: {reply!r:.200}")
+    if reply["status"] == "error":
+        raise ServerError(str(reply.get("code", INTERNAL)), str(reply.get("message", "")),
+                          str(reply.get("field", "") or ""))
+    return reply
+
+
+# ---------------------------------------------------------------------------------------------
+# Request builders (client side)
+
+
+def _with_common(cmd: str, session: str | None, request_id: Any) -> dict[str, Any]:
+    msg: dict[str, Any] = {"cmd": cmd}
+    if session is not None:
+        msg["session"] = session
+    if request_id is not None:
+        msg["id"] = request_id
+    return msg
+
+
+def info_request(request_id: Any = None) -> dict[str, Any]:
+    return _with_common("info", None, request_id)
+
+
+def ping_request(request_id: Any = None) -> dict[str, Any]:
+    return _with_common("ping", None, request_id)
+
+
+def reset_request(session: str | None = None, *, robot: str | None = None, prompt: str | None = None,
+                  tactile_views: Sequence[str] | None = None, request_id: Any = None) -> dict[str, Any]:
+    msg = _with_common("reset", session, request_id)
+    if robot is not None:
+        msg["robot"] = robot
+    if prompt is not None:
+        msg["prompt"] = prompt
+    if tactile_views is not None:
+        msg["tactile_views"] = list(tactile_views)
+    return msg
+
+
+def predict_request(session: str | None, *, images: Mapping[str, np.ndarray | bytes],
+                    state: Sequence[float] | np.ndarray,
+                    tactile: Mapping[str, np.ndarray | bytes] | None = None, prompt: str | None = None,
+                    robot: str | None = None, noise: np.ndarray | None = None, probe: bool = False,
+                    request_id: Any = None) -> dict[str, Any]:
+    msg = _with_common("predict", session, request_id)
+    msg["images"] = {k: _contiguous(v) for k, v in images.items()}
+    msg["tactile"] = {k: _contiguous(v) for k, v in (tactile or {}).items()}
+    msg["state"] = np.asarray(state, dtype=np.float32).reshape(-1)
+    if prompt is not None:
+        msg["prompt"] = prompt
+    if robot is not None:
+        msg["robot"] = robot
+    if noise is not None:
+        msg["noise"] = np.ascontiguousarray(noise, dtype=np.float32)
+    if probe:
+        msg["probe"] = True
+    return msg
+
+
+def close_request(session: str | None = None, request_id: Any = None) -> dict[str, Any]:
+    return _with_common("close", session, request_id)
+
+
+def _contiguous(value: Any) -> Any:
+    return np.ascontiguousarray(value) if isinstance(value, np.ndarray) else value

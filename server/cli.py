@@ -1,0 +1,175 @@
+"""`n0-serve`: serve an N0-VTLA checkpoint (or a built-in preset) over ZeroMQ."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zmq
+
+log = logging.getLogger("n0.serve")
+
+EPILOG = """\
+protocol: docs/protocol.md (msgpack over ZeroMQ; DEALER or REQ clients).
+Binding a non-loopback interface (e.g. --bind tcp://0.0.0.0:5556) exposes the server to the
+network: there is no authentication, so do it only on a trusted network.
+SIGINT / SIGTERM: the running batch finishes, queued requests are answered not_ready, exit 0.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="n0-serve", description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--checkpoint", metavar="DIR",
+                        help="checkpoint folder (config.json, model.safetensors, tokenizer, assets/)")
+    source.add_argument("--preset", metavar="NAME",
+                        help="serve a built-in preset with seeded random weights (tiny, mid, n0-vtla, pi05); "
+                             "default: tiny when --checkpoint is not given")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5556",
+                   help="ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one "
+                        "(default: %(default)s)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: %(default)s)")
+    p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
+                   help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU "
+                        "(default: %(default)s)")
+    p.add_argument("--max-batch", type=_positive_int, default=8,
+                   help="most rows in one forward pass (predicts of different sessions; a probe takes two) "
+                        "(default: %(default)s)")
+    p.add_argument("--batch-wait-ms", type=_non_negative_float, default=2.0,
+                   help="how long the oldest queued predict waits for others to join its batch "
+                        "(default: %(default)s)")
+    p.add_argument("--session-ttl-s", type=_positive_float, default=600.0,
+                   help="forget a session idle for this long (default: %(default)s)")
+    p.add_argument("--max-sessions", type=_positive_int, default=64,
+                   help="most sessions held; a new one beyond it is refused 'overloaded' "
+                        "(default: %(default)s)")
+    p.add_argument("--max-queue", type=_positive_int, default=256,
+                   help="most predicts queued for inference; beyond it 'overloaded' (default: %(default)s)")
+    p.add_argument("--max-message-mb", type=_positive_float, default=64.0,
+                   help="largest request accepted, in MiB; larger ones get 'too_large' (up to twice this; "
+                        "beyond that ZeroMQ drops them and disconnects the peer) (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of preset weights and of the server's noise stream (default: %(default)s)")
+    p.add_argument("--rerun", metavar="SPEC",
+                   help="log what the policy saw and planned to Rerun: spawn, save:DIR (one .rrd per "
+                        "session) or connect:URL (default: off)")
+    p.add_argument("--curve-secret-key", metavar="FILE",
+                   help="turn on CURVE encryption with this server key pair (NAME.key_secret, made by "
+                        "n0-keys); needs --authorized-keys")
+    p.add_argument("--authorized-keys", metavar="DIR",
+                   help="directory of client public keys (*.key) allowed to connect under CURVE")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="(default: %(default)s)")
+    p.add_argument("--log-interval-s", type=_positive_float, default=60.0,
+                   help="period of the summary log line (requests/s, latency, sessions, batch sizes) "
+                        "(default: %(default)s)")
+    return p
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if bool(args.curve_secret_key) != bool(args.authorized_keys):
+        parser.error("--curve-secret-key and --authorized-keys go together")
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    # Imported after parsing so that --help answers without loading torch.
+    from server.policy import Policy
+    from server.transport import Server, ServerConfig
+
+    source = args.checkpoint or args.preset or "tiny"
+    log.info("loading %s on %s (%s)", source, args.device, args.dtype)
+    policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed)
+    config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
+                          session_ttl_s=args.session_ttl_s, max_sessions=args.max_sessions,
+                          max_message_mb=args.max_message_mb, max_queue=args.max_queue, seed=args.seed,
+                          log_interval_s=args.log_interval_s)
+    inspector = None
+    on_result = None
+    if args.rerun:
+        from client.inspection import Inspector
+
+        inspector = Inspector(args.rerun)
+        on_result = inspection_hook(inspector, policy.deploy.action_convention, policy.spec.state_dim)
+    ctx = zmq.Context()
+    authenticator = None
+
+    def before_bind(socket: zmq.Socket) -> None:
+        nonlocal authenticator
+        if args.curve_secret_key:
+            from server.security import secure_server_socket
+
+            authenticator, _ = secure_server_socket(ctx, socket, args.curve_secret_key, args.authorized_keys)
+
+    try:
+        server = Server(policy, config, ctx, on_result=on_result,
+                        on_close=inspector.close_session if inspector is not None else None,
+                        before_bind=before_bind)
+    except zmq.ZMQError as exc:
+        log.error("cannot bind %s: %s", args.bind, exc)
+        return 2
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s", signal.Signals(signum).name)
+        server.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    # The bound address on one line, for scripts and tests that bind port 0.
+    print(f"n0-serve listening on {server.address}", flush=True)
+    server.serve()
+    if inspector is not None:
+        inspector.close()
+    if authenticator is not None:
+        authenticator.stop()
+    ctx.term()
+    return 0
+
+
+def inspection_hook(inspector, action_convention: str, state_dim: int):
+    """The worker's per-result callback that hands a record to the (non-blocking) Rerun logger."""
+    from client.inspection import InspectionRecord
+
+    def on_result(job, outcome, timing) -> None:
+        request = job.request
+        state = np.zeros(state_dim, np.float32)
+        state[:request.state.shape[0]] = request.state
+        tactile = job.observation.tactile
+        inspector.submit(InspectionRecord(
+            session=job.session, step=job.step, wall_time=time.time(), cameras=dict(request.images),
+            tactile_diff=dict(tactile.diffs) if tactile is not None else {}, state=state,
+            actions=outcome.actions, action_convention=action_convention, timing=dict(timing),
+            prompt=job.observation.prompt, probe=outcome.probe))
+
+    return on_result
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,222 @@
+"""The one place the server touches the model: raw observations -> tensors -> actions.
+
+`Policy.prepare()` (transport thread, in arrival order) turns a validated predict request and
+its session into an `Observation` of preprocessed arrays, differencing the tactile frames
+against the session's baselines. `Policy.infer()` (inference worker) stacks observations into
+one batch, calls `sample_actions` once and unnormalizes each row's chunk.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import model
+from client.protocol import ModelSpec, PredictRequest, bad_request
+from model.preprocess import Preprocessor
+from server.sessions import Session, TactileDifferences
+
+log = logging.getLogger("n0.policy")
+
+# Fields a preprocessing ValueError may name at the start of its message ("state: ...").
+_PREPROCESS_FIELDS = ("state", "prompt", "robot")
+
+
+@dataclass
+class Observation:
+    """One request, preprocessed: a row of the batch."""
+
+    images: list[np.ndarray | None]  # per camera in config order: (3, S, S) float32, None = absent
+    tokens: np.ndarray  # (L,) int64
+    token_mask: np.ndarray  # (L,) bool
+    tactile: TactileDifferences | None  # None: the model has no tactile pathway
+    noise: np.ndarray  # (H, action_dim) float32
+    robot: str | None
+    prompt: str
+    probe: bool = False
+
+    @property
+    def rows(self) -> int:
+        """Batch rows this observation takes: a probe adds its touch-removed twin."""
+        return 2 if self.probe else 1
+
+
+@dataclass
+class Outcome:
+    actions: np.ndarray  # (H, action_dim) float32, chunk-relative, unnormalized
+    probe: dict[str, Any] | None = None  # latent_divergence, action_divergence
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine")
+    return device
+
+
+def resolve_dtype(dtype: str, device: str) -> torch.dtype:
+    if dtype == "auto":
+        return torch.bfloat16 if device.startswith("cuda") else torch.float32
+    return {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
+
+
+class Policy:
+    def __init__(self, module: Any, preprocessor: Preprocessor, name: str, device: str,
+                 dtype: torch.dtype) -> None:
+        self.module = module
+        self.pre = preprocessor
+        self.config = module.config
+        self.deploy = module.deploy
+        self.name = name
+        self.device = device
+        self.dtype = dtype
+        self.tactile_enabled = bool(self.config.tactile.enabled)
+        self.spec = ModelSpec(
+            cameras=tuple(self.config.cameras),
+            tactile_views=tuple(self.config.tactile_views) if self.tactile_enabled else (),
+            state_dim=self.config.action_dim,
+            action_horizon=self.config.action_horizon,
+            action_dim=self.config.action_dim,
+            robots=tuple(self.pre.robots),
+        )
+        self._camera_size = self.config.vision.image_size
+        self._tactile_size = self.config.tactile.encoder.image_size
+
+    @classmethod
+    def load(cls, source: str, device: str = "auto", dtype: str = "auto", seed: int = 0) -> Policy:
+        """`source`: a checkpoint folder or a preset name."""
+        device = resolve_device(device)
+        torch_dtype = resolve_dtype(dtype, device)
+        module = model.load(source, device=device, dtype=torch_dtype, seed=seed)
+        module.eval()
+        pre = Preprocessor.from_checkpoint(module.checkpoint_dir, module.config, module.deploy)
+        name = Path(source).name if module.checkpoint_dir is not None else source
+        return cls(module, pre, name, device, torch_dtype)
+
+    def describe(self) -> dict[str, Any]:
+        """The model half of the `info` reply."""
+        return {
+            "model": self.name,
+            "action_horizon": self.spec.action_horizon,
+            "action_dim": self.spec.action_dim,
+            "cameras": list(self.spec.cameras),
+            "tactile_views": list(self.spec.tactile_views),
+            "state_dim": self.spec.state_dim,
+            "robots": list(self.spec.robots),
+            "default_robot": self.deploy.default_robot,
+            "action_convention": self.deploy.action_convention,
+            "num_steps": self.config.num_steps,
+            "device": self.device,
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "tactile": self.tactile_enabled,
+        }
+
+    # ---- transport thread --------------------------------------------------------------------
+    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray) -> Observation:
+        """Preprocess one request. Everything that can refuse it runs before the session's
+        tactile baselines change, so a refused request leaves the session as it was."""
+        robot = request.robot if request.robot is not None else session.robot
+        prompt = request.prompt if request.prompt is not None else (session.prompt or "")
+        try:
+            robot = self.pre.resolve_robot(robot)
+            tokens, token_mask = self.pre.tokens(prompt, request.state, robot)
+        except ValueError as exc:
+            raise _preprocess_error(exc) from None
+        images = [self.pre.camera(request.images[cam], field=f"images.{cam}") if cam in request.images
+                  else None for cam in self.config.cameras]
+        tactile = None
+        if self.tactile_enabled:
+            tactile = session.tactile_differences(request.tactile, self.spec.tactile_views, self.pre.tactile)
+        elif request.tactile:
+            raise bad_request("this model has no tactile pathway; send no tactile views", "tactile")
+        noise = request.noise if request.noise is not None else noise
+        return Observation(images=images, tokens=tokens, token_mask=token_mask, tactile=tactile, noise=noise,
+                           robot=robot, prompt=prompt, probe=request.probe)
+
+    # ---- inference worker --------------------------------------------------------------------
+    def infer(self, batch: list[Observation]) -> list[Outcome]:
+        """One `sample_actions` call for the whole batch (probe twins included)."""
+        rows: list[tuple[Observation, bool]] = []  # (observation, touch removed)
+        for obs in batch:
+            rows.append((obs, False))
+            if obs.probe:
+                rows.append((obs, True))
+        n = len(rows)
+        cams = self.config.cameras
+        s = self._camera_size
+        images = np.zeros((len(cams), n, 3, s, s), np.float32)
+        image_masks = np.zeros((len(cams), n), bool)
+        for r, (obs, _) in enumerate(rows):
+            for c, pixels in enumerate(obs.images):
+                if pixels is not None:
+                    images[c, r] = pixels
+                    image_masks[c, r] = True
+        device = self.device
+        kwargs: dict[str, Any] = {}
+        if self.tactile_enabled:
+            views = self.spec.tactile_views
+            t = self._tactile_size
+            tactile = np.zeros((n, len(views), 3, t, t), np.float32)
+            masks = np.zeros((n, len(views)), bool)
+            zero = np.zeros((n, len(views)), bool)
+            for r, (obs, touch_removed) in enumerate(rows):
+                diffs = obs.tactile
+                for v, view in enumerate(views):
+                    if view not in diffs.views:
+                        continue
+                    masks[r, v] = True
+                    if touch_removed or view in diffs.zero:
+                        zero[r, v] = True
+                    else:
+                        tactile[r, v] = diffs.diffs[view]
+            kwargs = {"tactile": torch.from_numpy(tactile).to(device),
+                      "tactile_masks": torch.from_numpy(masks).to(device),
+                      "tactile_zero": torch.from_numpy(zero).to(device)}
+        any_probe = any(obs.probe for obs in batch)
+        result = self.module.sample_actions(
+            [torch.from_numpy(images[c]).to(device) for c in range(len(cams))],
+            [torch.from_numpy(image_masks[c]).to(device) for c in range(len(cams))],
+            torch.from_numpy(np.stack([obs.tokens for obs, _ in rows])).to(device),
+            torch.from_numpy(np.stack([obs.token_mask for obs, _ in rows])).to(device),
+            noise=torch.from_numpy(np.stack([obs.noise for obs, _ in rows])).to(device),
+            num_steps=self.config.num_steps,
+            return_latent=any_probe,
+            **kwargs,
+        )
+        actions, z = result if any_probe else (result, None)
+        normalized = actions.float().cpu().numpy()
+        pooled = z.float().mean(dim=1).cpu().numpy() if z is not None else None
+
+        outcomes = []
+        r = 0
+        for obs in batch:
+            chunk = self.pre.unnormalize_actions(normalized[r], obs.robot).astype(np.float32)
+            probe = None
+            if obs.probe:
+                probe = {"action_divergence": np.linalg.norm(normalized[r] - normalized[r + 1], axis=-1)
+                         .astype(np.float32),
+                         "latent_divergence": _cosine_distance(pooled, r, r + 1)}
+            outcomes.append(Outcome(actions=chunk, probe=probe))
+            r += obs.rows
+        return outcomes
+
+
+def _cosine_distance(pooled: np.ndarray | None, a: int, b: int) -> float:
+    """1 - cos(mean-pooled z with touch, without); 0 for a model without z."""
+    if pooled is None:
+        return 0.0
+    u, v = pooled[a].astype(np.float64), pooled[b].astype(np.float64)
+    denom = np.linalg.norm(u) * np.linalg.norm(v)
+    return float(1.0 - u @ v / denom) if denom > 0 else 0.0
+
+
+def _preprocess_error(exc: ValueError):
+    message = str(exc)
+    head = message.split(maxsplit=1)[0].rstrip(":") if message else ""
+    return bad_request(message, head if head in _PREPROCESS_FIELDS else "")

@@ -1,0 +1,325 @@
+"""The ROUTER loop: every request in, exactly one reply out.
+
+One thread owns the ROUTER socket. It decodes and validates each message, answers `info`,
+`ping`, `reset` and `close` itself (also while inference runs), applies each predict to its
+session (tactile baselines, step counter) in arrival order, and queues it for the inference
+worker, whose replies come back over an inproc PAIR socket and are forwarded here.
+
+Envelopes: `[identity, b"", body]` (REQ, or a DEALER sending an empty delimiter) and
+`[identity, body]` (plain DEALER); the reply goes back in the envelope the request came in.
+
+Oversize messages: a body above `max_message_bytes` is answered `too_large`. ZeroMQ's own
+MAXMSGSIZE is set to twice that as a backstop against memory exhaustion; a message above it is
+dropped by ZeroMQ and the peer disconnected, without a reply (nothing can be sent then).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zmq
+
+from client.codec import Limits, packb
+from client.protocol import (
+    BAD_REQUEST,
+    INTERNAL,
+    NOT_READY,
+    OVERLOADED,
+    PROTOCOL_VERSION,
+    PredictRequest,
+    ProtocolError,
+    Request,
+    ResetRequest,
+    bad_request,
+    decode_message,
+    error_reply,
+    ok_reply,
+    parse_request,
+    request_id_of,
+)
+from server.batching import Batcher, Job
+from server.policy import Policy
+from server.sessions import SessionStore
+
+log = logging.getLogger("n0.server")
+
+REPLY_ADDRESS = "inproc://n0-replies"
+POLL_MS = 50
+
+
+@dataclass
+class ServerConfig:
+    bind: str = "tcp://127.0.0.1:5556"
+    max_batch: int = 8
+    batch_wait_ms: float = 2.0
+    session_ttl_s: float = 600.0
+    max_sessions: int = 64
+    max_message_mb: float = 64.0
+    max_queue: int = 256
+    seed: int = 0
+    log_interval_s: float = 60.0
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * (1 << 20))
+
+
+class ServerStats:
+    """Counters for the periodic summary; updated by both threads."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.started = time.monotonic()
+        self._reset_window()
+        self.total_requests = 0
+        self.batch_sizes: Counter[int] = Counter()
+
+    def _reset_window(self) -> None:
+        self.window_start = time.monotonic()
+        self.window_requests = 0
+        self.window_errors: Counter[str] = Counter()
+        self.window_latency: deque[float] = deque(maxlen=100_000)
+
+    def record_reply(self, cmd: str, latency_ms: float, code: str | None) -> None:
+        with self._lock:
+            self.total_requests += 1
+            self.window_requests += 1
+            if code is not None:
+                self.window_errors[code] += 1
+            elif cmd == "predict":
+                self.window_latency.append(latency_ms)
+
+    def record_batch(self, rows: int) -> None:
+        with self._lock:
+            self.batch_sizes[rows] += 1
+
+    def summary(self, sessions: int, queued: int) -> str:
+        with self._lock:
+            elapsed = max(time.monotonic() - self.window_start, 1e-9)
+            lat = np.asarray(self.window_latency, dtype=np.float64)
+            p50, p99 = (np.percentile(lat, [50, 99]) if lat.size else (float("nan"),) * 2)
+            text = (f"{self.window_requests / elapsed:.1f} requests/s, predict latency p50 {p50:.1f} ms "
+                    f"p99 {p99:.1f} ms over {lat.size}, errors {dict(self.window_errors)}, "
+                    f"sessions {sessions}, queued {queued}, "
+                    f"batch sizes {dict(sorted(self.batch_sizes.items()))}")
+            self._reset_window()
+            return text
+
+
+def split_envelope(frames: list[bytes]) -> tuple[list[bytes], list[bytes]]:
+    """ROUTER frames -> (envelope to reply with, body frames)."""
+    if len(frames) >= 3 and frames[1] == b"":
+        return frames[:2], frames[2:]
+    return frames[:1], frames[1:]
+
+
+def identity_session(identity: bytes) -> str:
+    """The session a request without `session` belongs to: its connection's routing identity."""
+    return "zmq:" + identity.hex()
+
+
+class Server:
+    def __init__(self, policy: Policy, config: ServerConfig, ctx: zmq.Context | None = None,
+                 on_result: Callable[..., None] | None = None,
+                 on_close: Callable[[str], None] | None = None,
+                 before_bind: Callable[[zmq.Socket], None] | None = None) -> None:
+        """`on_result(job, outcome, timing)` runs on the worker after each predict reply;
+        `on_close(session)` on the transport thread when a session is closed or expires;
+        `before_bind(router)` may configure the socket (e.g. CURVE) before it binds."""
+        self.policy = policy
+        self.config = config
+        self.ctx = ctx or zmq.Context.instance()
+        self.limits = Limits(max_message_bytes=config.max_message_bytes)
+        self.sessions = SessionStore(config.max_sessions, config.session_ttl_s)
+        self.stats = ServerStats()
+        self._rng = np.random.default_rng(config.seed)
+        self._stop = threading.Event()
+        self._on_close = on_close or (lambda name: None)
+
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.router.setsockopt(zmq.LINGER, 1000)
+        self.router.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes + (1 << 16))
+        if before_bind is not None:
+            before_bind(self.router)
+        self.router.bind(config.bind)
+        self.address = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.replies = self.ctx.socket(zmq.PAIR)
+        self.replies.setsockopt(zmq.LINGER, 0)
+        self.replies.bind(REPLY_ADDRESS + f"-{id(self)}")
+        self.batcher = Batcher(policy.infer, self.ctx, REPLY_ADDRESS + f"-{id(self)}",
+                               max_batch=config.max_batch, batch_wait_s=config.batch_wait_ms / 1000.0,
+                               max_queue=config.max_queue, on_batch=self.stats.record_batch,
+                               on_reply=self.stats.record_reply, on_result=on_result)
+
+    def stop(self) -> None:
+        """Ask `serve()` to finish (safe from a signal handler or another thread)."""
+        self._stop.set()
+
+    def serve(self) -> None:
+        """Serve until `stop()`; then answer what is in flight, close the sockets and return."""
+        self.batcher.start()
+        poller = zmq.Poller()
+        poller.register(self.router, zmq.POLLIN)
+        poller.register(self.replies, zmq.POLLIN)
+        log.info("serving %s on %s (max batch %d, batch wait %.1f ms)", self.policy.name, self.address,
+                 self.config.max_batch, self.config.batch_wait_ms)
+        next_summary = time.monotonic() + self.config.log_interval_s
+        next_expiry = time.monotonic() + 1.0
+        try:
+            while not self._stop.is_set():
+                events = dict(poller.poll(POLL_MS))
+                if self.replies in events:
+                    self._forward_replies()
+                if self.router in events:
+                    for _ in range(64):  # bounded, so worker replies are forwarded promptly
+                        try:
+                            frames = self.router.recv_multipart(zmq.NOBLOCK)
+                        except zmq.Again:
+                            break
+                        self._handle(frames)
+                now = time.monotonic()
+                if now >= next_expiry:
+                    for name in self.sessions.expire():
+                        log.info("session %r expired after %.0f s idle", name, self.config.session_ttl_s)
+                        self._on_close(name)
+                    next_expiry = now + 1.0
+                if now >= next_summary:
+                    log.info("summary: %s", self.stats.summary(len(self.sessions), self.batcher.queued()))
+                    next_summary = now + self.config.log_interval_s
+        finally:
+            self._shutdown()
+
+    # ---- shutdown ------------------------------------------------------------------------------
+    def _shutdown(self) -> None:
+        log.info("shutting down: finishing the running batch, refusing %d queued", self.batcher.queued())
+        stopper = threading.Thread(target=self.batcher.stop, name="batcher-stop")
+        stopper.start()
+        # Keep forwarding worker replies (and refusing new requests) until the worker has gone.
+        while stopper.is_alive() or self.replies.poll(0):
+            if self.replies.poll(POLL_MS):
+                self._forward_replies()
+            try:
+                while True:
+                    frames = self.router.recv_multipart(zmq.NOBLOCK)
+                    envelope, _ = split_envelope(frames)
+                    self.router.send_multipart([*envelope, packb(error_reply(
+                        NOT_READY, "the server is shutting down"))])
+            except zmq.Again:
+                pass
+        stopper.join()
+        self.replies.close()
+        self.router.close()
+        log.info("stopped")
+
+    def _forward_replies(self) -> None:
+        while True:
+            try:
+                frames = self.replies.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            self.router.send_multipart(frames)
+
+    # ---- one request ---------------------------------------------------------------------------
+    def _handle(self, frames: list[bytes]) -> None:
+        received = time.perf_counter()
+        envelope, body = split_envelope(frames)
+        msg: Any = None
+        cmd = "?"
+        try:
+            if len(body) != 1:
+                raise bad_request(f"expected one message frame after the envelope, got {len(body)}")
+            msg = decode_message(body[0], self.limits)
+            request = parse_request(msg, self.policy.spec, self.limits)
+            decode_ms = (time.perf_counter() - received) * 1000.0
+            cmd = request.cmd
+            reply = self._dispatch(request, envelope, received, decode_ms)
+        except ProtocolError as exc:
+            reply = exc.reply(request_id_of(msg))
+        except Exception as exc:  # a bug must cost one reply, not the server
+            log.exception("request failed")
+            reply = error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request_id_of(msg))
+        if reply is None:  # queued for the inference worker, which replies
+            return
+        self.router.send_multipart([*envelope, packb(reply)])
+        code = reply.get("code") if reply.get("status") == "error" else None
+        self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
+        if code is not None and code != BAD_REQUEST:
+            log.info("%s -> %s: %s", cmd, code, reply.get("message"))
+
+    def _dispatch(self, request: Request, envelope: list[bytes], received: float,
+                  decode_ms: float) -> dict[str, Any] | None:
+        name = request.session or identity_session(envelope[0])
+        if request.cmd == "info":
+            return ok_reply(request.id, **self.info())
+        if request.cmd == "ping":
+            return ok_reply(request.id, time=time.time())
+        if request.cmd == "reset":
+            assert isinstance(request, ResetRequest)
+            session = self.sessions.open(name)
+            session.reset(request.robot, request.prompt, request.tactile_views)
+            return self._after_queued(ok_reply(request.id, session=name), name, envelope, received, "reset")
+        if request.cmd == "close":
+            closed = self.sessions.close(name)
+            if closed:
+                self._on_close(name)
+            return self._after_queued(ok_reply(request.id, session=name, closed=closed), name, envelope,
+                                      received, "close")
+        assert isinstance(request, PredictRequest)
+        return self._predict(request, name, envelope, received, decode_ms)
+
+    def _after_queued(self, reply: dict[str, Any], name: str, envelope: list[bytes], received: float,
+                      cmd: str) -> dict[str, Any] | None:
+        """Answer now, or, while a predict of the session is queued, behind it (order per session)."""
+        if not self.batcher.pending(name):
+            return reply
+        self.batcher.submit(Job(envelope=envelope, session=name, received=received, cmd=cmd, reply=reply))
+        return None
+
+    def _predict(self, request: PredictRequest, name: str, envelope: list[bytes], received: float,
+                 decode_ms: float) -> None:
+        if not self.batcher.has_room():
+            raise ProtocolError(OVERLOADED, f"{self.batcher.queued()} predicts are queued (limit "
+                                f"{self.config.max_queue}); retry later")
+        created = name not in self.sessions
+        session = self.sessions.open(name)
+        implicit = not session.was_reset
+        if implicit:
+            session.reset(None, None, None)
+        started = time.perf_counter()
+        noise = self._rng.standard_normal((self.policy.spec.action_horizon, self.policy.spec.action_dim)) \
+            .astype(np.float32)
+        try:
+            observation = self.policy.prepare(request, session, noise)
+        except ProtocolError:  # a refused request changes no session
+            if created:
+                self.sessions.close(name)
+            elif implicit:
+                session.was_reset = False
+            raise
+        job = Job(envelope=envelope, session=name, received=received, request=request,
+                  observation=observation, step=session.step,
+                  captured=list(observation.tactile.captured) if observation.tactile else [],
+                  implicit_reset=implicit, decode_ms=decode_ms,
+                  preprocess_ms=(time.perf_counter() - started) * 1000.0)
+        session.step += 1
+        self.batcher.submit(job)
+        return None
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "protocol": PROTOCOL_VERSION,
+            **self.policy.describe(),
+            "max_batch": self.config.max_batch,
+            "batch_wait_ms": self.config.batch_wait_ms,
+            "max_message_bytes": self.config.max_message_bytes,
+            "sessions": len(self.sessions),
+            "max_sessions": self.config.max_sessions,
+            "batch_sizes": {str(k): v for k, v in sorted(self.stats.batch_sizes.items())},
+        }

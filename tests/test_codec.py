@@ -1,0 +1,206 @@
+"""The safe msgpack codec: round trips, interoperability, and refusal of hostile input."""
+
+from __future__ import annotations
+
+import pickle
+import struct
+
+import cv2
+import msgpack
+import msgpack_numpy
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from client.codec import (
+    ALLOWED_DTYPES,
+    DecodeError,
+    Limits,
+    MessageTooLarge,
+    decode_image,
+    encode_image,
+    image_header_size,
+    packb,
+    unpackb,
+)
+
+DTYPES = [np.dtype(d) for d in ("bool", "uint8", "int8", "int16", "uint16", "int32", "int64", "float16",
+                                "float32", "float64")]
+
+
+def nd(dtype: str, shape: list[int], data: bytes, kind: bytes = b"") -> dict:
+    return {b"nd": True, b"type": dtype, b"kind": kind, b"shape": shape, b"data": data}
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_round_trip_every_allowed_dtype(dtype):
+    arr = (np.arange(24) % 7).astype(dtype).reshape(2, 3, 4)
+    out = unpackb(packb({"a": arr}))["a"]
+    assert out.dtype == dtype and out.shape == (2, 3, 4)
+    np.testing.assert_array_equal(out, arr)
+
+
+def test_allow_list_is_exactly_the_documented_dtypes():
+    assert set(ALLOWED_DTYPES) == {d.str for d in DTYPES}
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(st.sampled_from(DTYPES), hnp.array_shapes(min_dims=0, max_dims=4, max_side=5)))
+def test_round_trip_property(arr):
+    out = unpackb(packb([arr, {"x": arr}]))
+    for got in (out[0], out[1]["x"]):
+        assert got.dtype == arr.dtype and got.shape == arr.shape
+        np.testing.assert_array_equal(got, arr)
+
+
+def test_encoding_is_msgpack_numpy_wire_form_and_readable_by_it():
+    arr = np.asfortranarray(np.arange(12, dtype=np.float32).reshape(3, 4))
+    raw = msgpack.unpackb(packb(arr), raw=False)
+    assert raw[b"nd"] is True and raw[b"type"] == "<f4" and raw[b"kind"] == b"" and raw[b"shape"] == [3, 4]
+    assert raw[b"data"] == np.ascontiguousarray(arr).tobytes()  # C order on the wire
+    np.testing.assert_array_equal(msgpack_numpy.unpackb(packb({"a": arr}), raw=False)["a"], arr)
+
+
+def test_decodes_msgpack_numpy_encoded_arrays_and_scalars():
+    arr = np.arange(6, dtype=np.int16).reshape(2, 3)
+    msg = msgpack.packb({"a": arr, "s": np.float32(1.5)}, default=msgpack_numpy.encode)
+    out = unpackb(msg)
+    np.testing.assert_array_equal(out["a"], arr)
+    assert out["s"] == np.float32(1.5) and out["s"].dtype == np.float32
+
+
+def test_decodes_openpi_form():
+    arr = np.arange(8, dtype=np.float64).reshape(2, 4)
+    msg = msgpack.packb({"a": {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str,
+                               b"shape": arr.shape},
+                         "s": {b"__npgeneric__": True, b"data": 3, b"dtype": "<i4"}})
+    out = unpackb(msg)
+    np.testing.assert_array_equal(out["a"], arr)
+    assert out["s"] == 3 and out["s"].dtype == np.int32
+
+
+def test_str_keys_form_is_accepted():
+    arr = np.ones(3, np.uint8)
+    msg = msgpack.packb({"nd": True, "type": "|u1", "kind": "", "shape": [3], "data": arr.tobytes()})
+    np.testing.assert_array_equal(unpackb(msg), arr)
+
+
+def test_numpy_scalars_encode_as_plain_values():
+    assert unpackb(packb({"a": np.int64(3), "b": np.float32(0.5), "c": np.bool_(True)})) == \
+        {"a": 3, "b": 0.5, "c": True}
+
+
+def test_object_array_is_refused_and_never_unpickled(tmp_path):
+    marker = tmp_path / "pwned"
+
+    class Exploit:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    payload = pickle.dumps(Exploit())
+    # What msgpack-numpy itself sends for an object array: kind b"O" and pickled data.
+    msg = msgpack.packb({"tactile": {"v": nd("|O", [1], payload, kind=b"O")}})
+    with pytest.raises(DecodeError) as err:
+        unpackb(msg)
+    assert err.value.field == "tactile.v" and "refused" in err.value.message
+    assert not marker.exists()
+    # The same bytes fed to msgpack-numpy's own hook would run the pickle: the reason for our decoder.
+    msgpack_numpy.unpackb(msg, raw=False)
+    assert marker.exists()
+
+
+@pytest.mark.parametrize("dtype", [">f4", "|O", "<M8[s]", "|V4", "<c8", "<U3", "f4", 5])
+def test_dtype_outside_allow_list_is_refused(dtype):
+    with pytest.raises(DecodeError) as err:
+        unpackb(msgpack.packb({"x": nd(dtype, [1], b"\0" * 4)}))
+    assert err.value.field == "x"
+
+
+def test_data_length_must_match_shape():
+    with pytest.raises(DecodeError, match="needs 16") as err:
+        unpackb(msgpack.packb({"noise": nd("<f4", [2, 2], b"\0" * 12)}))
+    assert err.value.field == "noise"
+
+
+@pytest.mark.parametrize("shape", [[10**12, 10**12], [2**62, 2**62, 4], [-1, 4], [1] * 9, ["3"], [True], 3])
+def test_absurd_shapes_are_refused_without_allocating(shape):
+    with pytest.raises(DecodeError) as err:
+        unpackb(msgpack.packb({"img": nd("|u1", shape, b"\0" * 4)}))
+    assert err.value.field == "img"
+
+
+def test_element_limit():
+    limits = Limits(max_elements=100)
+    with pytest.raises(DecodeError, match="elements"):
+        unpackb(packb(np.zeros(101, np.uint8)), limits)
+    assert unpackb(packb(np.zeros(100, np.uint8)), limits).shape == (100,)
+
+
+def test_nesting_depth_is_bounded_with_field_path():
+    deep = b"\x81\xa1k" * 40 + b"\xc0"  # {"k": {"k": ... None}}
+    with pytest.raises(DecodeError, match="nesting") as err:
+        unpackb(deep)
+    assert err.value.field.startswith("k.k.k")
+    # Far deeper than msgpack's own stack: still a clean DecodeError.
+    with pytest.raises(DecodeError):
+        unpackb(b"\x91" * 100_000 + b"\xc0")
+
+
+def test_message_size_and_lengths_are_bounded():
+    limits = Limits(max_message_bytes=1000, max_str_len=10, max_array_len=5, max_map_len=3)
+    with pytest.raises(MessageTooLarge):
+        unpackb(b"\xc0" * 1001, limits)
+    for msg in (packb("x" * 11), packb(list(range(6))), packb({str(i): i for i in range(4)})):
+        with pytest.raises(DecodeError):
+            unpackb(msg, limits)
+    # A length prefix claiming more than is there: refused, not allocated.
+    with pytest.raises(DecodeError):
+        unpackb(b"\xdd\xff\xff\xff\xff", limits)
+    with pytest.raises(DecodeError):
+        unpackb(b"\xc6\x7f\xff\xff\xff" + b"\0" * 10)
+
+
+@pytest.mark.parametrize("body", [b"", b"\xc1", b"\x92\x01", b"\x01\x02", b"\xd4\x01\x00",
+                                  msgpack.packb({1: 2}), msgpack.packb({b"\xff\xfe": 1})])
+def test_malformed_messages_raise_decode_error(body):
+    with pytest.raises(DecodeError):
+        unpackb(body)
+
+
+def test_png_and_jpeg_decode_to_rgb():
+    rgb = np.zeros((20, 30, 3), np.uint8)
+    rgb[..., 0] = 200  # red
+    png = encode_image(rgb)
+    assert image_header_size(png) == (30, 20)
+    np.testing.assert_array_equal(decode_image(png, "images.base"), rgb)
+    jpg = encode_image(rgb, ".jpg", quality=95)
+    assert image_header_size(jpg) == (30, 20)
+    out = decode_image(jpg, "images.base")
+    assert out.shape == (20, 30, 3) and abs(int(out[..., 0].mean()) - 200) < 5 and out[..., 2].mean() < 5
+
+
+def test_image_bomb_is_refused_before_decoding():
+    # A real PNG header claiming 100000 x 100000 pixels.
+    small = encode_image(np.zeros((2, 2, 3), np.uint8))
+    bomb = small[:16] + struct.pack(">II", 100_000, 100_000) + small[24:]
+    with pytest.raises(DecodeError, match="pixels") as err:
+        decode_image(bomb, "tactile.left_wrist_left")
+    assert err.value.field == "tactile.left_wrist_left"
+    ok, jpg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
+    assert ok
+    with pytest.raises(DecodeError, match="pixels"):
+        decode_image(jpg.tobytes(), "x", Limits(max_image_pixels=63))
+
+
+@pytest.mark.parametrize("data", [b"not an image", b"\x89PNG\r\n\x1a\n" + b"\0" * 4, b"\xff\xd8\xff"])
+def test_garbage_image_bytes_are_refused(data):
+    with pytest.raises(DecodeError) as err:
+        decode_image(data, "images.cam")
+    assert err.value.field == "images.cam"
+
+
+def test_encode_refuses_object_arrays():
+    with pytest.raises(TypeError):
+        packb(np.array([object()], dtype=object))
