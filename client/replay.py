@@ -164,8 +164,10 @@ def _inspection_record(session: str, result: Any, frame: dict, diffs: dict[str, 
 def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | None = None,
            robot: str | None = None, prompt: str | None = None, timeout_s: float = 30.0,
            probe: bool = False, seed: int | None = None, rerun: str | None = None,
-           progress: bool = True) -> dict[str, Any]:
-    """Replay episodes of a dataset against `server`; returns the JSON-ready report."""
+           progress: bool = True, curve: tuple[Any, bytes] | None = None) -> dict[str, Any]:
+    """Replay episodes of a dataset against `server`; returns the JSON-ready report.
+
+    curve: (client keys, server public key) for a CURVE server, as N0Client takes them."""
     from tqdm import tqdm
 
     from client.dataset import open_dataset
@@ -182,7 +184,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         inspector = Inspector(rerun, app_id="n0-replay")
     reports: list[EpisodeReport] = []
     started = time.perf_counter()
-    with N0Client(server, timeout_s=timeout_s, robot=robot) as client:
+    with N0Client(server, timeout_s=timeout_s, robot=robot, curve=curve) as client:
         info = client.info()
         horizon = int(info["action_horizon"])
         convention = str(info.get("action_convention", "world_delta"))
@@ -233,15 +235,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None,
                         help="reproducible sampling noise per chunk (default: the server draws it)")
     parser.add_argument("--rerun", default=None, help="log to Rerun: spawn | save:DIR | connect:URL")
+    parser.add_argument("--curve-secret-key", type=Path, default=None,
+                        help="this client's NAME.key_secret (from n0-keys) for a CURVE server")
+    parser.add_argument("--server-key", type=Path, default=None, help="the server's public NAME.key")
     parser.add_argument("--report", type=Path, default=None, help="write the JSON report here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if bool(args.curve_secret_key) != bool(args.server_key):
+        parser.error("--curve-secret-key and --server-key go together")
     try:
+        curve = None
+        if args.curve_secret_key:
+            from client.security import load_keys
+
+            curve = (load_keys(args.curve_secret_key, need_secret=True), load_keys(args.server_key).public)
         report = replay(args.dataset, args.server, episodes=args.episodes, robot=args.robot,
                         prompt=args.prompt, timeout_s=args.timeout_s, probe=args.probe, seed=args.seed,
-                        rerun=args.rerun,
-                        progress=not args.no_progress)
+                        rerun=args.rerun, progress=not args.no_progress, curve=curve)
     except (ValueError, FileNotFoundError, N0ClientError) as exc:
         print(f"n0-replay: {exc}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ import pytest
 from client.n0_client import N0Client, Timeout
 from client.security import generate_keypair, load_keys
 from tests.conftest import REPO, start_server
+from tests.synthetic import write_synthetic_dataset
 
 
 def test_n0_keys_writes_a_pair_and_refuses_to_overwrite(tmp_path):
@@ -48,6 +49,14 @@ def test_only_allow_listed_clients_are_served(tmp_path):
             result = robot.predict({"base_0_rgb": frame}, {"left_wrist_left": frame},
                                    np.zeros(10, np.float32))
             assert result.actions.shape == (50, 32)
+
+        # the replay tool takes the same keys from the command line
+        dataset = write_synthetic_dataset(tmp_path / "data", episodes=1, length=60)
+        argv = [sys.executable, "-m", "client.replay", str(dataset), "--server", server.address,
+                "--curve-secret-key", str(robot_secret), "--server-key", str(server_pub), "--no-progress"]
+        replay = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert replay.returncode == 0, replay.stderr
+        assert "1 episodes, 2 chunks" in replay.stdout
 
         stranger_keys = load_keys(stranger_secret, need_secret=True)
         with N0Client(server.address, session="stranger", timeout_s=1.0, retries=0,
