@@ -333,13 +333,14 @@ class N0Client:
 
     def predict(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
                 prompt: str | None = None, noise: np.ndarray | None = None,
-                probe: bool = False) -> PredictResult:
+                probe: bool | str = False) -> PredictResult:
         """Ask for one chunk of actions.
 
         images: camera name -> HxWx3 uint8 (or PNG/JPEG bytes); tactile: view -> HxWx3 uint8;
         state: the 32-d container (or its first <= 32 entries) of the current end-effector poses;
         prompt: the task (default: the prompt given at reset); noise: (H, 32) float32 for a
-        reproducible chunk; probe: also return the touch-removed divergence probe.
+        reproducible chunk; probe: also return the touch-removed divergence probe (True or
+        "zero_contact": every view at its baseline; "null": no tactile at all).
         """
         started = time.perf_counter()
         payload = self._predict_payload(images, tactile, state, prompt, noise, probe)
@@ -384,7 +385,7 @@ class N0Client:
         return reply.attempts
 
     def _predict_payload(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
-                         prompt: str | None, noise: np.ndarray | None, probe: bool) -> dict[str, Any]:
+                         prompt: str | None, noise: np.ndarray | None, probe: bool | str) -> dict[str, Any]:
         image_views = _check_views("images", images)
         if not image_views:
             raise ValueError("images: expected at least one camera image")
@@ -406,8 +407,8 @@ class N0Client:
                                  f"{noise.dtype}")
             if not np.all(np.isfinite(noise)):
                 raise ValueError("noise: expected finite numbers")
-        if not isinstance(probe, bool):
-            raise ValueError(f"probe: expected a bool, got {type(probe).__name__}")
+        if not (isinstance(probe, bool) or probe in protocol.PROBE_MODES):
+            raise ValueError(f"probe: expected a bool or one of {list(protocol.PROBE_MODES)}, got {probe!r}")
         return protocol.predict_request(self.session, images=image_views, state=state_arr,
                                         tactile=_check_views("tactile", tactile), prompt=prompt,
                                         robot=robot, noise=noise, probe=probe)

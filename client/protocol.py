@@ -33,6 +33,10 @@ NOT_READY = "not_ready"
 INTERNAL = "internal"
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_CMD, TOO_LARGE, OVERLOADED, NOT_READY, INTERNAL)
 
+# The probe's touch-removed counterfactual: every session view at zero difference (its baseline),
+# or no tactile at all (the learned null token). `probe: true` means the first.
+PROBE_MODES = ("zero_contact", "null")
+
 MAX_SESSION_LEN = 256
 MAX_ID_LEN = 256
 
@@ -124,7 +128,7 @@ class PredictRequest(Request):
     prompt: str | None = None
     robot: str | None = None
     noise: np.ndarray | None = None  # (H, action_dim) float32
-    probe: bool = False
+    probe: str | None = None  # None, or the touch-removed counterfactual: one of PROBE_MODES
 
 
 def decode_message(body: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
@@ -196,8 +200,13 @@ def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> Predic
             raise bad_request("noise: expected finite numbers", "noise")
         noise = np.array(noise)  # own writable copy
     probe = msg.get("probe", False)
-    if not isinstance(probe, bool):
-        raise bad_request(f"probe: expected a bool, got {_kind(probe)}", "probe")
+    if probe is True:
+        probe = PROBE_MODES[0]
+    elif probe is False or probe is None:
+        probe = None
+    elif probe not in PROBE_MODES:
+        raise bad_request(f"probe: expected a bool or one of {list(PROBE_MODES)}, got {_describe(probe)}",
+                          "probe")
     return PredictRequest(**common, images=images, tactile=tactile, state=_state(msg["state"], spec),
                           prompt=_optional_str(msg, "prompt"), robot=_robot(msg, spec), noise=noise,
                           probe=probe)
@@ -475,7 +484,7 @@ def reset_request(session: str | None = None, *, robot: str | None = None, promp
 def predict_request(session: str | None, *, images: Mapping[str, np.ndarray | bytes],
                     state: Sequence[float] | np.ndarray,
                     tactile: Mapping[str, np.ndarray | bytes] | None = None, prompt: str | None = None,
-                    robot: str | None = None, noise: np.ndarray | None = None, probe: bool = False,
+                    robot: str | None = None, noise: np.ndarray | None = None, probe: bool | str = False,
                     request_id: Any = None) -> dict[str, Any]:
     msg = _with_common("predict", session, request_id)
     msg["images"] = {k: _contiguous(v) for k, v in images.items()}
@@ -488,7 +497,7 @@ def predict_request(session: str | None, *, images: Mapping[str, np.ndarray | by
     if noise is not None:
         msg["noise"] = np.ascontiguousarray(noise, dtype=np.float32)
     if probe:
-        msg["probe"] = True
+        msg["probe"] = probe
     return msg
 
 

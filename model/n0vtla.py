@@ -64,6 +64,11 @@ class Prefix:
     hidden: Tensor  # (B, P, D_llm) final-norm llm hidden states (the predictor's context)
     kv: KVCache  # per llm layer (keys after RoPE, values), (B, kv_heads, P, head_dim)
 
+    def select(self, rows: Tensor) -> Prefix:
+        """The prefix of each of `rows` (B',) int: rows sharing one observation share one encoding."""
+        return Prefix(self.embeds[rows], self.pad[rows], self.hidden[rows],
+                      [(k[rows], v[rows]) for k, v in self.kv])
+
 
 class N0VTLA(nn.Module):
     def __init__(self, cfg: ModelConfig):
@@ -135,6 +140,11 @@ class N0VTLA(nn.Module):
     def encode_prefix(self, images: list[Tensor], image_masks: list[Tensor], lang_tokens: Tensor,
                       lang_masks: Tensor) -> Prefix:
         """Run the llm over the prefix once; inputs as in `sample_actions` (validated here)."""
+        return self.prefix_forward(images, image_masks, lang_tokens, lang_masks)
+
+    def prefix_forward(self, images: list[Tensor], image_masks: list[Tensor], lang_tokens: Tensor,
+                       lang_masks: Tensor) -> Prefix:
+        """`encode_prefix` without inference mode, so training can backpropagate through it."""
         images, image_masks, lang_tokens, lang_masks = self._check_prefix_inputs(
             images, image_masks, lang_tokens, lang_masks)
         embeds, pad = self.embed_prefix(images, image_masks, lang_tokens, lang_masks)
@@ -206,6 +216,12 @@ class N0VTLA(nn.Module):
 
         With no present view the predictor's learned null token stands in for g.
         """
+        return self.latent_forward(prefix, tactile, tactile_masks, tactile_zero)
+
+    def latent_forward(self, prefix: Prefix, tactile: Tensor | None = None,
+                       tactile_masks: Tensor | None = None,
+                       tactile_zero: Tensor | None = None) -> Tensor | None:
+        """`predict_latent` without inference mode (training)."""
         if not self.tactile_enabled:
             if tactile is not None and (tactile_masks is None or bool(tactile_masks.any())):
                 raise ValueError("tactile: this model has no tactile pathway (config.tactile.enabled is "
@@ -258,6 +274,28 @@ class N0VTLA(nn.Module):
                                         allowed, positions)
         return self.velocity(out)
 
+    def action_velocity(self, prefix: Prefix, z: Tensor | None, x_t: Tensor, t: Tensor,
+                        hide_prefix: bool = False) -> Tensor:
+        """Training-time v(x_t, t) (B, H, action_dim), differentiable: the expert over
+        [z_proj(z) ; action tokens] against the prefix K/V of `prefix_forward`.
+
+        Equal to a joint prefix+suffix forward (openpi's training path) because the prefix never
+        attends to the suffix. `hide_prefix` (Stage 2) cuts the prefix off from every suffix query,
+        z positions included: were only the action queries masked, prefix information would still
+        reach them through the z positions' hidden states one layer later.
+        """
+        z_tokens = self.latent_tokens(z)
+        embeds, cond = self.embed_suffix(z_tokens, x_t, t)
+        n_latent = 0 if z_tokens is None else z_tokens.shape[1]
+        allowed, positions = self.attention_layout(prefix.pad, n_latent)
+        p = prefix.pad.shape[1]
+        allowed = allowed[:, p:]
+        if hide_prefix:
+            allowed[:, :, :p] = False
+        (_, out), _ = joint_forward([self.llm, self.expert], [None, embeds], [None, cond],
+                                    allowed, positions[:, p:], past=prefix.kv)
+        return self.velocity(out)
+
     @torch.inference_mode()
     def denoise(self, prefix: Prefix, z: Tensor | None, noise: Tensor, num_steps: int = 10,
                 cached: bool = True) -> Tensor:
@@ -280,8 +318,8 @@ class N0VTLA(nn.Module):
     def sample_actions(self, images: list[Tensor], image_masks: list[Tensor], lang_tokens: Tensor,
                        lang_masks: Tensor, tactile: Tensor | None = None, tactile_masks: Tensor | None = None,
                        noise: Tensor | None = None, num_steps: int = 10, tactile_zero: Tensor | None = None,
-                       return_latent: bool = False,
-                       cached: bool = True) -> Tensor | tuple[Tensor, Tensor | None]:
+                       return_latent: bool = False, cached: bool = True,
+                       prefix_rows: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor | None]:
         """One action chunk per row: (B, H, action_dim) normalized actions.
 
         images: list of (B, 3, S, S) float in [-1, 1], one per camera in config.cameras order;
@@ -290,8 +328,12 @@ class N0VTLA(nn.Module):
         tactile_zero (B, V) bool: present views known to equal their baseline; noise (B, H, 32).
         With return_latent: (actions, z (B, n_latent, D_llm) or None without the tactile pathway).
         `cached=False` is the reference path: a full joint forward in every step.
+        prefix_rows (B,) int64: when given, images and lang_* hold B' <= B distinct observations and
+        row i uses observation prefix_rows[i] (e.g. a probe's touch-removed twin reuses the prefix).
         """
         prefix = self.encode_prefix(images, image_masks, lang_tokens, lang_masks)
+        if prefix_rows is not None:
+            prefix = prefix.select(prefix_rows.to(self.device))
         z = self.predict_latent(prefix, tactile, tactile_masks, tactile_zero)
         noise = self._check_noise(noise, prefix.pad.shape[0])
         actions = self.denoise(prefix, z, noise, num_steps, cached=cached)

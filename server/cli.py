@@ -12,6 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 import zmq
 
+from client.protocol import PROBE_MODES
+
 log = logging.getLogger("n0.serve")
 
 EPILOG = """\
@@ -59,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", metavar="SPEC",
                    help="log what the policy saw and planned to Rerun: spawn, save:DIR (one .rrd per "
                         "session) or connect:URL (default: off)")
+    p.add_argument("--probe", nargs="?", const="zero_contact", choices=PROBE_MODES, default=None,
+                   help="run the touch-removed counterfactual beside every predict (same noise, same "
+                        "batch): zero_contact (every view at its baseline; the default when the flag has "
+                        "no value) or null (no tactile: the learned null token). Requests may also ask "
+                        "with their own `probe` field (default: off)")
     p.add_argument("--curve-secret-key", metavar="FILE",
                    help="turn on CURVE encryption with this server key pair (NAME.key_secret, made by "
                         "n0-keys); needs --authorized-keys")
@@ -110,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
                           session_ttl_s=args.session_ttl_s, max_sessions=args.max_sessions,
                           max_message_mb=args.max_message_mb, max_queue=args.max_queue, seed=args.seed,
-                          log_interval_s=args.log_interval_s)
+                          log_interval_s=args.log_interval_s, probe=args.probe)
     inspector = None
     on_result = None
     if args.rerun:

@@ -38,7 +38,7 @@ class Observation:
     noise: np.ndarray  # (H, action_dim) float32
     robot: str | None
     prompt: str
-    probe: bool = False
+    probe: str | None = None  # the touch-removed counterfactual to run beside it (PROBE_MODES)
 
     @property
     def rows(self) -> int:
@@ -142,21 +142,26 @@ class Policy:
     # ---- inference worker --------------------------------------------------------------------
     def infer(self, batch: list[Observation]) -> list[Outcome]:
         """One `sample_actions` call for the whole batch (probe twins included)."""
-        rows: list[tuple[Observation, bool]] = []  # (observation, touch removed)
-        for obs in batch:
-            rows.append((obs, False))
+        # A probe's touch-removed twin is a second row with the same observation: it shares the
+        # prefix encoding (prefix_rows) and differs only in its tactile input.
+        rows: list[tuple[Observation, str | None]] = []  # (observation, counterfactual or None)
+        prefix_rows: list[int] = []
+        for k, obs in enumerate(batch):
+            rows.append((obs, None))
+            prefix_rows.append(k)
             if obs.probe:
-                rows.append((obs, True))
+                rows.append((obs, obs.probe))
+                prefix_rows.append(k)
         n = len(rows)
         cams = self.config.cameras
         s = self._camera_size
-        images = np.zeros((len(cams), n, 3, s, s), np.float32)
-        image_masks = np.zeros((len(cams), n), bool)
-        for r, (obs, _) in enumerate(rows):
+        images = np.zeros((len(cams), len(batch), 3, s, s), np.float32)
+        image_masks = np.zeros((len(cams), len(batch)), bool)
+        for k, obs in enumerate(batch):
             for c, pixels in enumerate(obs.images):
                 if pixels is not None:
-                    images[c, r] = pixels
-                    image_masks[c, r] = True
+                    images[c, k] = pixels
+                    image_masks[c, k] = True
         device = self.device
         kwargs: dict[str, Any] = {}
         if self.tactile_enabled:
@@ -165,13 +170,15 @@ class Policy:
             tactile = np.zeros((n, len(views), 3, t, t), np.float32)
             masks = np.zeros((n, len(views)), bool)
             zero = np.zeros((n, len(views)), bool)
-            for r, (obs, touch_removed) in enumerate(rows):
+            for r, (obs, counterfactual) in enumerate(rows):
                 diffs = obs.tactile
+                if counterfactual == "null":
+                    continue  # no view present: the predictor's null token stands in
                 for v, view in enumerate(views):
                     if view not in diffs.views:
                         continue
                     masks[r, v] = True
-                    if touch_removed or view in diffs.zero:
+                    if counterfactual == "zero_contact" or view in diffs.zero:
                         zero[r, v] = True
                     else:
                         tactile[r, v] = diffs.diffs[view]
@@ -182,11 +189,12 @@ class Policy:
         result = self.module.sample_actions(
             [torch.from_numpy(images[c]).to(device) for c in range(len(cams))],
             [torch.from_numpy(image_masks[c]).to(device) for c in range(len(cams))],
-            torch.from_numpy(np.stack([obs.tokens for obs, _ in rows])).to(device),
-            torch.from_numpy(np.stack([obs.token_mask for obs, _ in rows])).to(device),
+            torch.from_numpy(np.stack([obs.tokens for obs in batch])).to(device),
+            torch.from_numpy(np.stack([obs.token_mask for obs in batch])).to(device),
             noise=torch.from_numpy(np.stack([obs.noise for obs, _ in rows])).to(device),
             num_steps=self.config.num_steps,
             return_latent=any_probe,
+            prefix_rows=torch.tensor(prefix_rows, dtype=torch.int64) if any_probe else None,
             **kwargs,
         )
         actions, z = result if any_probe else (result, None)

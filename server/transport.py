@@ -65,6 +65,7 @@ class ServerConfig:
     max_queue: int = 256
     seed: int = 0
     log_interval_s: float = 60.0
+    probe: str | None = None  # probe every predict with this counterfactual (PROBE_MODES)
 
     @property
     def max_message_bytes(self) -> int:
@@ -296,6 +297,8 @@ class Server:
         noise = self._rng.standard_normal((self.policy.spec.action_horizon, self.policy.spec.action_dim)) \
             .astype(np.float32)
         try:
+            if request.probe is None and self.config.probe is not None:
+                request.probe = self.config.probe
             observation = self.policy.prepare(request, session, noise)
         except ProtocolError:  # a refused request changes no session
             if created:

@@ -71,7 +71,7 @@ def test_builders_round_trip_through_validation():
     np.testing.assert_array_equal(req.tactile["left_wrist_left"], tac)
     assert req.state.dtype == np.float32 and req.state.tolist() == pytest.approx([0.1, 0.2])
     np.testing.assert_array_equal(req.noise, noise)
-    assert (req.prompt, req.robot, req.probe, req.reference) == ("pick", "ur5e", True, False)
+    assert (req.prompt, req.robot, req.probe, req.reference) == ("pick", "ur5e", "zero_contact", False)
 
     reset = parse(reset_request("s1", robot="fr3", prompt="p", tactile_views=["left_wrist_left"]))
     assert isinstance(reset, ResetRequest) and reset.tactile_views == ("left_wrist_left",)
