@@ -137,6 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         server = Server(policy, config, ctx, on_result=on_result,
+                        extra_info=(lambda: {"rerun": inspector.stats()}) if inspector is not None else None,
                         on_close=inspector.close_session if inspector is not None else None,
                         before_bind=before_bind)
     except zmq.ZMQError as exc:

@@ -130,10 +130,13 @@ class Server:
     def __init__(self, policy: Policy, config: ServerConfig, ctx: zmq.Context | None = None,
                  on_result: Callable[..., None] | None = None,
                  on_close: Callable[[str], None] | None = None,
-                 before_bind: Callable[[zmq.Socket], None] | None = None) -> None:
+                 before_bind: Callable[[zmq.Socket], None] | None = None,
+                 extra_info: Callable[[], dict[str, Any]] | None = None) -> None:
         """`on_result(job, outcome, timing)` runs on the worker after each predict reply;
         `on_close(session)` on the transport thread when a session is closed or expires;
-        `before_bind(router)` may configure the socket (e.g. CURVE) before it binds."""
+        `before_bind(router)` may configure the socket (e.g. CURVE) before it binds;
+        `extra_info()` adds fields to `info` and the periodic summary (e.g. the Rerun logger's counts)."""
+        self._extra_info = extra_info or dict
         self.policy = policy
         self.config = config
         self.ctx = ctx or zmq.Context.instance()
@@ -192,7 +195,9 @@ class Server:
                         self._on_close(name)
                     next_expiry = now + 1.0
                 if now >= next_summary:
-                    log.info("summary: %s", self.stats.summary(len(self.sessions), self.batcher.queued()))
+                    extra = "".join(f", {k} {v}" for k, v in self._extra_info().items())
+                    log.info("summary: %s%s", self.stats.summary(len(self.sessions), self.batcher.queued()),
+                             extra)
                     next_summary = now + self.config.log_interval_s
         finally:
             self._shutdown()
@@ -325,4 +330,6 @@ class Server:
             "sessions": len(self.sessions),
             "max_sessions": self.config.max_sessions,
             "batch_sizes": {str(k): v for k, v in sorted(self.stats.batch_sizes.items())},
+            "probe": self.config.probe,
+            **self._extra_info(),
         }

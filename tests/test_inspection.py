@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from client.inspection import InspectionRecord, Inspector, tactile_picture
 from kinematics.layout import pack
 from kinematics.se3 import exp_so3, pose_matrix
+from tests.conftest import call, start_server
 from tests.rrd import read_rrd, recording_ids
 
 H = 50
@@ -96,3 +99,37 @@ def test_full_queue_drops_and_counts(tmp_path):
 def test_bad_spec_is_rejected():
     with pytest.raises(ValueError, match="--rerun"):
         Inspector("file:/tmp/x")
+
+
+def test_server_logs_documented_entities_per_session(tmp_path):
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (40, 48, 3), dtype=np.uint8)
+    touched = base.copy()
+    touched[10:30, 10:30] = 255
+    state = _state(1)
+    with start_server("--preset", "tiny", "--rerun", f"save:{tmp_path}") as server:
+        call(server.address, {"cmd": "reset", "session": "arm-a", "prompt": "pick up the cup"})
+        for tactile, probe in ((base, True), (touched, True), (touched, False)):
+            reply = call(server.address, {
+                "cmd": "predict", "session": "arm-a", "state": state, "probe": probe,
+                "images": {"base_0_rgb": rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)},
+                "tactile": {"left_wrist_left": tactile}})
+            assert reply["status"] == "ok", reply
+        assert call(server.address, {"cmd": "close", "session": "arm-a"})["closed"] is True
+        deadline = time.monotonic() + 10  # the logging thread runs behind the replies
+        while call(server.address, {"cmd": "info"})["rerun"]["logged"] < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        info = call(server.address, {"cmd": "info"})
+        assert info["rerun"]["logged"] == 3 and info["rerun"]["dropped"] == 0
+        assert server.stop() == 0
+    entities = read_rrd(tmp_path / "arm-a.rrd")
+    assert sorted(entities["/world/arm0/chunk"]) == [0, 1, 2]
+    assert len(entities["/world/arm0/chunk"][0]["LineStrips3D:strips"][0]) == H
+    assert sorted(entities["/probe/latent_divergence"]) == [0, 1]  # only the probed requests
+    assert entities["/probe/latent_divergence"][0]["Scalars:scalars"][0] == pytest.approx(0.0, abs=1e-6)
+    assert entities["/probe/latent_divergence"][1]["Scalars:scalars"][0] > 0
+    image = entities["/tactile/left_wrist_left"]
+    fmt = image[0]["Image:format"][0]
+    assert (fmt["width"], fmt["height"]) == (16 * 14, 16 * 14)  # the model's tactile input size
+    assert sorted(entities["/timing/infer_ms"]) == [0, 1, 2]
+    assert "/prompt" in entities
