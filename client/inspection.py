@@ -67,7 +67,10 @@ def tactile_picture(diff: np.ndarray) -> np.ndarray:
 
 
 class Inspector:
-    """Rerun sink: `spawn`, `save:DIR` (one DIR/<session>.rrd per session) or `connect:URL`."""
+    """Rerun sink: `spawn`, `save:DIR` (one DIR/<session>.rrd per session) or `connect:URL`.
+
+    A session name used again after its stream was closed (a new episode after `close`) gets a
+    new recording, saved as DIR/<session>.1.rrd, .2.rrd, ..., never over the earlier one."""
 
     def __init__(self, spec: str, app_id: str = "n0-vtla", queue_size: int = 256) -> None:
         import rerun  # imported here: the server runs without it when inspection is off
@@ -83,6 +86,7 @@ class Inspector:
             rerun.spawn(connect=False)  # one viewer for all sessions; streams connect to it below
         self._queue: queue.Queue[InspectionRecord | _CloseMarker | None] = queue.Queue(maxsize=queue_size)
         self._streams: dict[str, object] = {}
+        self._opened: dict[str, int] = {}  # streams opened per session so far: a reused name gets a new file
         self._last_prompt: dict[str, str] = {}
         self.logged = 0
         self.dropped = 0
@@ -136,9 +140,12 @@ class Inspector:
         rec = self._streams.get(session)
         if rec is None:
             rr = self._rr
-            rec = rr.RecordingStream(self.app_id, recording_id=session)
+            n = self._opened.get(session, 0)
+            self._opened[session] = n + 1
+            rec = rr.RecordingStream(self.app_id, recording_id=session if n == 0 else f"{session}.{n}")
             if self.kind == "save":
-                rec.save(str(Path(self.arg) / f"{_safe_name(session)}.rrd"))
+                suffix = "" if n == 0 else f".{n}"
+                rec.save(str(Path(self.arg) / f"{_safe_name(session)}{suffix}.rrd"))
             elif self.kind == "connect":
                 rec.connect_grpc(self.arg)
             else:

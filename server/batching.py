@@ -223,9 +223,9 @@ class Batcher:
             reply = ok_reply(job.request.id, **fields)
             if job.request.reference:
                 reply = to_reference_reply(reply)
-            self._send(sock, job, reply, None)
-            if self._on_result is not None:
+            if self._on_result is not None:  # before the reply: a `close` that follows it comes later
                 self._on_result(job, outcome, timing)
+            self._send(sock, job, reply, None)
 
     def _send(self, sock: zmq.Socket, job: Job, reply: dict[str, Any], code: str | None) -> None:
         try:

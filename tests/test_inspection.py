@@ -133,3 +133,15 @@ def test_server_logs_documented_entities_per_session(tmp_path):
     assert (fmt["width"], fmt["height"]) == (16 * 14, 16 * 14)  # the model's tactile input size
     assert sorted(entities["/timing/infer_ms"]) == [0, 1, 2]
     assert "/prompt" in entities
+
+
+def test_reused_session_name_gets_a_new_file(tmp_path):
+    inspector = Inspector(f"save:{tmp_path}")
+    inspector.submit(_record("robot", 0, num_arms=1, probe=False))
+    inspector.close_session("robot")
+    inspector.submit(_record("robot", 0, num_arms=1, probe=False))
+    inspector.submit(_record("robot", 1, num_arms=1, probe=False))
+    inspector.close()
+    assert sorted(read_rrd(tmp_path / "robot.rrd")["/state"]) == [0]
+    assert sorted(read_rrd(tmp_path / "robot.1.rrd")["/state"]) == [0, 1]
+    assert recording_ids(tmp_path / "robot.1.rrd") == ["robot.1"]
