@@ -122,10 +122,10 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
     baselines: dict[str, np.ndarray] = {}  # first frame of each tactile view, for the Rerun picture
     try:
         client.reset(prompt=task, robot=robot)
-        for frame in episode.frames():
-            i = frame["index"]
-            if i % horizon:
-                continue
+        for i in range(0, episode.length, horizon):
+            # Only the frames a chunk is asked at are decoded (from the preceding keyframe, GOP <= 30),
+            # not the H - 1 executed in between.
+            frame = episode.frame(i)
             state = np.asarray(frame["state"], np.float32)
             noise = None if seed is None else chunk_noise(seed, index, i, horizon)
             result = client.predict(frame["cameras"], frame["tactile"], state, prompt=task, noise=noise,
