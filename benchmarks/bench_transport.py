@@ -6,7 +6,8 @@ The standard payload: 3 cameras and 4 tactile views at 224x224x3 uint8, a 32-d s
 (about 1.05 MB). Both sides run as separate processes on loopback, one request at a time.
 
   ours   = client encode + round trip + client decode, minus the server's own compute
-           (queue_ms + preprocess_ms + infer_ms): what the wire format and server plumbing cost.
+           (preprocess_ms + infer_ms): what the wire format and the server's plumbing cost,
+           the hand-over to the inference thread included.
   floor  = a bare ROUTER process that receives the same request bytes and answers with the same
            reply bytes our server sends (no encode, no decode, no validation).
 Prints median / p99 / mean of each and the ratio of medians.
@@ -73,7 +74,7 @@ def main() -> int:
             reply = unpackb(reply_bytes)
             rt = (time.perf_counter() - t0) * 1e3
             timing = reply["timing"]
-            server_compute = timing["queue_ms"] + timing["preprocess_ms"] + timing["infer_ms"]
+            server_compute = timing["preprocess_ms"] + timing["infer_ms"]
             if i >= args.warmup:
                 ours.append(rt - server_compute)
                 compute.append(server_compute)
