@@ -44,6 +44,14 @@ from client.dataset import (
 
 log = logging.getLogger(__name__)
 
+# Columns every LeRobot frame row carries, besides the features.
+DEFAULT_COLUMNS = (
+    ("timestamp", "float32"),
+    ("frame_index", "int64"),
+    ("episode_index", "int64"),
+    ("index", "int64"),
+    ("task_index", "int64"),
+)
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -572,13 +580,7 @@ class EpisodeRecorder:
                     },
                 }
                 video_specs[key] = spec
-        for key, dtype in (
-            ("timestamp", "float32"),
-            ("frame_index", "int64"),
-            ("episode_index", "int64"),
-            ("index", "int64"),
-            ("task_index", "int64"),
-        ):
+        for key, dtype in DEFAULT_COLUMNS:
             features[key] = {"dtype": dtype, "shape": [1], "names": None}
         self.info: dict[str, Any] = {
             "codebase_version": CODEBASE_VERSION,

@@ -19,22 +19,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from client.recorder import EpisodeRecorder, feature_stats
+from client.recorder import DEFAULT_COLUMNS, EpisodeRecorder, feature_stats
+from kinematics.relative import to_relative
+from kinematics.se3 import rot6d_from_matrix
 
 TACTILE_VIEW_ORDER = ("left_wrist_left", "left_wrist_right", "right_wrist_left", "right_wrist_right")
 ARM_BASE_XYZ = (np.array([0.45, 0.10, 0.30]), np.array([0.45, -0.10, 0.30]))
-
-
-def rot6d(rotation: np.ndarray) -> np.ndarray:
-    """First two columns, column-major: [R00, R10, R20, R01, R11, R21]."""
-    return np.concatenate([rotation[:, 0], rotation[:, 1]])
-
-
-def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
-    a = r6[:3] / np.linalg.norm(r6[:3])
-    b = r6[3:] - np.dot(a, r6[3:]) * a
-    b /= np.linalg.norm(b)
-    return np.stack([a, b, np.cross(a, b)], axis=1)
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -115,7 +105,8 @@ class SyntheticEpisode:
             )
             rotation = _rot_z(0.4 * np.sin(1.2 * t) * sign) @ _GRIPPER_DOWN
             gripper = float(np.clip(t / 0.8, 0.0, 1.0))  # 0 open -> 1 closed
-            container[arm * 10 : arm * 10 + 10] = np.concatenate([xyz, rot6d(rotation), [gripper]])
+            slot = np.concatenate([xyz, rot6d_from_matrix(rotation), [gripper]])
+            container[arm * 10 : arm * 10 + 10] = slot
         return container
 
     def state(self, i: int) -> np.ndarray:
@@ -140,16 +131,8 @@ class SyntheticEpisode:
         """The chunk-relative (world_delta) chunk a server would have returned at frame i, or None."""
         if i % self.config.chunk_every:
             return None
-        ref = self.pose(i)
-        out = np.zeros((self.config.chunk_horizon, 32), dtype=np.float32)
-        for k in range(self.config.chunk_horizon):
-            target = self.pose(i + 1 + k)
-            for arm in range(2 if self.config.dual_arm else 1):
-                s = slice(arm * 10, arm * 10 + 10)
-                p_rel = target[s][:3] - ref[s][:3]
-                r_rel = rot6d_to_matrix(target[s][3:9]) @ rot6d_to_matrix(ref[s][3:9]).T
-                out[k, s] = np.concatenate([p_rel, rot6d(r_rel), [target[s][9]]])
-        return out
+        targets = np.stack([self.pose(i + 1 + k) for k in range(self.config.chunk_horizon)])
+        return to_relative(targets, self.pose(i), "world_delta").astype(np.float32)
 
     def intervention(self, i: int) -> bool:
         window = self.config.intervention_frames
@@ -370,13 +353,7 @@ def write_v21_dataset(
                 "has_audio": False,
             },
         }
-    for key, dtype in (
-        ("timestamp", "float32"),
-        ("frame_index", "int64"),
-        ("episode_index", "int64"),
-        ("index", "int64"),
-        ("task_index", "int64"),
-    ):
+    for key, dtype in DEFAULT_COLUMNS:
         features[key] = {"dtype": dtype, "shape": [1], "names": None}
 
     data_path = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
