@@ -97,7 +97,8 @@ def main() -> int:
             clients = args.clients[0]
             rss = []
             for minute in range(int(np.ceil(args.soak_minutes))):
-                r = run_clients(server.address, clients, 60.0, f"soak{minute}")
+                # the same robots every minute, each starting a new episode (reset): a fleet at work
+                r = run_clients(server.address, clients, 60.0, "soak")
                 rss.append(rss_mb(server.proc.pid))
                 lat = np.asarray(r["latencies"])
                 print(f"minute {minute + 1}: {r['rps']:.1f} req/s, p50 {np.median(lat):.1f} ms, "

@@ -1,0 +1,308 @@
+"""Training samples from LeRobot datasets, and the normalization statistics they need.
+
+One sample is one frame τ of one episode (see docs/training.md for the full layout):
+
+    images          (C, 3, S, S) float32 in [-1, 1], one per config camera (zeros + mask False if absent)
+    tokens, token_mask   pi0.5 prompt "Task: ..., State: <256-bin state>;\\nAction: " (Preprocessor.tokens)
+    actions         (H, 32) the next H absolute actions a_τ..a_{τ+H-1} made chunk-relative to state_τ
+                    (kinematics.relative.to_relative), then quantile-normalized
+    action_is_pad   (H,) True where τ+k is past the episode end (the chunk repeats the last action there)
+    tactile         (V, 3, St, St) contact difference tac_τ − tac_0 in [-2, 2]; tactile_mask (V,)
+    tactile_future  (V, 3, St, St) tac_{τ+F} − tac_τ (F = future_offset, index clamped at the episode end)
+    future_valid    True when τ+F lies inside the episode (Stage 1 drops clamped rows)
+    recon_target    (8, 8) coarse future contact-change field, see `contact_change_field`
+
+Decoding video is by far the slowest step, so every camera/tactile stream of an episode is decoded
+once, resized (with padding) to the model's input size and kept as uint8 (T, S, S, 3): in memory, or
+as .npy files under a cache directory that later runs (and DataLoader workers, DDP ranks) memory-map.
+The cache folder name is a fingerprint of the dataset's files (paths, sizes, mtimes), so editing the
+dataset in place never serves stale frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from client.dataset import DatasetError, LeRobotDataset, open_dataset
+from kinematics.relative import check_convention, to_relative
+from model.preprocess import NormStats, Preprocessor, resize_with_pad
+
+RECON_MODES = ("magnitude", "signed")
+
+
+# ------------------------------------------------------------------------------ frame cache
+def dataset_fingerprint(root: str | Path) -> str:
+    """Hash of every file's relative path, size and mtime under meta/, data/, videos/ and images/."""
+    root = Path(root)
+    h = hashlib.sha1()
+    for sub in ("meta", "data", "videos", "images"):
+        for path in sorted((root / sub).rglob("*")):
+            if path.is_file():
+                st = path.stat()
+                h.update(f"{path.relative_to(root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+class FrameCache:
+    """Decoded, resized uint8 frames per (episode, stream): in memory, or as .npy files on disk."""
+
+    def __init__(self, dataset: LeRobotDataset, directory: str | Path | None = None):
+        self.dataset = dataset
+        self.directory = None
+        if directory is not None:
+            self.directory = Path(directory) / f"{dataset.root.name}-{dataset_fingerprint(dataset.root)}"
+            self.directory.mkdir(parents=True, exist_ok=True)
+        self._memory: dict[tuple[int, str, int], np.ndarray] = {}
+
+    def _path(self, episode: int, name: str, size: int) -> Path:
+        return self.directory / f"ep{episode:06d}_{name}_{size}.npy"
+
+    def has(self, episode: int, names: Sequence[tuple[str, int]]) -> bool:
+        if self.directory is None:
+            return all((episode, n, s) in self._memory for n, s in names)
+        return all(self._path(episode, n, s).is_file() for n, s in names)
+
+    def decode(self, episode: int, names: Sequence[tuple[str, int]]) -> None:
+        """Decode every requested stream of an episode in one sequential pass (fast: no seeking).
+
+        `names` are (camera or tactile view, size) pairs of the dataset's feature map.
+        """
+        ep = self.dataset.episode(episode)
+        out: dict[tuple[str, int], np.ndarray] = {
+            (n, s): np.zeros((ep.length, s, s, 3), np.uint8) for n, s in names}
+        for i, frame in enumerate(ep.frames()):
+            images = {**frame["cameras"], **frame["tactile"]}
+            for n, s in names:
+                out[(n, s)][i] = resize_with_pad(images[n], s)
+        for (n, s), array in out.items():
+            if self.directory is None:
+                self._memory[(episode, n, s)] = array
+            else:  # write then rename: concurrent ranks never see half a file
+                path = self._path(episode, n, s)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
+                np.save(tmp, array)
+                os.replace(tmp, path)
+
+    def get(self, episode: int, name: str, size: int) -> np.ndarray:
+        """(T, size, size, 3) uint8 (memory-mapped when cached on disk)."""
+        if self.directory is None:
+            return self._memory[(episode, name, size)]
+        return np.load(self._path(episode, name, size), mmap_mode="r")
+
+
+# ------------------------------------------------------------------------------ chunks and stats
+def chunk_indices(t: int, length: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices of the chunk starting at t (clamped to the last frame) and its padding mask."""
+    steps = t + np.arange(horizon)
+    return np.minimum(steps, length - 1), steps >= length
+
+
+def relative_chunk(actions: np.ndarray, state: np.ndarray, t: int, horizon: int,
+                   convention: str) -> tuple[np.ndarray, np.ndarray]:
+    """Absolute actions (T, 32) of an episode -> chunk-relative (H, 32) chunk at frame t, is_pad (H,)."""
+    idx, is_pad = chunk_indices(t, len(actions), horizon)
+    return to_relative(actions[idx], state[t], convention).astype(np.float32), is_pad
+
+
+def used_dims(*arrays: np.ndarray) -> int:
+    """1 + the last container dim that is ever non-zero: 10 for single-arm, 20 for dual-arm data.
+
+    Statistics cover only these dims, so the always-zero rest of the 32-d container passes
+    normalization unchanged and stays a zero target (the paper's unmasked 32-d objective).
+    """
+    nonzero = np.zeros(arrays[0].shape[-1], bool)
+    for a in arrays:
+        nonzero |= np.any(a.reshape(-1, a.shape[-1]) != 0, axis=0)
+    where = np.flatnonzero(nonzero)
+    return int(where[-1]) + 1 if where.size else 1
+
+
+def stats_of(values: np.ndarray) -> NormStats:
+    """Per-dim mean/std/q01/q99 of (N, D) values (exact quantiles)."""
+    values = np.asarray(values, np.float64)
+    return NormStats(q01=np.quantile(values, 0.01, axis=0), q99=np.quantile(values, 0.99, axis=0),
+                     mean=values.mean(axis=0), std=values.std(axis=0))
+
+
+def compute_norm_stats(dataset: LeRobotDataset | str | Path, horizon: int, convention: str = "world_delta",
+                       episodes: Sequence[int] | None = None, max_frames: int | None = None,
+                       seed: int = 0) -> dict[str, NormStats]:
+    """{"state", "actions"} statistics, actions taken in the chunk-relative representation.
+
+    Every chunk start τ contributes its H relative actions (padding steps excluded) and its state.
+    `max_frames` subsamples chunk starts (seeded) to bound memory on large datasets.
+    """
+    check_convention(convention)
+    ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
+    episodes = list(ds.episodes if episodes is None else episodes)
+    numeric = [_episode_numeric(ds, e) for e in episodes]
+    starts = [(k, t) for k, (state, _) in enumerate(numeric) for t in range(len(state))]
+    if max_frames is not None and len(starts) > max_frames:
+        pick = np.random.default_rng(seed).choice(len(starts), max_frames, replace=False)
+        starts = [starts[i] for i in sorted(pick)]
+    states = np.concatenate([s for s, _ in numeric])
+    rel = []
+    for k, t in starts:
+        state, actions = numeric[k]
+        chunk, is_pad = relative_chunk(actions, state, t, horizon, convention)
+        rel.append(chunk[~is_pad])
+    rel = np.concatenate(rel)
+    n = used_dims(states, np.concatenate([a for _, a in numeric]))
+    return {"state": stats_of(states[:, :n]), "actions": stats_of(rel[:, :n])}
+
+
+def _episode_numeric(ds: LeRobotDataset, index: int) -> tuple[np.ndarray, np.ndarray]:
+    ep = ds.episode(index)
+    if ep.state is None or ep.actions is None:
+        raise DatasetError(f"{ds.root}: episode {index} lacks a state or action column "
+                           f"(feature map state={ds.feature_map.state!r}, action={ds.feature_map.action!r})")
+    return ep.state.reshape(ep.length, -1), ep.actions.reshape(ep.length, -1)
+
+
+# ------------------------------------------------------------------------------ recon target
+def contact_change_field(future: np.ndarray, mask: np.ndarray, size: int = 8,
+                         mode: str = "magnitude") -> np.ndarray:
+    """The Stage-1 reconstruction target D̄: a (size, size) coarse future contact-change field.
+
+    future (V, 3, S, S) = tac_{τ+F} − tac_τ per view (model input scale, in [-2, 2]); mask (V,).
+    Per pixel the change is reduced over the 3 channels — mean |Δ| ("magnitude", in [0, 2]) or mean Δ
+    ("signed", the reference implementation's grayscale field) — then averaged over the present
+    views and area-averaged (adaptive average pooling) down to size x size. No present view: zeros.
+    """
+    if mode not in RECON_MODES:
+        raise ValueError(f"recon mode: expected one of {RECON_MODES}, got {mode!r}")
+    if not mask.any():
+        return np.zeros((size, size), np.float32)
+    views = future[mask]
+    per_pixel = np.abs(views).mean(axis=1) if mode == "magnitude" else views.mean(axis=1)  # (V', S, S)
+    field = torch.from_numpy(np.ascontiguousarray(per_pixel.mean(axis=0)))[None, None]
+    return F.adaptive_avg_pool2d(field, size)[0, 0].numpy().astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ dataset
+@dataclass
+class _Episode:
+    index: int
+    length: int
+    state: np.ndarray  # (T, 32)
+    actions: np.ndarray  # (T, 32) absolute
+    tasks: list[str]  # per frame
+
+
+class TrainingData(torch.utils.data.Dataset):
+    """Frames of a LeRobot dataset as training samples (a dict of numpy arrays per frame).
+
+    `pre` supplies the image/tactile preprocessing, the prompt tokenizer and the robot's
+    normalization statistics (which must already hold `robot`). Camera and tactile streams are
+    decoded up front into the frame cache (`cache_dir` None: in memory).
+    """
+
+    def __init__(self, dataset: LeRobotDataset | str | Path, pre: Preprocessor, robot: str, *,
+                 convention: str = "world_delta", episodes: Sequence[int] | None = None,
+                 tactile: bool = True, future: bool = False, future_offset: int | None = None,
+                 recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
+                 progress: bool = False):
+        self.ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
+        self.pre = pre
+        self.cfg = pre.cfg
+        self.robot = robot
+        self.stats = pre.stats(robot)
+        if self.stats is None:
+            raise ValueError(f"TrainingData: the preprocessor has no normalization stats for robot {robot!r}")
+        self.convention = check_convention(convention)
+        self.horizon = self.cfg.action_horizon
+        self.tactile = tactile and self.cfg.tactile.enabled
+        self.future = future and self.tactile
+        self.future_offset = self.horizon if future_offset is None else int(future_offset)
+        if self.future_offset < 1:
+            raise ValueError(f"future_offset: expected >= 1, got {self.future_offset}")
+        if recon_mode not in RECON_MODES:
+            raise ValueError(f"recon mode: expected one of {RECON_MODES}, got {recon_mode!r}")
+        self.recon_mode = recon_mode
+        fmap = self.ds.feature_map
+        self.cameras = [c for c in self.cfg.cameras if c in fmap.cameras]
+        self.views = [v for v in self.cfg.tactile_views if v in fmap.tactile] if self.tactile else []
+        self.camera_size = self.cfg.vision.image_size
+        self.tactile_size = self.cfg.tactile.encoder.image_size
+        self.streams = ([(c, self.camera_size) for c in self.cameras]
+                        + [(v, self.tactile_size) for v in self.views])
+        self.cache = FrameCache(self.ds, cache_dir)
+        self.episodes = [self._load_episode(e) for e in (self.ds.episodes if episodes is None else episodes)]
+        self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
+        if decode:
+            self.prepare(progress)
+
+    def _load_episode(self, index: int) -> _Episode:
+        state, actions = _episode_numeric(self.ds, index)
+        ep = self.ds.episode(index)
+        tasks = [self.ds.tasks.get(int(i), ep.task) for i in ep.task_indices]
+        return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks)
+
+    def prepare(self, progress: bool = False) -> None:
+        """Decode every episode that the cache lacks (call on one process first under DDP)."""
+        todo = [ep.index for ep in self.episodes if not self.cache.has(ep.index, self.streams)]
+        for index in tqdm(todo, desc="decoding episodes", disable=not progress or not todo):
+            self.cache.decode(index, self.streams)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _tactile(self, ep: _Episode, t: int) -> np.ndarray:
+        s = self.tactile_size
+        out = np.zeros((len(self.cfg.tactile_views), 3, s, s), np.float32)
+        for view in self.views:
+            out[self.cfg.tactile_views.index(view)] = self.pre.tactile(self.cache.get(ep.index, view, s)[t])
+        return out
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        k, t = self.index[i]
+        ep = self.episodes[k]
+        cfg = self.cfg
+        s = self.camera_size
+        images = np.zeros((len(cfg.cameras), 3, s, s), np.float32)
+        image_masks = np.zeros(len(cfg.cameras), bool)
+        for cam in self.cameras:
+            c = cfg.cameras.index(cam)
+            images[c] = self.pre.camera(self.cache.get(ep.index, cam, s)[t])
+            image_masks[c] = True
+        state = ep.state[t]
+        tokens, token_mask = self.pre.tokens(ep.tasks[t], state, self.robot)
+        chunk, is_pad = relative_chunk(ep.actions, ep.state, t, self.horizon, self.convention)
+        sample = {
+            "images": images, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask,
+            "state": state, "actions": self.stats["actions"].normalize(chunk).astype(np.float32),
+            "action_is_pad": is_pad, "episode": np.int64(ep.index), "frame": np.int64(t),
+        }
+        if self.tactile:
+            mask = np.array([v in self.views for v in cfg.tactile_views], bool)
+            current = self._tactile(ep, t)
+            sample["tactile"] = current - self._tactile(ep, 0)
+            sample["tactile_mask"] = mask
+            if self.future:
+                tf = min(t + self.future_offset, ep.length - 1)
+                future = self._tactile(ep, tf) - current
+                sample["tactile_future"] = future
+                sample["future_valid"] = np.bool_(t + self.future_offset <= ep.length - 1 and mask.any())
+                sample["recon_target"] = contact_change_field(future, mask, cfg.tactile.recon_field,
+                                                              self.recon_mode)
+        return sample
+
+
+def split_episodes(episodes: Sequence[int], holdout: float) -> tuple[list[int], list[int]]:
+    """(train, held-out): the last round(holdout * N) episodes are held out (at least one if holdout > 0)."""
+    episodes = list(episodes)
+    if holdout <= 0:
+        return episodes, []
+    n = max(1, round(holdout * len(episodes)))
+    if n >= len(episodes):
+        raise ValueError(f"holdout {holdout}: would hold out all {len(episodes)} episodes")
+    return episodes[:-n], episodes[-n:]

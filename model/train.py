@@ -1,0 +1,656 @@
+"""Training: the paper's three-stage latent-tactile recipe (and the free-latent variant) on LeRobot data.
+
+    stage 1     only the tactile predictor, tactile_proj and the reconstruction head train:
+                symmetric InfoNCE between h(z) and h(z*) + λ_rec · L1 of the coarse contact-change field
+    stage 2     only z_proj and the action expert train; the prefix is hidden from the expert's suffix
+                queries, so the action loss must go through z
+    stage 3     everything but the frozen DINOv2 backbone trains on the action loss, prefix visible
+    free        one joint stage like 3 (no Stage-1 terms, no masking), usually from a fresh pathway
+
+The action loss is openpi's flow matching: x_t = t·noise + (1−t)·actions, target u = noise − actions,
+t ~ Beta(1.5, 1)·0.999 + 0.001, MSE over the (H, 32) chunk with padded steps masked out.
+
+    n0-train --data DATASET --out DIR --stage 1|2|3|free --init PRESET_OR_DIR --steps N ...
+    n0-stats --data DATASET --out DIR            (normalization statistics only)
+    torchrun --nproc_per_node=N -m model.train ...  (DDP; see docs/training.md)
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import Tensor, nn
+from tqdm import tqdm
+
+import model as n0
+from client.dataset import open_dataset
+from model.checkpoint import SafetensorsFile, build_model
+from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
+from model.data import TrainingData, compute_norm_stats, split_episodes
+from model.dinov2 import hub_to_hf_keys
+from model.n0vtla import N0VTLA, Prefix
+from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
+from model.tactile import TactileReconHead, pool_tokens
+
+STAGES = ("1", "2", "3", "free")
+LOG_FILE = "train_log.jsonl"
+
+# Parameter-name prefixes that train in each stage; the DINOv2 backbone is never among them.
+STAGE1_TRAINABLE = ("tactile_predictor.", "tactile_encoder.tactile_proj.", "tactile_recon_head.")
+# The action expert = the Gemma expert stack with its flow-matching input/output and time projections.
+EXPERT = ("expert.", "action_in_proj.", "action_out_proj.", "time_mlp_in.", "time_mlp_out.")
+STAGE2_TRAINABLE = ("z_proj.", "z_gate", *EXPERT)
+FROZEN_ALWAYS = ("tactile_encoder.backbone.",)
+
+
+# ===================================================================================== stages
+def is_trainable(name: str, stage: str) -> bool:
+    """Whether parameter `name` trains in `stage`."""
+    if stage not in STAGES:
+        raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+    if name.startswith(FROZEN_ALWAYS):
+        return False
+    if stage == "1":
+        return name.startswith(STAGE1_TRAINABLE)
+    if stage == "2":
+        return name.startswith(STAGE2_TRAINABLE)
+    return not name.startswith("tactile_recon_head.")  # 3 / free: no loss reaches the Stage-1 head
+
+
+def set_stage(model: N0VTLA, stage: str) -> list[str]:
+    """Set requires_grad for `stage`; returns the trainable parameter names."""
+    names = []
+    for name, p in model.named_parameters():
+        p.requires_grad_(is_trainable(name, stage))
+        if p.requires_grad:
+            names.append(name)
+    if not names:
+        raise ValueError(f"stage {stage}: no trainable parameters in this model")
+    return names
+
+
+def _load_backbone(model: N0VTLA, path: str | Path) -> None:
+    """DINOv2 weights (HF or torch-hub names) into the tactile encoder's frozen backbone."""
+    with SafetensorsFile(path) as f:
+        names = f.keys()
+        state = {k: f.read(k) for k in names}
+    if any(k in ("cls_token", "pos_embed") or k.startswith("blocks.") for k in state):
+        state = hub_to_hf_keys(state)
+    backbone = model.tactile_encoder.backbone
+    backbone.load_state_dict({k: v.to(backbone.embeddings.cls_token.dtype) for k, v in state.items()})
+    model.tactile_encoder.clear_cache()
+
+
+def _graft_tactile(base: N0VTLA, device: str, seed: int) -> N0VTLA:
+    """A fresh tactile pathway grafted onto a checkpoint trained without one (the paper's setting)."""
+    cfg = base.config
+    cfg.tactile.enabled = True
+    model = build_model(cfg, device=device, dtype=torch.float32, seed=seed, deploy=base.deploy)
+    missing, unexpected = model.load_state_dict(base.state_dict(), strict=False)
+    new = ("tactile_", "z_proj.", "z_gate")
+    if unexpected or any(not k.startswith(new) for k in missing):
+        raise ValueError(f"grafting a tactile pathway: unexpected {unexpected}, missing "
+                         f"{[k for k in missing if not k.startswith(new)]}")
+    model.checkpoint_dir = base.checkpoint_dir
+    return model
+
+
+def build_for_stage(init: str | Path | ModelConfig, stage: str, *, tactile: bool = True,
+                    device: str = "cpu", seed: int = 0,
+                    tactile_backbone: str | Path | None = None) -> N0VTLA:
+    """The model a stage starts from, in fp32, train mode, requires_grad set for the stage.
+
+    `init`: a preset or ModelConfig (random init) or a checkpoint dir. Stage 1 adds a reconstruction
+    head if there is none; the other stages drop it (Stage-1-only, never served). A checkpoint
+    without a tactile pathway gets a freshly initialized one when the stage trains it.
+    """
+    if stage not in STAGES:
+        raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+    if isinstance(init, ModelConfig) or (isinstance(init, str) and init in PRESETS):
+        cfg = copy.deepcopy(init) if isinstance(init, ModelConfig) else preset(init)
+        cfg.tactile.enabled = tactile
+        cfg.tactile.recon_head = stage == "1" and tactile
+        model = build_model(cfg, device=device, dtype=torch.float32, seed=seed)
+    else:
+        model = n0.load(init, device=device, dtype=torch.float32)
+        if tactile and not model.tactile_enabled:
+            if stage == "2":
+                raise ValueError(f"stage 2 needs a tactile pathway trained in stage 1; {init} has none")
+            model = _graft_tactile(model, device, seed)
+        elif not tactile and model.tactile_enabled:
+            raise ValueError(f"--tactile off: {init} has a tactile pathway; start from a preset or a "
+                             "checkpoint trained without one")
+    if stage in ("1", "2") and not model.tactile_enabled:
+        raise ValueError(f"stage {stage} trains the tactile pathway; it needs --tactile on")
+    if tactile_backbone is not None and model.tactile_enabled:
+        _load_backbone(model, tactile_backbone)
+    tac = model.config.tactile
+    if stage == "1" and model.tactile_recon_head is None:
+        tac.recon_head = True
+        model.tactile_recon_head = TactileReconHead(tac, model.config.llm.width).to(device)
+    elif stage != "1" and model.tactile_enabled and model.tactile_recon_head is not None:
+        tac.recon_head = False
+        model.tactile_recon_head = None
+    set_stage(model, stage)
+    return model.train()
+
+
+# ===================================================================================== losses
+def sample_time(batch: int, device: torch.device | str) -> Tensor:
+    """t ~ Beta(1.5, 1) · 0.999 + 0.001 (openpi): more weight near t = 1 (noise)."""
+    beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0)).sample((batch,))
+    return (beta * 0.999 + 0.001).to(device=device, dtype=torch.float32)
+
+
+def flow_matching_loss(velocity: Tensor, noise: Tensor, actions: Tensor,
+                       is_pad: Tensor | None = None) -> Tensor:
+    """MSE of v against u = noise − actions over (B, H, D), padded chunk steps excluded."""
+    err = (velocity.float() - (noise - actions).float()).square()
+    if is_pad is None:
+        return err.mean()
+    keep = (~is_pad).to(err.dtype)[..., None]
+    return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
+
+
+def _gather(x: Tensor, differentiable: bool) -> Tensor:
+    """Concatenate x over DDP ranks (with gradients flowing back to each rank's part when asked)."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return x
+    if differentiable:  # backward sums each rank's gradient: the exact gradient of the global loss
+        from torch.distributed.nn.functional import all_gather
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            return torch.cat(all_gather(x.contiguous()), dim=0)
+    parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
+    dist.all_gather(parts, x.contiguous())
+    return torch.cat(parts, dim=0)
+
+
+def info_nce(z: Tensor, z_star: Tensor, temperature: float = 0.07, valid: Tensor | None = None) -> Tensor:
+    """Symmetric InfoNCE between h(z) and h(z*), h = mean over tokens then l2-normalize (paper Eq. 3-4).
+
+    z (B, n, D) and z* (B, m, D) may have different token counts. logits s_ij / temperature; the
+    paper's equation is temperature 1, the reference implementation trains with 0.07. Rows with
+    valid False are dropped (before the softmax, so they are not negatives either); under DDP the
+    pool is the global batch. Fewer than two valid rows: a zero loss that keeps the graph.
+    """
+    if not math.isfinite(temperature) or temperature <= 0:
+        raise ValueError(f"temperature: expected a positive number, got {temperature}")
+    hz = F.normalize(pool_tokens(z.float()), dim=-1)
+    hs = F.normalize(pool_tokens(z_star.float()), dim=-1).detach()
+    if valid is None:
+        valid = torch.ones(hz.shape[0], dtype=torch.bool, device=hz.device)
+    hz, hs, valid = _gather(hz, True), _gather(hs, False), _gather(valid, False)
+    if int(valid.sum()) < 2:
+        return hz.sum() * 0.0
+    logits = hz[valid] @ hs[valid].T / temperature
+    labels = torch.arange(logits.shape[0], device=logits.device)
+    return 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
+
+
+def recon_l1(pred: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Mean absolute error of the (B, f, f) predicted field over the valid rows."""
+    err = (pred.float() - target.float()).abs().flatten(1).mean(dim=1)
+    if valid is None:
+        return err.mean()
+    keep = valid.to(err.dtype)
+    return (err * keep).sum() / keep.sum().clamp(min=1.0)
+
+
+# ===================================================================================== forward
+def to_device(batch: dict[str, Any], device: torch.device | str) -> dict[str, Tensor]:
+    return {k: torch.as_tensor(v).to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def prefix_of(model: N0VTLA, batch: dict[str, Tensor]) -> Prefix:
+    images = list(batch["images"].unbind(1))
+    masks = list(batch["image_masks"].unbind(1))
+    return model.prefix_forward(images, masks, batch["tokens"], batch["token_mask"])
+
+
+def latent_of(model: N0VTLA, prefix: Prefix, batch: dict[str, Tensor]) -> Tensor | None:
+    if not model.tactile_enabled:
+        return None
+    return model.latent_forward(prefix, batch.get("tactile"), batch.get("tactile_mask"))
+
+
+def _view_mean(model: N0VTLA, diffs: Tensor, mask: Tensor) -> Tensor:
+    """Mean over the present views of f_enc(diff): (B, V, 3, S, S), (B, V) -> (B, 10, D)."""
+    b, v = mask.shape
+    enc = model.tactile_encoder
+    tokens = torch.zeros(b, v, enc.tokens_per_view, model.config.llm.width, device=diffs.device)
+    if bool(mask.any()):
+        tokens[mask] = enc(diffs[mask].to(enc.tactile_proj.weight.dtype)).float()
+    weights = mask.float()[:, :, None, None]
+    return (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
+
+
+@torch.no_grad()
+def future_target(model: N0VTLA, batch: dict[str, Tensor]) -> Tensor:
+    """z* = mean over present views of f_enc(tac_{τ+H} − tac_τ) (paper Eq. 2), detached (B, 10, D)."""
+    return _view_mean(model, batch["tactile_future"], batch["tactile_mask"])
+
+
+@dataclass
+class LossSettings:
+    temperature: float = 0.07  # InfoNCE temperature (reference implementation; the paper's Eq. is 1)
+    lambda_rec: float = 0.5  # weight of the L1 reconstruction term (reference implementation)
+
+
+def stage1_loss(model: N0VTLA, batch: dict[str, Tensor], settings: LossSettings) -> tuple[Tensor, dict]:
+    """L_1 = InfoNCE(h(z), h(z*)) + λ_rec · L1(r(z), D̄); the base policy runs without gradients."""
+    with torch.no_grad():
+        prefix = prefix_of(model, batch)
+    z = latent_of(model, prefix, batch)
+    z_star = future_target(model, batch)
+    valid = batch["future_valid"]
+    nce = info_nce(z, z_star, settings.temperature, valid)
+    rec = recon_l1(model.tactile_recon_head(z), batch["recon_target"], valid)
+    loss = nce + settings.lambda_rec * rec
+    parts = {"nce": float(nce.detach()), "recon": float(rec.detach()), "valid": float(valid.float().mean())}
+    return loss, parts
+
+
+def action_loss(model: N0VTLA, batch: dict[str, Tensor], stage: str, noise: Tensor | None = None,
+                t: Tensor | None = None) -> tuple[Tensor, dict]:
+    """Flow-matching loss; Stage 2 hides the prefix from the suffix and computes prefix and z without
+    gradients (nothing upstream of z_proj trains there)."""
+    upstream_grad = stage != "2"
+    with torch.set_grad_enabled(upstream_grad and torch.is_grad_enabled()):
+        prefix = prefix_of(model, batch)
+        z = latent_of(model, prefix, batch)
+    actions = batch["actions"].float()
+    noise = torch.randn_like(actions) if noise is None else noise
+    t = sample_time(actions.shape[0], actions.device) if t is None else t
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+    v = model.action_velocity(prefix, z, x_t, t, hide_prefix=stage == "2")
+    loss = flow_matching_loss(v, noise, actions, batch.get("action_is_pad"))
+    return loss, {}
+
+
+class TrainStep(nn.Module):
+    """loss(batch) for one stage, as a module so DDP can wrap it and synchronize its gradients."""
+
+    def __init__(self, model: N0VTLA, stage: str, settings: LossSettings):
+        super().__init__()
+        self.model = model
+        self.stage = stage
+        self.settings = settings
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        if self.stage == "1":
+            return stage1_loss(self.model, batch, self.settings)
+        return action_loss(self.model, batch, self.stage)
+
+
+# ===================================================================================== evaluation
+def retrieval_top1(queries: Tensor, targets: Tensor, pool_size: int, seed: int = 0) -> float:
+    """Top-1 accuracy of matching each query to its own target by cosine similarity, within random
+    pools of `pool_size` (queries[i] belongs to targets[i]); chance is 1 / pool_size."""
+    n = queries.shape[0]
+    if pool_size < 2 or n < pool_size:
+        raise ValueError(f"retrieval: need pool_size >= 2 and at least pool_size samples, got "
+                         f"pool_size {pool_size}, {n} samples")
+    q = F.normalize(queries.float(), dim=-1)
+    k = F.normalize(targets.float(), dim=-1)
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    hits = []
+    for start in range(0, n - pool_size + 1, pool_size):
+        idx = order[start:start + pool_size]
+        sims = q[idx] @ k[idx].T
+        hits.append((sims.argmax(dim=1) == torch.arange(pool_size)).float())
+    return float(torch.cat(hits).mean())
+
+
+@torch.no_grad()
+def stage1_retrieval(model: N0VTLA, data: TrainingData, pool_size: int = 32, batch_size: int = 16,
+                     seed: int = 0, device: str = "cpu") -> dict[str, float]:
+    """Held-out retrieval (paper: 92.3% predictor vs 57% current encoding vs 3.2% chance).
+
+    Pooled z (the predictor) and pooled g (the current tactile encoding alone, masked mean over
+    its tokens) each rank the pooled future targets z*; rows whose future is clamped are skipped.
+    """
+    was_training = model.training
+    model.eval()
+    zs, gs, ts = [], [], []
+    loader = torch.utils.data.DataLoader(data, batch_size=batch_size, shuffle=False)
+    for raw in loader:
+        batch = to_device(raw, device)
+        valid = batch["future_valid"]
+        if not bool(valid.any()):
+            continue
+        prefix = prefix_of(model, batch)
+        z = latent_of(model, prefix, batch)
+        g, g_mask = model.encode_tactile(valid.shape[0], batch["tactile"], batch["tactile_mask"], None)
+        w = g_mask.float()[..., None]
+        g_pooled = (g.float() * w).sum(1) / w.sum(1).clamp(min=1.0)
+        zs.append(pool_tokens(z.float())[valid].cpu())
+        gs.append(g_pooled[valid].cpu())
+        ts.append(pool_tokens(future_target(model, batch))[valid].cpu())
+    model.train(was_training)
+    if not zs:
+        raise ValueError("retrieval: no held-out sample has an unclamped future target")
+    z, g, t = torch.cat(zs), torch.cat(gs), torch.cat(ts)
+    return {"pool_size": pool_size, "samples": int(z.shape[0]), "chance": 1.0 / pool_size,
+            "top1_predictor": retrieval_top1(z, t, pool_size, seed),
+            "top1_current_encoding": retrieval_top1(g, t, pool_size, seed)}
+
+
+# ===================================================================================== loop
+@dataclass
+class TrainConfig:
+    data: str
+    out: str
+    stage: str = "3"
+    init: str | ModelConfig = "tiny"  # preset, checkpoint dir, or a ModelConfig (random init)
+    steps: int = 1000
+    batch_size: int = 8
+    lr: float = 2.5e-5  # openpi's fine-tuning peak; from-scratch small models want ~3e-4
+    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
+    warmup: int = 100
+    weight_decay: float = 1e-10  # openpi
+    betas: tuple[float, float] = (0.9, 0.95)
+    grad_clip: float = 1.0
+    tactile: bool = True
+    tactile_backbone: str | None = None
+    robot: str | None = None
+    convention: str | None = None  # None: the init checkpoint's, else world_delta
+    future_offset: int | None = None  # None: the action horizon (paper H = 50)
+    temperature: float = 0.07
+    lambda_rec: float = 0.5
+    recon_mode: str = "magnitude"
+    holdout: float = 0.0
+    cache_dir: str | None = None
+    workers: int = 0
+    log_every: int = 10
+    save_every: int = 0
+    bf16: str = "auto"  # auto = on CUDA
+    device: str = "auto"
+    seed: int = 0
+    max_stats_frames: int | None = 200_000
+    eval_retrieval: bool = False
+    pool_size: int = 32
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warmup to cfg.lr, then cosine decay to cfg.lr * min_lr_ratio at cfg.steps."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
+    floor = cfg.lr * cfg.min_lr_ratio
+    return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _distributed() -> tuple[int, int, int]:
+    """(rank, local_rank, world_size); initializes the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def _barrier() -> None:
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def _device(cfg: TrainConfig, local_rank: int) -> str:
+    if cfg.device != "auto":
+        return cfg.device
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+        return f"cuda:{local_rank}"
+    return "cpu"
+
+
+def dataset_robot(dataset_root: str | Path, robot: str | None = None) -> str:
+    """The asset id the stats are filed under: given, else info.json robot_type, else the folder name."""
+    if robot:
+        return robot
+    ds = open_dataset(dataset_root)
+    return str(ds.info.get("robot_type") or ds.root.name)
+
+
+def write_stats(dataset_root: str | Path, out: str | Path, horizon: int, convention: str,
+                robot: str | None = None, max_frames: int | None = None,
+                episodes: list[int] | None = None) -> tuple[str, dict[str, NormStats], Path]:
+    """Compute chunk-relative statistics and write <out>/assets/<robot>/norm_stats.json."""
+    robot = dataset_robot(dataset_root, robot)
+    stats = compute_norm_stats(dataset_root, horizon, convention, episodes=episodes, max_frames=max_frames)
+    return robot, stats, save_norm_stats(out, robot, stats)
+
+
+def _tokenizer_for(model: N0VTLA) -> PromptTokenizer:
+    return Preprocessor.from_checkpoint(model.checkpoint_dir, model.config, model.deploy).tokenizer
+
+
+def _batches(loader: torch.utils.data.DataLoader, sampler: Any) -> Iterator[dict]:
+    epoch = 0
+    while True:
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+def save_checkpoint(model: N0VTLA, directory: str | Path, tokenizer: PromptTokenizer, robot: str,
+                    stats: dict[str, NormStats]) -> None:
+    n0.save(model, directory, tokenizer_path=tokenizer.path, norm_stats={robot: stats})
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Run one stage; returns the output checkpoint directory (also written every save_every steps
+    to <out>/checkpoints/step_NNNNNN)."""
+    rank, local_rank, world = _distributed()
+    main = rank == 0
+    device = _device(cfg, local_rank)
+    torch.manual_seed(cfg.seed + rank)
+    np.random.seed(cfg.seed + rank)
+    out = Path(cfg.out)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+
+    model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
+                            tactile_backbone=cfg.tactile_backbone)
+    convention = cfg.convention or model.deploy.action_convention
+    robot = dataset_robot(cfg.data, cfg.robot)
+    ds = open_dataset(cfg.data)
+    train_eps, held_eps = split_episodes(ds.episodes, cfg.holdout)
+    stats = compute_norm_stats(ds, model.config.action_horizon, convention, episodes=train_eps,
+                               max_frames=cfg.max_stats_frames, seed=cfg.seed)
+    model.deploy = DeployConfig(
+        action_convention=convention, advantage_tag=model.deploy.advantage_tag, default_robot=robot,
+        robots={robot: {"dataset": ds.root.name, "fps": ds.fps, "dims": stats["actions"].dim,
+                        "horizon": model.config.action_horizon}})
+    tokenizer = _tokenizer_for(model)
+    pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
+
+    def dataset(episodes: list[int], future: bool) -> TrainingData:
+        return TrainingData(ds, pre, robot, convention=convention, episodes=episodes, tactile=cfg.tactile,
+                            future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
+                            cache_dir=cfg.cache_dir, decode=False)
+
+    data = dataset(train_eps, future=cfg.stage == "1")
+    # Decode once: rank 0 fills the disk cache, the others then read it (in memory: each its own).
+    if main or cfg.cache_dir is None:
+        data.prepare(progress=main)
+    _barrier()
+    data.prepare()
+    if len(data) < cfg.batch_size * world:
+        raise ValueError(f"dataset has {len(data)} frames, fewer than one global batch "
+                         f"({cfg.batch_size} x {world})")
+    if world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(data, shuffle=True, seed=cfg.seed)
+    else:
+        sampler = torch.utils.data.RandomSampler(data, generator=torch.Generator().manual_seed(cfg.seed))
+    loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
+                                         num_workers=cfg.workers, pin_memory=device.startswith("cuda"),
+                                         persistent_workers=cfg.workers > 0)
+
+    step_module: nn.Module = TrainStep(model, cfg.stage, LossSettings(cfg.temperature, cfg.lambda_rec))
+    if world > 1:
+        step_module = nn.parallel.DistributedDataParallel(
+            step_module, device_ids=[local_rank] if device.startswith("cuda") else None)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+                                  eps=1e-8)
+    bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and device.startswith("cuda"))
+    n_params = sum(p.numel() for p in params)
+
+    log_file = (out / LOG_FILE).open("a") if main else None
+    if main:
+        print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {len(data)} frames "
+              f"({len(train_eps)} episodes), robot {robot!r}, convention {convention}, device {device}"
+              f"{' bf16' if bf16 else ''}, world {world}")
+    bar = tqdm(total=cfg.steps, disable=not main, desc=f"stage {cfg.stage}")
+    batches = _batches(loader, sampler)
+    window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
+    for step in range(cfg.steps):
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        batch = to_device(next(batches), device)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+            loss, parts = step_module(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+        optimizer.step()
+        window_loss += float(loss.detach())
+        window_n += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{window_loss / window_n:.4f}")
+        last = step + 1 == cfg.steps
+        if main and ((step + 1) % cfg.log_every == 0 or last):
+            elapsed = time.perf_counter() - window_start
+            record = {"step": step + 1, "loss": window_loss / window_n, "lr": lr_at(step, cfg),
+                      "grad_norm": grad_norm, "steps_per_s": window_n / elapsed,
+                      "samples_per_s": window_n * cfg.batch_size * world / elapsed, **parts}
+            log_file.write(json.dumps(record) + "\n")
+            log_file.flush()
+            window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
+        if main and cfg.save_every and (step + 1) % cfg.save_every == 0 and not last:
+            save_checkpoint(model, out / "checkpoints" / f"step_{step + 1:06d}", tokenizer, robot, stats)
+    bar.close()
+    if main:
+        save_checkpoint(model, out, tokenizer, robot, stats)
+        (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        if cfg.eval_retrieval:
+            held = dataset(held_eps or train_eps, future=True)
+            held.prepare()
+            result = stage1_retrieval(model, held, cfg.pool_size, device=device)
+            result["held_out"] = bool(held_eps)
+            (out / "retrieval.json").write_text(json.dumps(result, indent=2) + "\n")
+            print(json.dumps(result))
+        log_file.close()
+    _barrier()
+    return out
+
+
+# ===================================================================================== CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="n0-train",
+                                description="Train N0-VTLA (three-stage recipe or free-latent).")
+    p.add_argument("--data", required=True, help="LeRobot dataset root (v3.0 or v2.1)")
+    p.add_argument("--out", required=True, help="output checkpoint directory")
+    p.add_argument("--stage", choices=STAGES, default="3")
+    p.add_argument("--init", default="tiny", help=f"preset {sorted(PRESETS)} or checkpoint directory")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=8, help="per process")
+    p.add_argument("--lr", type=float, default=2.5e-5)
+    p.add_argument("--min-lr-ratio", type=float, default=0.1)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--weight-decay", type=float, default=1e-10)
+    p.add_argument("--grad-clip", type=float, default=1.0)
+    p.add_argument("--tactile", choices=("on", "off"), default="on")
+    p.add_argument("--tactile-backbone", default=None, help="DINOv2 safetensors for a fresh tactile pathway")
+    p.add_argument("--robot", default=None, help="asset id for the stats (default: info.json robot_type)")
+    p.add_argument("--convention", choices=("world_delta", "body"), default=None)
+    p.add_argument("--future-offset", type=int, default=None, help="z* horizon (default: action horizon)")
+    p.add_argument("--temperature", type=float, default=0.07)
+    p.add_argument("--lambda-rec", type=float, default=0.5)
+    p.add_argument("--recon", choices=("magnitude", "signed"), default="magnitude")
+    p.add_argument("--holdout", type=float, default=0.0, help="fraction of episodes held out (evaluation)")
+    p.add_argument("--cache-dir", default=None, help="decoded-frame cache (default: in memory)")
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--save-every", type=int, default=0)
+    p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-stats-frames", type=int, default=200_000)
+    p.add_argument("--stats-only", action="store_true", help="write assets/<robot>/norm_stats.json and exit")
+    p.add_argument("--eval-retrieval", action="store_true",
+                   help="after training, Stage-1 retrieval top-1 on the held-out episodes")
+    p.add_argument("--pool-size", type=int, default=32)
+    return p
+
+
+def _stats_only(args: argparse.Namespace) -> Path:
+    horizon = args.horizon if getattr(args, "horizon", None) else None
+    convention = args.convention
+    if horizon is None or convention is None:
+        if args.init in PRESETS:
+            horizon = horizon or preset(args.init).action_horizon
+            convention = convention or "world_delta"
+        else:
+            m_cfg, deploy = load_config_json(Path(args.init) / "config.json")
+            horizon = horizon or m_cfg.action_horizon
+            convention = convention or deploy.action_convention
+    train_eps = split_episodes(open_dataset(args.data).episodes, args.holdout)[0]
+    robot, stats, path = write_stats(args.data, args.out, horizon, convention, args.robot,
+                                     args.max_stats_frames, train_eps)
+    a = stats["actions"]
+    print(f"{path}: robot {robot!r}, {a.dim} dims, horizon {horizon}, {convention}; "
+          f"actions q01 {np.round(a.q01, 4).tolist()} q99 {np.round(a.q99, 4).tolist()}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    if args.stats_only:
+        _stats_only(args)
+        return
+    cfg = TrainConfig(
+        data=args.data, out=args.out, stage=args.stage, init=args.init, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
+        weight_decay=args.weight_decay, grad_clip=args.grad_clip, tactile=args.tactile == "on",
+        tactile_backbone=args.tactile_backbone, robot=args.robot, convention=args.convention,
+        future_offset=args.future_offset, temperature=args.temperature, lambda_rec=args.lambda_rec,
+        recon_mode=args.recon, holdout=args.holdout, cache_dir=args.cache_dir, workers=args.workers,
+        log_every=args.log_every, save_every=args.save_every, bf16=args.bf16, device=args.device,
+        seed=args.seed, max_stats_frames=args.max_stats_frames, eval_retrieval=args.eval_retrieval,
+        pool_size=args.pool_size)
+    train(cfg)
+
+
+def stats_main(argv: list[str] | None = None) -> None:
+    """n0-stats: chunk-relative normalization statistics only."""
+    p = argparse.ArgumentParser(prog="n0-stats", description="Write assets/<robot>/norm_stats.json "
+                                "(chunk-relative actions and state) for a LeRobot dataset.")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="checkpoint directory the assets/ folder goes into")
+    p.add_argument("--init", default="tiny", help="preset or checkpoint: horizon and convention default")
+    p.add_argument("--horizon", type=int, default=None)
+    p.add_argument("--convention", choices=("world_delta", "body"), default=None)
+    p.add_argument("--robot", default=None)
+    p.add_argument("--holdout", type=float, default=0.0)
+    p.add_argument("--max-stats-frames", type=int, default=200_000)
+    _stats_only(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

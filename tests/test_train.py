@@ -1,0 +1,322 @@
+"""Training: samples, stats, losses, stage parameter sets, Stage-2 masking, the loop, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import model as n0
+from client.dataset import open_dataset
+from kinematics.relative import to_relative
+from model.checkpoint import build_model
+from model.config import preset
+from model.data import TrainingData, compute_norm_stats, contact_change_field
+from model.preprocess import Preprocessor, PromptTokenizer, read_norm_stats_file
+from model.train import (
+    LossSettings,
+    TrainStep,
+    action_loss,
+    build_for_stage,
+    flow_matching_loss,
+    info_nce,
+    is_trainable,
+    latent_of,
+    main,
+    prefix_of,
+    recon_l1,
+    retrieval_top1,
+    stage1_loss,
+    stage1_retrieval,
+    stats_main,
+    to_device,
+)
+from tests.synthetic import write_synthetic_dataset
+
+H = 8  # action horizon of the test model
+FUTURE = 4  # z* horizon in the tests
+ROBOT = "synthetic_arm"
+
+
+def small_config():
+    """The tiny preset at 56 px (16 image tokens, a 4x4 tactile grid) and H = 8: fast on a CPU."""
+    cfg = preset("tiny")
+    cfg.vision.image_size = 56
+    cfg.tactile.encoder.image_size = 56
+    cfg.action_horizon = H
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    root = write_synthetic_dataset(tmp_path_factory.mktemp("train") / "ds", episodes=2, length=32,
+                                   baseline_s=0.2)
+    ds = open_dataset(root)
+    cfg = small_config()
+    stats = compute_norm_stats(ds, H)
+    base = build_model(cfg, seed=0)
+    pre = Preprocessor(cfg, base.deploy, PromptTokenizer.bundled_tiny(), {ROBOT: stats})
+    data = TrainingData(ds, pre, ROBOT, future=True, future_offset=FUTURE)
+    return SimpleNamespace(root=root, ds=ds, cfg=cfg, stats=stats, pre=pre, data=data)
+
+
+def batch_of(data, indices):
+    return to_device(torch.utils.data.default_collate([data[i] for i in indices]), "cpu")
+
+
+# ------------------------------------------------------------------------------ data
+def test_norm_stats_are_chunk_relative(env, tmp_path):
+    rel, states = [], []
+    for e in env.ds.episodes:
+        ep = env.ds.episode(e)
+        for t in range(ep.length):
+            stop = min(t + H, ep.length)  # padding steps excluded
+            rel.append(to_relative(ep.actions[t:stop], ep.state[t], "world_delta"))
+        states.append(ep.state)
+    rel, states = np.concatenate(rel), np.concatenate(states)
+    a, s = env.stats["actions"], env.stats["state"]
+    assert a.dim == s.dim == 10  # single-arm: slot 0 only, the zero rest passes through
+    np.testing.assert_allclose(a.q01, np.quantile(rel[:, :10], 0.01, axis=0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.q99, np.quantile(rel[:, :10], 0.99, axis=0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(a.mean, rel[:, :10].mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(s.std, states[:, :10].std(0), rtol=1e-5, atol=1e-6)
+    assert abs(a.mean[0]) < 0.05 < abs(s.mean[0])  # relative positions sit near 0, absolute ones do not
+
+    stats_main(["--data", str(env.root), "--out", str(tmp_path), "--horizon", str(H)])
+    saved = read_norm_stats_file(tmp_path / "assets" / ROBOT / "norm_stats.json")
+    np.testing.assert_allclose(saved["actions"].q99, a.q99, rtol=1e-6)
+
+
+def test_sample_layout(env):
+    data, pre, cfg = env.data, env.pre, env.cfg
+    ep = env.ds.episode(0)
+    frames = list(ep.frames())
+    length = ep.length
+    t = 20
+    s = data[t]
+    assert s["images"].shape == (3, 3, 56, 56) and s["image_masks"].tolist() == [True, True, False]
+    np.testing.assert_array_equal(s["images"][0], pre.camera(frames[t]["cameras"]["base_0_rgb"]))
+    tokens, mask = pre.tokens(ep.task, ep.state[t], ROBOT)
+    np.testing.assert_array_equal(s["tokens"], tokens)
+    np.testing.assert_array_equal(s["token_mask"], mask)
+    rel = to_relative(ep.actions[t:t + H], ep.state[t], "world_delta")
+    np.testing.assert_allclose(s["actions"], env.stats["actions"].normalize(rel), atol=1e-5)
+    assert np.all(s["actions"][:, 10:] == 0)  # the unused container dims stay zero targets
+    assert not s["action_is_pad"].any()
+
+    view = cfg.tactile_views.index("left_wrist_right")
+    tac = lambda i: pre.tactile(frames[i]["tactile"]["left_wrist_right"])  # noqa: E731
+    assert s["tactile_mask"].tolist() == [True, True, False, False]
+    np.testing.assert_allclose(s["tactile"][view], tac(t) - tac(0), atol=1e-6)
+    np.testing.assert_allclose(s["tactile_future"][view], tac(t + FUTURE) - tac(t), atol=1e-6)
+    assert s["future_valid"] and np.abs(s["tactile"][view]).max() > 0.05
+    # the field: channel-mean |Δ|, averaged over present views, 7x7 blocks (56 px -> 8x8)
+    per_view = np.abs(s["tactile_future"][s["tactile_mask"]]).mean(axis=1).mean(axis=0)
+    expected = per_view.reshape(8, 7, 8, 7).mean(axis=(1, 3))
+    np.testing.assert_allclose(s["recon_target"], expected, atol=1e-6)
+    np.testing.assert_allclose(contact_change_field(s["tactile_future"], s["tactile_mask"], 8, "signed"),
+                               s["tactile_future"][:2].mean(axis=(0, 1)).reshape(8, 7, 8, 7).mean((1, 3)),
+                               atol=1e-6)
+    assert np.all(data[0]["tactile"] == 0)  # the baseline frame against itself
+
+    last = data[length - 1]  # episode end: the chunk repeats the last action, the rest is padding
+    assert last["action_is_pad"].tolist() == [False] + [True] * (H - 1)
+    assert np.all(last["actions"] == last["actions"][0])
+    assert not last["future_valid"] and data[length - 1 - FUTURE]["future_valid"]
+    np.testing.assert_allclose(last["tactile_future"], 0, atol=0)  # clamped: tac_T-1 − tac_T-1
+
+
+def test_disk_cache_matches_memory(env, tmp_path):
+    disk = TrainingData(env.ds, env.pre, ROBOT, episodes=[1], future=True, future_offset=FUTURE,
+                        cache_dir=tmp_path)
+    assert len(list(tmp_path.rglob("*.npy"))) == 4  # 2 cameras + 2 tactile views
+    mem = TrainingData(env.ds, env.pre, ROBOT, episodes=[1], future=True, future_offset=FUTURE)
+    for key, value in disk[5].items():
+        np.testing.assert_array_equal(value, mem[5][key])
+
+
+# ------------------------------------------------------------------------------ losses
+def test_info_nce_matches_hand_computation():
+    g = torch.Generator().manual_seed(0)
+    z, zs = torch.randn(4, 3, 6, generator=g), torch.randn(4, 10, 6, generator=g)
+
+    def hand(rows, temperature):
+        hz = [z[i].mean(0) / z[i].mean(0).norm() for i in rows]
+        ht = [zs[j].mean(0) / zs[j].mean(0).norm() for j in rows]
+        s = [[float(hz[i] @ ht[j]) / temperature for j in range(len(rows))] for i in range(len(rows))]
+        total = 0.0
+        for i in range(len(rows)):
+            total += s[i][i] - math.log(sum(math.exp(s[i][j]) for j in range(len(rows))))
+            total += s[i][i] - math.log(sum(math.exp(s[j][i]) for j in range(len(rows))))
+        return -total / (2 * len(rows))
+
+    assert float(info_nce(z, zs, temperature=1.0)) == pytest.approx(hand(range(4), 1.0), rel=1e-5)
+    assert float(info_nce(z, zs, temperature=0.07)) == pytest.approx(hand(range(4), 0.07), rel=1e-5)
+    valid = torch.tensor([True, False, True, True])  # a dropped row is not a negative either
+    assert float(info_nce(z, zs, 0.07, valid)) == pytest.approx(hand([0, 2, 3], 0.07), rel=1e-5)
+    assert float(info_nce(z, zs, 0.07, torch.tensor([True, False, False, False]))) == 0.0
+    # perfect alignment beats the chance level log(B)
+    assert float(info_nce(zs, zs, 0.07)) < 0.1 < math.log(4)
+
+
+def test_flow_matching_and_recon_losses_mask_padding():
+    v, noise, actions = torch.randn(2, 3, 4), torch.randn(2, 3, 4), torch.randn(2, 3, 4)
+    pad = torch.tensor([[False, False, True], [False, True, True]])
+    err = (v - (noise - actions)).square()
+    expected = (err[0, :2].sum() + err[1, :1].sum()) / (3 * 4)
+    torch.testing.assert_close(flow_matching_loss(v, noise, actions, pad), expected)
+    torch.testing.assert_close(flow_matching_loss(v, noise, actions), err.mean())
+    pred, target = torch.zeros(3, 8, 8), torch.stack([torch.full((8, 8), x) for x in (1.0, 2.0, 5.0)])
+    assert float(recon_l1(pred, target, torch.tensor([True, True, False]))) == pytest.approx(1.5)
+
+
+# ------------------------------------------------------------------------------ stages
+EXPECTED_GROUPS = {
+    "1": ("tactile_predictor.", "tactile_encoder.tactile_proj.", "tactile_recon_head."),
+    "2": ("z_proj.", "expert.", "action_in_proj.", "action_out_proj.", "time_mlp_in.", "time_mlp_out."),
+    "3": ("vision.", "projector.", "llm.", "expert.", "tactile_predictor.", "tactile_encoder.tactile_proj.",
+          "z_proj.", "action_in_proj."),
+}
+EXPECTED_GROUPS["free"] = EXPECTED_GROUPS["3"]
+
+
+@pytest.mark.parametrize("stage", ["1", "2", "3", "free"])
+def test_stage_updates_exactly_its_parameters(env, stage):
+    model = build_for_stage(env.cfg, stage, seed=1)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert trainable == {n for n, _ in model.named_parameters() if is_trainable(n, stage)}
+    assert not any(n.startswith("tactile_encoder.backbone.") for n in trainable)
+    assert (model.tactile_recon_head is not None) == (stage == "1")
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=1e-2, weight_decay=0.0)
+    step = TrainStep(model, stage, LossSettings())
+    batch = batch_of(env.data, [3, 10, 17, 24, 40, 50])
+    for _ in range(2):
+        loss, _ = step(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed <= trainable, f"frozen parameters moved: {sorted(changed - trainable)}"
+    # null_g only gets a gradient in rows without any tactile view (none here)
+    assert trainable - changed <= {"tactile_predictor.null_g"}, sorted(trainable - changed)
+    for prefix in EXPECTED_GROUPS[stage]:
+        assert any(n.startswith(prefix) for n in changed), prefix
+
+
+def test_stage2_hides_the_prefix_from_the_suffix(env):
+    model = build_for_stage(env.cfg, "2", seed=2).eval()
+    batch = batch_of(env.data, [12, 30])
+    other = dict(batch)
+    other["images"] = torch.rand_like(batch["images"]) * 2 - 1
+    other["tokens"] = torch.roll(batch["tokens"], 1, dims=0)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, H, 32, generator=g)
+    t = torch.tensor([0.3, 0.8])
+    with torch.no_grad():
+        prefix, prefix_other = prefix_of(model, batch), prefix_of(model, other)
+        z = latent_of(model, prefix, batch)
+        hidden = model.action_velocity(prefix, z, x, t, hide_prefix=True)
+        hidden_other = model.action_velocity(prefix_other, z, x, t, hide_prefix=True)
+        seen = model.action_velocity(prefix, z, x, t)
+        seen_other = model.action_velocity(prefix_other, z, x, t)
+        served = model.denoise_step(prefix, model.latent_tokens(z), x, t)  # the inference path
+    torch.testing.assert_close(hidden, hidden_other, atol=0, rtol=0)
+    assert (seen - seen_other).abs().max() > 1e-4
+    torch.testing.assert_close(seen, served, atol=1e-6, rtol=1e-6)
+
+
+def _fixed_eval(model, batch, stage):
+    g = torch.Generator().manual_seed(123)
+    noise = torch.randn(batch["actions"].shape, generator=g)
+    t = torch.rand(batch["actions"].shape[0], generator=g) * 0.999 + 0.001
+    with torch.no_grad():
+        if stage == "1":
+            return float(stage1_loss(model, batch, LossSettings())[0])
+        return float(action_loss(model, batch, stage, noise=noise, t=t)[0])
+
+
+@pytest.mark.parametrize("stage,steps,lr,bs", [("free", 20, 3e-3, 4), ("1", 15, 1e-3, 8)])
+def test_loss_decreases(env, stage, steps, lr, bs):
+    torch.manual_seed(0)
+    model = build_for_stage(env.cfg, stage, seed=3)
+    data = env.data
+    order = torch.randperm(len(data), generator=torch.Generator().manual_seed(0)).tolist()
+    if stage == "1":  # contrastive pools of valid futures
+        order = [i for i in order if data[i]["future_valid"]]
+    probe = batch_of(data, order[:8])
+    start = _fixed_eval(model, probe, stage)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=0.0)
+    step = TrainStep(model, stage, LossSettings())
+    for i in range(steps):
+        batch = batch_of(data, [order[(i * bs + k) % len(order)] for k in range(bs)])
+        loss, _ = step(batch)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    end = _fixed_eval(model, probe, stage)
+    assert end < 0.7 * start, (start, end)
+
+
+# ------------------------------------------------------------------------------ loop, CLI, checkpoints
+def test_cli_stages_chain_and_checkpoint_serves(env, tmp_path):
+    init = tmp_path / "init"
+    n0.save(build_model(env.cfg, seed=4), init)
+    common = ["--data", str(env.root), "--batch-size", "4", "--warmup", "1", "--lr", "1e-3",
+              "--future-offset", str(FUTURE), "--log-every", "1"]
+    free, s1, s2 = tmp_path / "free", tmp_path / "s1", tmp_path / "s2"
+    main([*common, "--out", str(free), "--stage", "free", "--init", str(init), "--steps", "3",
+          "--save-every", "2"])
+    main([*common, "--out", str(s1), "--stage", "1", "--init", str(free), "--steps", "2", "--holdout", "0.5",
+          "--eval-retrieval", "--pool-size", "4"])
+    main([*common, "--out", str(s2), "--stage", "2", "--init", str(s1), "--steps", "1"])
+
+    log = [json.loads(line) for line in (free / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in log)
+    assert (free / "checkpoints" / "step_000002" / "model.safetensors").is_file()
+    retrieval = json.loads((s1 / "retrieval.json").read_text())
+    assert retrieval["chance"] == 0.25 and retrieval["held_out"]
+    assert json.loads((s1 / "config.json").read_text())["model"]["tactile"]["recon_head"]
+
+    for ckpt in (free, s2):
+        config = json.loads((ckpt / "config.json").read_text())
+        assert config["action_convention"] == "world_delta" and config["default_robot"] == ROBOT
+        assert not config["model"]["tactile"]["recon_head"]
+        m = n0.load(ckpt)
+        pre = Preprocessor.from_checkpoint(ckpt, m.config, m.deploy)
+        assert pre.stats(ROBOT)["actions"].dim == 10
+        s = env.data[15]
+        tokens, mask = pre.tokens(env.ds.episode(0).task, s["state"], None)
+        out = m.sample_actions([torch.from_numpy(s["images"][c])[None] for c in range(3)],
+                               [torch.tensor([bool(s["image_masks"][c])]) for c in range(3)],
+                               torch.from_numpy(tokens)[None], torch.from_numpy(mask)[None],
+                               tactile=torch.from_numpy(s["tactile"])[None],
+                               tactile_masks=torch.from_numpy(s["tactile_mask"])[None])
+        assert out.shape == (1, H, 32) and torch.isfinite(out).all()
+        raw = pre.unnormalize_actions(out[0].numpy(), None)
+        assert np.isfinite(raw).all()
+    # stage 2 moved only z_proj and the expert relative to stage 1
+    a, b = n0.load(s1).state_dict(), n0.load(s2).state_dict()
+    moved = {k for k in b if not torch.equal(a[k], b[k])}
+    assert moved and all(is_trainable(k, "2") for k in moved)
+
+
+def test_retrieval_top1_logic(env):
+    q = torch.eye(6)
+    assert retrieval_top1(q, q, pool_size=3) == 1.0
+    swapped = q[[1, 0, 2, 3, 4, 5]]
+    assert retrieval_top1(q, swapped, pool_size=6) == pytest.approx(4 / 6)
+    with pytest.raises(ValueError):
+        retrieval_top1(q, q, pool_size=7)
+    model = build_for_stage(env.cfg, "1", seed=5)
+    result = stage1_retrieval(model, env.data, pool_size=4, batch_size=16)
+    n_valid = sum(bool(env.data[i]["future_valid"]) for i in range(len(env.data)))
+    assert result["samples"] == n_valid and result["chance"] == 0.25
+    for key in ("top1_predictor", "top1_current_encoding"):
+        assert 0.0 <= result[key] <= 1.0
