@@ -163,13 +163,15 @@ class N0VTLA(nn.Module):
         return z_block + [1] + [0] * (h - 1)
 
     def attention_layout(self, prefix_pad: Tensor, n_latent: int | None = None,
-                         hide_prefix_from_actions: bool = False) -> tuple[Tensor, Tensor]:
+                         hide_prefix: bool = False) -> tuple[Tensor, Tensor]:
         """-> allowed (B, L, L) bool and positions (B, L) over the prefix alone (n_latent None)
         or over [prefix ; z (n_latent tokens) ; actions].
 
         Positions are cumsum(pad) - 1: masked prefix slots repeat the previous index and the
-        suffix starts at sum(prefix_pad). `hide_prefix_from_actions` removes the prefix from the
-        action queries (the paper's Stage-2 alignment); z still sees the prefix.
+        suffix starts at sum(prefix_pad). `hide_prefix` (the paper's Stage-2 alignment) removes
+        the prefix keys/values from every suffix query, z positions included: were only the
+        action queries masked, prefix information would reach them through the z positions'
+        hidden states one layer later. (z itself is still computed from the prefix context.)
         """
         batch, p = prefix_pad.shape
         ar = torch.zeros(batch, p, dtype=torch.int64, device=prefix_pad.device)
@@ -179,8 +181,8 @@ class N0VTLA(nn.Module):
             ar = torch.cat([ar, suffix_ar[None].expand(batch, -1)], dim=1)
             pad = torch.cat([pad, torch.ones(batch, len(suffix_ar), dtype=torch.bool, device=pad.device)], 1)
         allowed = make_attention_mask(pad, ar)
-        if n_latent is not None and hide_prefix_from_actions:
-            allowed[:, p + n_latent:, :p] = False
+        if n_latent is not None and hide_prefix:
+            allowed[:, p:, :p] = False
         positions = torch.cumsum(pad.long(), dim=1) - 1
         return allowed, positions
 
@@ -257,14 +259,14 @@ class N0VTLA(nn.Module):
         return self.action_out_proj(suffix_out[:, -h:].float())
 
     def denoise_step(self, prefix: Prefix, z_tokens: Tensor | None, x_t: Tensor, t: Tensor,
-                     cached: bool = True, hide_prefix_from_actions: bool = False) -> Tensor:
+                     cached: bool = True, hide_prefix: bool = False) -> Tensor:
         """v(x_t, t) -> (B, H, action_dim). Cached: the expert alone against the prefix K/V.
 
         Uncached (reference): a joint forward of prefix and suffix through both stacks.
         """
         embeds, cond = self.embed_suffix(z_tokens, x_t, t)
         n_latent = 0 if z_tokens is None else z_tokens.shape[1]
-        allowed, positions = self.attention_layout(prefix.pad, n_latent, hide_prefix_from_actions)
+        allowed, positions = self.attention_layout(prefix.pad, n_latent, hide_prefix)
         p = prefix.pad.shape[1]
         if cached:
             (_, out), _ = joint_forward([self.llm, self.expert], [None, embeds], [None, cond],
@@ -277,24 +279,10 @@ class N0VTLA(nn.Module):
     def action_velocity(self, prefix: Prefix, z: Tensor | None, x_t: Tensor, t: Tensor,
                         hide_prefix: bool = False) -> Tensor:
         """Training-time v(x_t, t) (B, H, action_dim), differentiable: the expert over
-        [z_proj(z) ; action tokens] against the prefix K/V of `prefix_forward`.
-
-        Equal to a joint prefix+suffix forward (openpi's training path) because the prefix never
-        attends to the suffix. `hide_prefix` (Stage 2) cuts the prefix off from every suffix query,
-        z positions included: were only the action queries masked, prefix information would still
-        reach them through the z positions' hidden states one layer later.
-        """
-        z_tokens = self.latent_tokens(z)
-        embeds, cond = self.embed_suffix(z_tokens, x_t, t)
-        n_latent = 0 if z_tokens is None else z_tokens.shape[1]
-        allowed, positions = self.attention_layout(prefix.pad, n_latent)
-        p = prefix.pad.shape[1]
-        allowed = allowed[:, p:]
-        if hide_prefix:
-            allowed[:, :, :p] = False
-        (_, out), _ = joint_forward([self.llm, self.expert], [None, embeds], [None, cond],
-                                    allowed, positions[:, p:], past=prefix.kv)
-        return self.velocity(out)
+        [z_proj(z) ; action tokens] against the prefix K/V of `prefix_forward`. Equal to a joint
+        prefix+suffix forward (openpi's training path) because the prefix never attends to the
+        suffix. `hide_prefix`: Stage 2, see `attention_layout`."""
+        return self.denoise_step(prefix, self.latent_tokens(z), x_t, t, cached=True, hide_prefix=hide_prefix)
 
     @torch.inference_mode()
     def denoise(self, prefix: Prefix, z: Tensor | None, noise: Tensor, num_steps: int = 10,

@@ -65,9 +65,9 @@ def test_mask_pattern_and_positions(tiny):
     assert positions[0, :p].tolist() == [0, 1, 1, 2]
     assert positions[0, p:].tolist() == list(range(3, 3 + s))
 
-    hidden, _ = tiny.attention_layout(pad, n_latent=2, hide_prefix_from_actions=True)
-    assert not hidden[0, p + 2:, :p].any()
-    assert torch.equal(hidden[0, p:p + 2, :p], valid_prefix[None].expand(2, -1))
+    hidden, _ = tiny.attention_layout(pad, n_latent=2, hide_prefix=True)
+    assert not hidden[0, p:, :p].any()  # neither z nor the actions see the prefix
+    assert torch.equal(hidden[0, :p], a[:p])
     assert torch.equal(hidden[0, :, p:], a[:, p:])
 
 
