@@ -1,0 +1,252 @@
+"""The compliant grasp-and-lift task: determinism, tactile conventions, touch-only information, the
+scripted controllers, dataset writing (through the recorder, checked by n0-check) and closed-loop
+evaluation against a real `n0-serve --preset tiny`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from client.check import check_dataset
+from client.dataset import open_dataset
+from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from tasks.grasp import (
+    CAMERAS,
+    MARKER_REACH_PX,
+    TACTILE_VIEWS,
+    GraspConfig,
+    GraspTask,
+    SceneParams,
+    ScriptedExpert,
+    closed_loop_eval,
+    container,
+    evaluate_scripted,
+    run_scripted_episode,
+)
+from tasks.make_dataset import main as make_task_data
+from tasks.make_dataset import write_dataset
+from tests.conftest import REPO, start_server
+
+CONFIG = GraspConfig()
+
+
+def run_expert(seed: int, config: GraspConfig = CONFIG, render: bool = True, ticks: int | None = None):
+    """Observations (obs at tick t, before acting), actions, whether the pads touched the ball at each
+    of those observations, and the env after the episode (or after ``ticks``)."""
+    env = GraspTask(seed, config, render=render)
+    expert = ScriptedExpert(seed, env.config)
+    obs, observations, actions, holding = env.reset(), [], [], []
+    limit = ticks or config.episode_ticks
+    while len(actions) < limit and not env.done:
+        for action in expert.plan(env):
+            if len(actions) >= limit or env.done:
+                break
+            observations.append(obs)
+            actions.append(action)
+            holding.append(env.holding)
+            obs = env.step(action)
+    return observations, np.stack(actions), holding, env
+
+
+def tactile_diff(frame: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    return np.abs(frame.astype(np.int16) - reference.astype(np.int16))
+
+
+def test_same_seed_same_episode_and_seeds_differ():
+    obs_a, act_a, _, env_a = run_expert(7, ticks=120)
+    obs_b, act_b, _, env_b = run_expert(7, ticks=120)
+    np.testing.assert_array_equal(act_a, act_b)
+    for a, b in zip(obs_a[::10], obs_b[::10], strict=True):
+        np.testing.assert_array_equal(a["state"], b["state"])
+        for kind in ("images", "tactile"):
+            assert a[kind].keys() == b[kind].keys()
+            for name in a[kind]:
+                np.testing.assert_array_equal(a[kind][name], b[kind][name], err_msg=f"{kind} {name}")
+    assert env_a.outcome() == env_b.outcome()
+    assert run_scripted_episode(7) == run_scripted_episode(7)
+    assert SceneParams.sample(7, CONFIG) != SceneParams.sample(8, CONFIG)
+
+
+def test_observation_layout():
+    obs = GraspTask(0).reset()
+    assert set(obs) == {"images", "tactile", "state"}
+    assert tuple(obs["images"]) == CAMERAS and tuple(obs["tactile"]) == TACTILE_VIEWS
+    for image in obs["images"].values():
+        assert image.shape == (224, 224, 3) and image.dtype == np.uint8
+    for frame in obs["tactile"].values():
+        assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8
+    state = obs["state"]
+    assert state.shape == (32,) and state.dtype == np.float32
+    assert np.all(state[10:] == 0) and state[9] == 0.0  # single arm, gripper open
+    np.testing.assert_allclose(state[3:9], [1, 0, 0, 0, -1, 0])  # top-down rot6d
+
+
+def test_tactile_static_without_contact_and_clear_at_contact():
+    observations, _, holding, _ = run_expert(3, ticks=170)  # a soft ball: faint contact
+    first_contact = holding.index(True)
+    assert first_contact >= 30  # the still baseline period and the approach come first
+    for view in TACTILE_VIEWS:
+        reference = observations[0]["tactile"][view]
+        for t in range(first_contact):
+            diff = tactile_diff(observations[t]["tactile"][view], reference)
+            assert diff.max() <= 2, f"{view} tick {t}: no contact, yet |diff| reaches {diff.max()}"
+            assert diff.mean() < 0.05
+        contact = [t for t in range(first_contact, len(observations)) if holding[t]]
+        assert contact
+        for t in contact:
+            diff = tactile_diff(observations[t]["tactile"][view], reference)
+            assert diff.max() > 20 and np.mean(diff.max(axis=-1) > 8) > 0.005, f"{view} tick {t}"
+    # Away from the contact patch the gel stays as it was.
+    _, _, _, env = run_expert(2, ticks=170)  # a hard ball: a small, bright patch
+    reading = env.contact_readings()[TACTILE_VIEWS[0]]
+    assert reading.in_contact
+    frame = env.observation()["tactile"][TACTILE_VIEWS[0]]
+    reference = GraspTask(2).reset()["tactile"][TACTILE_VIEWS[0]]
+    k = CONFIG.tactile_size[0] / CONFIG.pad_length
+    rows, cols = np.mgrid[0:240, 0:320]
+    centre = (239 - reading.center_z * k, 160 + reading.center_x * k)
+    far = np.hypot(rows - centre[0], cols - centre[1]) > reading.radius * k + MARKER_REACH_PX + 8
+    assert far.mean() > 0.3
+    assert tactile_diff(frame, reference).max(axis=-1)[far].max() <= 2
+
+
+def test_stiffness_changes_touch_but_not_vision():
+    """Two balls of equal geometry, one soft and one hard, under identical commands: every camera
+    frame is identical while the geometry is (the squeeze included); the tactile frames differ."""
+    params = SceneParams.sample(21, CONFIG)
+    soft = GraspTask(21, params=replace(params, stiffness=150.0))
+    hard = GraspTask(21, params=replace(params, stiffness=4000.0))
+    # Its commands do not depend on what it feels; without action noise the arm is still while it squeezes.
+    controller = ScriptedExpert(21, use_touch=False, action_noise=False)
+    rest = GraspTask(21, params=params).reset()["tactile"]
+    compared = touching = 0
+    diverged = False
+    while not soft.done and not (diverged and soft.ever_slipped and hard.crushed):
+        for action in controller.plan(soft):
+            if soft.done:
+                break
+            obs_soft, obs_hard = soft.step(action), hard.step(action)
+            diverged = diverged or not (np.array_equal(soft.ball_bottom, hard.ball_bottom)
+                                        and np.array_equal(soft.ee, hard.ee) and soft.gap == hard.gap)
+            if diverged:
+                continue
+            compared += 1
+            np.testing.assert_array_equal(obs_soft["state"], obs_hard["state"])
+            for camera in CAMERAS:
+                np.testing.assert_array_equal(obs_soft["images"][camera], obs_hard["images"][camera],
+                                              err_msg=f"{camera} at tick {soft.tick}")
+            if soft.holding:
+                touching += 1
+                for view in TACTILE_VIEWS:
+                    d_soft = tactile_diff(obs_soft["tactile"][view], rest[view]).max(axis=-1)
+                    d_hard = tactile_diff(obs_hard["tactile"][view], rest[view]).max(axis=-1)
+                    assert d_hard.max() > d_soft.max() + 20  # hard: concentrated pressure, bright
+                    assert np.sum(d_soft > 4) > 1.5 * np.sum(d_hard > 4)  # soft: wide, faint patch
+    assert touching >= 20 and compared > touching
+    # Then the geometry parts: the soft ball slips out at lift, the hard one is crushed.
+    assert soft.ever_slipped and not soft.success
+    assert hard.crushed and not hard.success
+
+
+def test_expert_succeeds_and_vision_only_fails_a_clear_fraction():
+    expert = evaluate_scripted(20, seed=1000)
+    vision = evaluate_scripted(20, seed=1000, use_touch=False)
+    assert expert["success_rate"] >= 0.9, expert
+    assert vision["success_rate"] <= 0.75, vision
+    assert vision["crushed"] > 0 and vision["slipped"] > 0  # both sides of the force window
+    failed = [o for o in vision["episodes"] if not o["success"]]
+    soft_fail = [o["stiffness_n_per_m"] for o in failed if o["ever_slipped"]]
+    hard_fail = [o["stiffness_n_per_m"] for o in failed if o["crushed"]]
+    assert max(soft_fail) < min(hard_fail)  # slips are the soft balls, crushes the hard ones
+
+
+def test_tasks_do_not_import_torch():
+    code = ("import sys, tasks, tasks.grasp, tasks.make_dataset, client.n0_client, client.executor, "
+            "client.recorder; assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
+
+
+def test_step_validates_and_limits_actions():
+    env = GraspTask(0, render=False)
+    with pytest.raises(ValueError, match=r"action: expected the \(32,\) canonical container"):
+        env.step(np.zeros(10))
+    bad = container(np.array([0.4, 0.0, 0.2]), 0.0)
+    bad[3:9] = 0.0
+    with pytest.raises(ValueError, match="dims 3-8 must be a rot6d"):
+        env.step(bad)
+    start = env.ee.copy()
+    env.step(container(np.array([5.0, -5.0, -1.0]), 7.0))  # far outside: clamped, speed-limited
+    moved = np.linalg.norm(env.ee - start)
+    assert moved == pytest.approx(CONFIG.ee_speed / CONFIG.fps)
+    assert np.all(env.ee >= CONFIG.workspace_min) and np.all(env.ee <= CONFIG.workspace_max)
+    assert env.gripper_command == 1.0
+
+
+def test_dataset_passes_n0_check_and_reads_back(tmp_path):
+    config = replace(CONFIG, episode_ticks=70)
+    summary = write_dataset(tmp_path / "train", [3], config)
+    assert summary["episodes"] == 1 and summary["frames"] == 70
+    violations = check_dataset(tmp_path / "train")
+    assert violations == [], [str(v) for v in violations]
+    ds = open_dataset(tmp_path / "train")
+    episode = ds.episode(0)
+    assert episode.length == 70 and episode.task == "pick up the object"
+    observations, actions, _, env = run_expert(3, config, render=False)
+    np.testing.assert_array_equal(episode.actions, actions.astype(np.float32))
+    np.testing.assert_array_equal(episode.state, np.stack([o["state"] for o in observations]))
+    valid = episode.column(CHUNK_VALID_KEY).reshape(-1)
+    assert np.flatnonzero(valid).tolist() == [0, 50]
+    chunk = episode.column(CHUNK_KEY)[0]  # the first plan, relative to the first state (world_delta)
+    np.testing.assert_allclose(chunk[:, :3] + episode.state[0, :3], actions[0:50, :3], atol=1e-6)
+    np.testing.assert_allclose(episode.column(CHUNK_KEY)[50][:20, :3] + episode.state[50, :3],
+                               actions[50:70, :3], atol=1e-6)
+    meta = ds.episode_meta(0)
+    assert meta["outcome"] == ("success" if env.success else "failure")
+    assert json.loads(meta["notes"])["stiffness_n_per_m"] == round(env.params.stiffness, 1)
+    first = next(iter(episode.frames()))
+    rendered = GraspTask(3, config).reset()
+    for view in TACTILE_VIEWS:  # tactile is stored losslessly at native resolution
+        np.testing.assert_array_equal(first["tactile"][view], rendered["tactile"][view])
+    with pytest.raises(FileExistsError, match="already there"):
+        write_dataset(tmp_path / "train", [4], config)
+
+
+def test_make_task_data_cli(tmp_path, capsys):
+    out = tmp_path / "data"
+    assert make_task_data([str(out), "--episodes", "1", "--holdout", "1", "--seed", "40",
+                           "--episode-ticks", "40"]) == 0
+    printed = capsys.readouterr().out
+    assert "train: 1 episodes, 40 frames" in printed and "holdout: 1 episodes, 40 frames" in printed
+    task = json.loads((out / "task.json").read_text())
+    assert task["splits"]["train"]["seeds"] == [40] and task["splits"]["holdout"]["seeds"] == [41]
+    assert task["config"]["episode_ticks"] == 40 and task["tactile_views"] == list(TACTILE_VIEWS)
+    for split in ("train", "holdout"):
+        assert open_dataset(out / split).episodes == [0]
+    with pytest.raises(SystemExit):
+        make_task_data([str(out), "--episodes", "1", "--episode-ticks", "40"])
+
+
+@pytest.fixture(scope="module")
+def tiny_server():
+    server = start_server("--preset", "tiny")
+    yield server
+    server.stop()
+
+
+def test_closed_loop_eval_through_tiny_server(tiny_server):
+    config = replace(CONFIG, episode_ticks=100)
+    report = closed_loop_eval(tiny_server.address, episodes=1, seed=5, config=config)
+    assert report["action_horizon"] == 50 and report["action_convention"] in ("world_delta", "body")
+    assert report["cameras"] == list(CAMERAS) and report["tactile_views"] == list(TACTILE_VIEWS)
+    assert report["predicts"] == 2  # 100 ticks, full 50-step chunks
+    (episode,) = report["episodes"]
+    assert episode["seed"] == 5 and episode["ticks"] == 100
+    assert episode["predicts"] == 2 and episode["chunks_completed"] == 2
+    assert isinstance(episode["success"], bool)
+    assert report["success_rate"] == float(episode["success"]) and report["successes"] in (0, 1)
+    assert report["mean_call_ms"] > 0
