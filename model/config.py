@@ -147,6 +147,15 @@ def _tiny() -> ModelConfig:
     )
 
 
+def _tiny_lowres() -> ModelConfig:
+    """`tiny` at 112 px (64 patches per camera, 8x8 tactile grid): small enough to train on a CPU."""
+    cfg = _tiny()
+    cfg.name = "tiny-lowres"
+    cfg.vision.image_size = 112
+    cfg.tactile.encoder.image_size = 112
+    return cfg
+
+
 def _mid() -> ModelConfig:
     """Big enough for CPU benchmarks to mean something, small enough to run them here."""
     return ModelConfig(
@@ -170,7 +179,7 @@ def _pi05() -> ModelConfig:
     return cfg
 
 
-PRESETS = {"tiny": _tiny, "mid": _mid, "n0-vtla": _n0vtla, "pi05": _pi05}
+PRESETS = {"tiny": _tiny, "tiny-lowres": _tiny_lowres, "mid": _mid, "n0-vtla": _n0vtla, "pi05": _pi05}
 
 
 def preset(name: str) -> ModelConfig:

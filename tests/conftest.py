@@ -1,149 +1,17 @@
-"""Shared test helpers: a real `n0-serve` subprocess on loopback, and a DEALER client call.
-
-    server = start_server("--preset", "tiny", "--max-batch", "4")
-    reply = call(server.address, {"cmd": "ping"})
-    server.stop()
-
-`start_server` binds a free 127.0.0.1 port (`--bind tcp://127.0.0.1:0`, unless the args name a
-`--bind`), waits until the server answers `ping`, and kills it if it does not come up in time.
-"""
+"""Shared test fixtures; the server launcher itself is `client.local_server`."""
 
 from __future__ import annotations
 
-import os
-import selectors
-import shutil
-import signal
-import subprocess
-import sys
-import tempfile
-import time
 from pathlib import Path
-from typing import Any
 
 import pytest
 import zmq
 
-from client.codec import packb, unpackb
+from client.local_server import LISTENING, ServerProcess, call, start_server
 
 REPO = Path(__file__).resolve().parent.parent
-LISTENING = "n0-serve listening on "
 
-
-class ServerProcess:
-    """A running `n0-serve`; `.address` is its tcp://127.0.0.1:PORT endpoint."""
-
-    def __init__(self, proc: subprocess.Popen, address: str, log_path: Path) -> None:
-        self.proc = proc
-        self.address = address
-        self.log_path = log_path
-
-    def log(self) -> str:
-        """What the server has written to stderr so far."""
-        return self.log_path.read_text(errors="replace")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout_s: float = 30.0) -> int:
-        """SIGTERM, wait for a graceful exit; returns the exit code (kills on timeout)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        return self.proc.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-    def __enter__(self) -> ServerProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.kill()
-
-
-def start_server(*args: str, timeout_s: float = 180.0, ping: bool = True) -> ServerProcess:
-    """Start `n0-serve *args` on a free loopback port and wait for it to answer `ping`.
-
-    ping=False returns once the address is known (for servers a plain socket cannot reach, e.g. CURVE)."""
-    argv = [*_n0_serve(), *args]
-    if "--bind" not in args:
-        argv += ["--bind", "tcp://127.0.0.1:0"]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    with tempfile.NamedTemporaryFile(prefix="n0-serve-", suffix=".log", delete=False) as log_file:
-        proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=log_file, env=env, text=True)
-    log_path = Path(log_file.name)
-    deadline = time.monotonic() + timeout_s
-    try:
-        address = _read_address(proc, deadline, log_path)
-        server = ServerProcess(proc, address, log_path)
-        while ping:
-            try:
-                if call(address, {"cmd": "ping"}, timeout_s=2.0).get("status") == "ok":
-                    return server
-            except TimeoutError:
-                pass
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError(f"n0-serve did not answer ping; log:\n{log_path.read_text()}")
-        return server
-    except BaseException:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-        raise
-
-
-def _n0_serve() -> list[str]:
-    """The installed console script (what users run); the module when it is not installed."""
-    script = Path(sys.executable).parent / "n0-serve"
-    if script.exists():
-        return [str(script)]
-    found = shutil.which("n0-serve")
-    return [found] if found else [sys.executable, "-m", "server.cli"]
-
-
-def _read_address(proc: subprocess.Popen, deadline: float, log_path: Path) -> str:
-    selector = selectors.DefaultSelector()
-    selector.register(proc.stdout, selectors.EVENT_READ)
-    try:
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"n0-serve exited with {proc.returncode}; log:\n{log_path.read_text()}")
-            if selector.select(timeout=0.5):
-                line = proc.stdout.readline()
-                if line.startswith(LISTENING):
-                    return line[len(LISTENING):].strip()
-        raise RuntimeError(f"n0-serve did not start in time; log:\n{log_path.read_text()}")
-    finally:
-        selector.close()
-
-
-def call(address_or_socket: str | zmq.Socket, msg: Any, timeout_s: float = 30.0, raw: bool = False) -> Any:
-    """Send one request (a message to encode, or raw bytes with raw=True) and return the decoded reply.
-
-    With an address, a fresh DEALER is used and closed; raises TimeoutError when no reply comes."""
-    own = isinstance(address_or_socket, str)
-    sock = zmq.Context.instance().socket(zmq.DEALER) if own else address_or_socket
-    try:
-        if own:
-            sock.setsockopt(zmq.LINGER, 0)
-            sock.setsockopt(zmq.SNDTIMEO, int(timeout_s * 1000))
-            sock.connect(address_or_socket)
-        try:
-            sock.send(msg if raw else packb(msg))
-        except zmq.Again:
-            raise TimeoutError(f"could not send within {timeout_s} s") from None
-        if not sock.poll(int(timeout_s * 1000)):
-            raise TimeoutError(f"no reply within {timeout_s} s")
-        return unpackb(sock.recv())
-    finally:
-        if own:
-            sock.close()
+__all__ = ["LISTENING", "REPO", "ServerProcess", "call", "start_server"]
 
 
 @pytest.fixture

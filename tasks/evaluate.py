@@ -1,0 +1,52 @@
+"""Closed-loop evaluation of checkpoints on the grasp task, beside the scripted references.
+
+    python -m tasks.evaluate --checkpoint DIR [--checkpoint DIR2 ...] --episodes 50 --seed 1000
+
+Each checkpoint is served by its own `n0-serve --checkpoint DIR` on loopback and drives
+`GraspTask` episodes through `N0Client` with full-chunk execution (`closed_loop_eval`). The same
+seeds are run by the scripted expert (reads touch) and the vision-only baseline (a fixed closure
+from the seen diameter), so every success rate in the report is on identical scenes. Seeds of the
+training data should not overlap the evaluation seeds (`n0-make-task-data` uses 0.. for train).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from client.local_server import start_server
+from tasks.grasp import closed_loop_eval, evaluate_scripted
+
+
+def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0) -> dict[str, Any]:
+    report: dict[str, Any] = {"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}}
+    for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
+        report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch)
+    for checkpoint in checkpoints:
+        with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
+            report["policies"][checkpoint] = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s)
+            server.stop()
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", action="append", default=[], help="checkpoint directory (repeatable)")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=1000, help="first scene seed")
+    parser.add_argument("--report", type=Path, default=None, help="write the full JSON report here")
+    args = parser.parse_args(argv)
+    report = evaluate(args.checkpoint, args.episodes, args.seed)
+    for name, result in report["policies"].items():
+        print(f"{name}: success {result['success_rate']:.1%} over {args.episodes} episodes "
+              f"(seeds {args.seed}..{args.seed + args.episodes - 1})")
+    if args.report:
+        args.report.write_text(json.dumps(report, indent=2, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
