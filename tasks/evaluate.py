@@ -27,7 +27,8 @@ def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float 
         report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch)
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
-            report["policies"][checkpoint] = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s)
+            result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s)
+            report["policies"][checkpoint] = result
             server.stop()
     return report
 
