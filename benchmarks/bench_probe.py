@@ -22,7 +22,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import figures, standard_predict, start_server
-from tests.conftest import call
+from client.local_server import call
 
 
 def probe_cost(preset: str, requests: int) -> None:

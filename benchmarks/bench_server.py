@@ -16,28 +16,14 @@ Printed per quantity: median, p99, mean, in milliseconds.
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import zmq
 
 from client.codec import packb, unpackb
+from client.local_server import start_server
 from client.protocol import check_reply, predict_request, reset_request
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "--bind", "tcp://127.0.0.1:0", *args],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    line = proc.stdout.readline()
-    if not line.startswith("n0-serve listening on "):
-        proc.kill()
-        raise RuntimeError(f"n0-serve did not start (said {line!r})")
-    return proc, line.split()[-1]
 
 
 def request(sock: zmq.Socket, msg: dict, timeout_s: float = 120.0) -> dict:
@@ -60,11 +46,11 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=5)
     args = p.parse_args()
 
-    proc = None
+    server = None
     address = args.address
     if address is None:
-        proc, address = start_server(["--preset", args.preset, "--batch-wait-ms", "0",
-                                      "--log-level", "WARNING"])
+        server = start_server("--preset", args.preset, "--batch-wait-ms", "0", "--log-level", "WARNING")
+        address = server.address
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
     sock.connect(address)
@@ -99,9 +85,8 @@ def main() -> None:
             print(f"  {name:16s} {stats(values)}")
     finally:
         sock.close()
-        if proc is not None:
-            proc.terminate()
-            proc.wait(30)
+        if server is not None:
+            server.stop()
 
 
 if __name__ == "__main__":

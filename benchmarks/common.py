@@ -9,7 +9,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tests.conftest import ServerProcess, start_server  # the same launcher the tests use
+from client.local_server import ServerProcess, start_server  # the same launcher the tests use
 
 CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 VIEWS = ("left_wrist_left", "left_wrist_right", "right_wrist_left", "right_wrist_right")

@@ -25,7 +25,7 @@ import zmq
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from client.codec import packb, unpackb
-from tests.conftest import start_server
+from client.local_server import start_server
 from tests.fuzzing import hostile_messages, valid_predict
 
 
