@@ -189,8 +189,9 @@ class Policy:
         result = self.module.sample_actions(
             [torch.from_numpy(images[c]).to(device) for c in range(len(cams))],
             [torch.from_numpy(image_masks[c]).to(device) for c in range(len(cams))],
-            torch.from_numpy(np.stack([obs.tokens for obs in batch])).to(device),
-            torch.from_numpy(np.stack([obs.token_mask for obs in batch])).to(device),
+            # Tokens go in on the CPU: the model range-checks them there (no device sync) and moves them.
+            torch.from_numpy(np.stack([obs.tokens for obs in batch])),
+            torch.from_numpy(np.stack([obs.token_mask for obs in batch])),
             noise=torch.from_numpy(np.stack([obs.noise for obs, _ in rows])).to(device),
             num_steps=self.config.num_steps,
             return_latent=any_probe,
