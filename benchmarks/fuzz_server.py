@@ -4,7 +4,8 @@
 
 Starts `n0-serve --preset tiny` on loopback, resets a well-behaved session and records its
 actions for fixed noise, then sends `--cases` hostile requests (random bytes, mutations of a
-valid predict, forged arrays and pickles, wrong types in every field, unknown commands) from a
+valid predict, forged arrays and pickles, wrong types in every field, unknown commands, broken
+multipart messages: missing, repeated, extra or truncated array frames, forged frame references) from a
 second socket, one at a time, checking that each gets exactly one well-formed reply. Every
 `--check-every` cases the bystander asks again and must get identical actions. Prints the
 rate, the error codes seen and the server's RSS at the start, middle and end.
@@ -24,7 +25,7 @@ import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from client.codec import packb, unpackb
+from client.codec import packb, unpack_frames, unpackb
 from client.local_server import start_server
 from tests.fuzzing import hostile_messages, valid_predict
 
@@ -51,16 +52,17 @@ def main() -> int:
         sock.setsockopt(zmq.LINGER, 0)
         sock.connect(server.address)
 
-    def ask(sock: zmq.Socket, body: bytes) -> dict:
-        sock.send(body)
+    def ask(sock: zmq.Socket, body: bytes | list[bytes]) -> dict:
+        sock.send_multipart([body] if isinstance(body, bytes) else body)
         if not sock.poll(int(args.timeout_s * 1000)):
             raise SystemExit(f"FAIL: no reply within {args.timeout_s} s")
-        replies = [sock.recv()]
+        replies = [sock.recv_multipart()]
         while sock.poll(0):  # exactly one reply per request
-            replies.append(sock.recv())
+            replies.append(sock.recv_multipart())
         if len(replies) != 1:
             raise SystemExit(f"FAIL: {len(replies)} replies to one request")
-        reply = unpackb(replies[0])
+        frames = replies[0]
+        reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
         if not isinstance(reply, dict) or reply.get("status") not in ("ok", "error"):
             raise SystemExit(f"FAIL: malformed reply {reply!r}")
         return reply

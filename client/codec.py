@@ -10,6 +10,12 @@ and map lengths, ndim and element counts. openpi's array form
 
 Every decoding error is a `DecodeError` whose `field` is the dotted path of the offending value
 (e.g. ``tactile.left_wrist_left``), so a reply can say exactly what was wrong.
+
+The multipart ("frames") wire mode (`pack_frames` / `unpack_frames`) sends the same message as a
+msgpack header followed by one ZeroMQ frame per array: each array map in the header carries
+``frame: k`` (index into the frames after the header) instead of ``data``, so megabyte-sized images
+go from the caller's buffer to the socket and from the socket into a numpy array without being
+copied into or out of a msgpack body.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ class Limits:
     max_ndim: int = 8
     max_elements: int = 1 << 28  # elements in one numpy array
     max_image_pixels: int = 4096 * 4096  # decoded PNG/JPEG width * height
+    max_frames: int = 256  # array frames after the header (multipart wire mode)
 
 
 DEFAULT_LIMITS = Limits()
@@ -85,14 +92,83 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode_default, use_bin_type=True)
 
 
+def pack_frames(obj: Any) -> list[bytes | memoryview]:
+    """Encode a message for the multipart wire mode: [header, array frame 0, array frame 1, ...].
+
+    The frames are byte views of the arrays themselves (C-contiguous ones are not copied), to be
+    sent with ``send_multipart(..., copy=False)``; the arrays must not change until sent."""
+    buffers: list[bytes | memoryview] = []
+
+    def default(o: Any) -> Any:
+        if isinstance(o, np.ndarray):
+            encoded = _encode_default(o)
+            buffers.append(encoded.pop(b"data"))
+            encoded[b"frame"] = len(buffers) - 1
+            return encoded
+        return _encode_default(o)
+
+    header = msgpack.packb(obj, default=default, use_bin_type=True)
+    return [header, *buffers]
+
+
 # ---------------------------------------------------------------------------------------------
 # Decoding
 
 
-def unpackb(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
+def unpackb(data: bytes | memoryview, limits: Limits = DEFAULT_LIMITS) -> Any:
     """Decode one message safely; raises `DecodeError` (or `MessageTooLarge`)."""
     if len(data) > limits.max_message_bytes:
         raise MessageTooLarge(f"message is {len(data)} bytes, the limit is {limits.max_message_bytes}")
+    return _unpack_header(data, limits, None)
+
+
+class _Frames:
+    """The array frames of one multipart message; each must be referenced exactly once."""
+
+    def __init__(self, frames: list[memoryview]) -> None:
+        self.frames = frames
+        self.used = [False] * len(frames)
+
+    def take(self, index: Any, path: str) -> memoryview:
+        if not isinstance(index, int) or isinstance(index, bool):
+            raise DecodeError(f"array frame: expected a frame index, got {index!r:.40}", path)
+        if not 0 <= index < len(self.frames):
+            raise DecodeError(f"array frame {index}: the message has {len(self.frames)} array frames "
+                              f"(indices 0..{len(self.frames) - 1})", path)
+        if self.used[index]:
+            raise DecodeError(f"array frame {index} is referenced twice", path)
+        self.used[index] = True
+        return self.frames[index]
+
+
+def unpack_frames(frames: list[Any], limits: Limits = DEFAULT_LIMITS) -> Any:
+    """Decode a multipart message [header, array frames...] (bytes, memoryviews or zmq.Frames).
+
+    Arrays are zero-copy, read-only views of their frames. Raises `DecodeError` for a frame that is
+    missing, referenced twice or never referenced, and `MessageTooLarge` above the size limit."""
+    if not frames:
+        raise DecodeError("empty message: expected a msgpack header frame")
+    views = [_as_view(f) for f in frames]
+    total = sum(v.nbytes for v in views)
+    if total > limits.max_message_bytes:
+        raise MessageTooLarge(f"message is {total} bytes, the limit is {limits.max_message_bytes}")
+    if len(views) - 1 > limits.max_frames:
+        raise DecodeError(f"message has {len(views) - 1} array frames, at most {limits.max_frames} accepted")
+    arrays = _Frames(views[1:])
+    obj = _unpack_header(views[0], limits, arrays)
+    unused = [i for i, used in enumerate(arrays.used) if not used]
+    if unused:
+        raise DecodeError(f"array frames {unused} are not referenced by the header")
+    return obj
+
+
+def _as_view(frame: Any) -> memoryview:
+    buffer = getattr(frame, "buffer", frame)  # zmq.Frame -> its memoryview
+    view = memoryview(buffer)
+    return view if view.format == "B" and view.ndim == 1 else view.cast("B")
+
+
+def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | None) -> Any:
     if not data:
         raise DecodeError("empty message: expected one msgpack map")
     unpacker = msgpack.Unpacker(
@@ -118,7 +194,7 @@ def unpackb(data: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
         raise DecodeError(f"not valid msgpack: {detail}") from None
     if unpacker.tell() != len(data):
         raise DecodeError(f"not valid msgpack: {len(data) - unpacker.tell()} bytes after the message")
-    return _convert(obj, "", 0, limits)
+    return _convert(obj, "", 0, limits, frames)
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:
@@ -130,12 +206,12 @@ def _join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _convert(obj: Any, path: str, depth: int, limits: Limits) -> Any:
+def _convert(obj: Any, path: str, depth: int, limits: Limits, frames: _Frames | None = None) -> Any:
     """Walk the raw msgpack tree: bound depth, check keys, turn array maps into numpy arrays."""
     if isinstance(obj, dict):
         if depth >= limits.max_depth:
             raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
-        array = _as_array(obj, path, limits)
+        array = _as_array(obj, path, limits, frames)
         if array is not None:
             return array
         out: dict[Any, Any] = {}
@@ -147,12 +223,12 @@ def _convert(obj: Any, path: str, depth: int, limits: Limits) -> Any:
                     raise DecodeError(f"map key {key[:32]!r} is not UTF-8", path) from None
             elif not isinstance(key, str):
                 raise DecodeError(f"map key {key!r}: expected a string", path)
-            out[key] = _convert(value, _join(path, key), depth + 1, limits)
+            out[key] = _convert(value, _join(path, key), depth + 1, limits, frames)
         return out
     if isinstance(obj, list):
         if depth >= limits.max_depth:
             raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
-        return [_convert(v, _join(path, i), depth + 1, limits) for i, v in enumerate(obj)]
+        return [_convert(v, _join(path, i), depth + 1, limits, frames) for i, v in enumerate(obj)]
     return obj
 
 
@@ -192,15 +268,24 @@ def _shape(value: Any, path: str, limits: Limits) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _as_array(obj: dict, path: str, limits: Limits) -> np.ndarray | np.generic | None:
+def _as_array(obj: dict, path: str, limits: Limits, frames: _Frames | None = None
+              ) -> np.ndarray | np.generic | None:
     """The numpy value an array map stands for, or None when `obj` is an ordinary map."""
-    if _get(obj, "nd") is True:  # msgpack-numpy array
+    if _get(obj, "nd") is True:  # msgpack-numpy array (its data inline, or in a frame)
         kind = _get(obj, "kind")
         if kind not in (b"", "", None):
             raise DecodeError(f"array kind {kind!r} is refused: object and structured arrays are never "
                               "decoded (only plain numeric arrays)", path)
         dtype = _dtype(_get(obj, "type"), path)
         shape = _shape(_get(obj, "shape"), path, limits)
+        index = _get(obj, "frame")
+        if index is not None:
+            if frames is None:
+                raise DecodeError(f"array refers to frame {index!r:.40}, but the message is a single "
+                                  "msgpack frame (inline arrays carry 'data')", path)
+            if _get(obj, "data") is not None:
+                raise DecodeError("array has both 'data' and 'frame'; expected one", path)
+            return _from_bytes(frames.take(index, path), dtype, shape, path)
         return _from_bytes(_get(obj, "data"), dtype, shape, path)
     if _get(obj, "nd") is False:  # msgpack-numpy scalar
         dtype = _dtype(_get(obj, "type"), path)
@@ -222,7 +307,7 @@ def _as_array(obj: dict, path: str, limits: Limits) -> np.ndarray | np.generic |
 
 
 def _from_bytes(data: Any, dtype: np.dtype, shape: tuple[int, ...], path: str) -> np.ndarray:
-    if not isinstance(data, bytes):
+    if not isinstance(data, (bytes, memoryview)):  # memoryview: an array frame
         raise DecodeError(f"array data: expected bytes, got {type(data).__name__}", path)
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:

@@ -147,13 +147,17 @@ class N0Client:
     robot: the robot / norm-stat schema name sent with reset and predict (None: server default).
     envelope: "delimited" sends an empty delimiter frame before the body (what REQ sends; also
         understood by plain REP servers), "bare" sends the body alone. The server accepts both.
+    wire: "msgpack" (one msgpack frame per message, what any msgpack-numpy peer reads), "frames"
+        (a msgpack header plus one zero-copy frame per array), or "auto": msgpack until `info()`
+        has shown that the server accepts frames (its `wire_modes`), frames from then on.
     curve: optional (client_keys, server_public_key) for an encrypted, authenticated transport
         (see client.security).
     """
 
     def __init__(self, address: str, session: str | None = None, timeout_s: float = 5.0,
                  retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
-                 curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None) -> None:
+                 curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None,
+                 wire: str = "auto") -> None:
         if not isinstance(address, str) or "://" not in address:
             raise ValueError(f"address: expected a ZeroMQ endpoint like 'tcp://host:port', got {address!r}")
         if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
@@ -164,6 +168,9 @@ class N0Client:
             raise ValueError(f"session: expected a non-empty string or None, got {session!r}")
         if envelope not in ENVELOPES:
             raise ValueError(f"envelope: expected one of {ENVELOPES}, got {envelope!r}")
+        if wire not in ("auto", *protocol.WIRE_MODES):
+            raise ValueError(f"wire: expected 'auto' or one of {protocol.WIRE_MODES}, got {wire!r}")
+        self.wire_preference = wire
         self.address = address
         self.session = session or f"n0-{uuid.uuid4().hex[:16]}"
         self.timeout_s = float(timeout_s)
@@ -205,11 +212,21 @@ class N0Client:
             self._socket.close(linger=0)
             self._socket = None
 
-    def _send_frames(self, sock: zmq.Socket, body: bytes, deadline: float) -> bool:
-        frames = [b"", body] if self.envelope == "delimited" else [body]
+    @property
+    def wire(self) -> str:
+        """The wire mode requests go out in now (see `wire` in the class docstring)."""
+        if self.wire_preference != "auto":
+            return self.wire_preference
+        modes = (self.server_info or {}).get("wire_modes") or ()
+        return "frames" if "frames" in modes else "msgpack"
+
+    def _send_frames(self, sock: zmq.Socket, body: list[Any], deadline: float) -> bool:
+        frames = [b"", *body] if self.envelope == "delimited" else body
         while True:
             try:
-                sock.send_multipart(frames, flags=zmq.NOBLOCK)
+                # copy=False: array frames go from the caller's buffers to ZeroMQ (pyzmq still
+                # copies frames below its copy threshold, where that is cheaper).
+                sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
                 return True
             except zmq.Again:  # outgoing queue full: wait for room, bounded by the attempt
                 remaining = deadline - time.monotonic()
@@ -222,7 +239,7 @@ class N0Client:
         if self._closed:
             raise N0ClientError(f"{cmd}: the client is closed")
         request_id = next(self._ids)
-        body = codec.packb({**message, "id": request_id})
+        body = protocol.encode_body({**message, "id": request_id}, self.wire)
         reconnected = False
         for attempt in range(1, self.retries + 2):
             if self._socket is None:
@@ -256,14 +273,14 @@ class N0Client:
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not sock.poll(remaining * 1e3, zmq.POLLIN):
                 return None
-            frames = sock.recv_multipart(flags=zmq.NOBLOCK)
-            while frames and frames[0] == b"":  # the empty delimiter, when the server sent one
+            frames = sock.recv_multipart(flags=zmq.NOBLOCK, copy=False)
+            if len(frames) > 1 and len(frames[0]) == 0:  # the empty delimiter, when the server sent one
                 frames = frames[1:]
-            if len(frames) != 1:
-                raise MalformedReply(cmd, f"expected one body frame after the envelope, got {len(frames)}")
             decode_start = time.perf_counter()
             try:
-                reply = codec.unpackb(frames[0])
+                # One frame: msgpack; several: a header plus array frames (the multipart mode).
+                reply = (codec.unpackb(frames[0].buffer) if len(frames) == 1
+                         else codec.unpack_frames(frames))
             except codec.DecodeError as exc:
                 raise MalformedReply(cmd, f"not a valid message: {exc.message}", exc.field) from None
             decode_ms = (time.perf_counter() - decode_start) * 1e3

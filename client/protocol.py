@@ -20,9 +20,22 @@ from typing import Any
 
 import numpy as np
 
-from client.codec import DEFAULT_LIMITS, DecodeError, Limits, MessageTooLarge, decode_image, unpackb
+from client.codec import (
+    DEFAULT_LIMITS,
+    DecodeError,
+    Limits,
+    MessageTooLarge,
+    decode_image,
+    pack_frames,
+    packb,
+    unpack_frames,
+    unpackb,
+)
 
 PROTOCOL_VERSION = 1
+# Body encodings a server may accept (`info` lists them under `wire_modes`): one msgpack frame, or
+# a msgpack header plus one frame per array (client.codec.pack_frames).
+WIRE_MODES = ("msgpack", "frames")
 COMMANDS = ("info", "ping", "reset", "predict", "close")
 
 BAD_REQUEST = "bad_request"
@@ -131,15 +144,40 @@ class PredictRequest(Request):
     probe: str | None = None  # None, or the touch-removed counterfactual: one of PROBE_MODES
 
 
-def decode_message(body: bytes, limits: Limits = DEFAULT_LIMITS) -> Any:
-    """Bytes received -> decoded message; codec errors become `ProtocolError`."""
+def decode_message(body: Any, limits: Limits = DEFAULT_LIMITS) -> Any:
+    """The body frames received -> decoded message; codec errors become `ProtocolError`.
+
+    `body`: one msgpack frame (bytes or a buffer), or the list of body frames: a single frame is
+    plain msgpack, several are the multipart wire mode (header + array frames)."""
     try:
+        if isinstance(body, list):
+            if len(body) == 1:
+                return unpackb(_buffer(body[0]), limits)
+            return unpack_frames(body, limits)
         return unpackb(body, limits)
     except MessageTooLarge as exc:
         raise ProtocolError(TOO_LARGE, exc.message, exc.field) from None
     except DecodeError as exc:
         message = f"{exc.field}: {exc.message}" if exc.field else exc.message
         raise bad_request(message, exc.field) from None
+
+
+def encode_body(message: Any, wire: str = "msgpack") -> list[Any]:
+    """A message as the body frames of `wire` mode (`WIRE_MODES`), ready for send_multipart."""
+    if wire == "msgpack":
+        return [packb(message)]
+    if wire == "frames":
+        return pack_frames(message)
+    raise ValueError(f"wire: expected one of {WIRE_MODES}, got {wire!r}")
+
+
+def wire_of(body: list[Any]) -> str:
+    """The wire mode a list of body frames was sent in (several frames: the multipart mode)."""
+    return "frames" if len(body) > 1 else "msgpack"
+
+
+def _buffer(frame: Any) -> Any:
+    return getattr(frame, "buffer", frame)  # a zmq.Frame -> its bytes, uncopied
 
 
 def request_id_of(msg: Any) -> Any:

@@ -22,13 +22,13 @@ from typing import TYPE_CHECKING, Any
 
 import zmq
 
-from client.codec import packb
 from client.protocol import (
     INTERNAL,
     NOT_READY,
     OVERLOADED,
     PredictRequest,
     ProtocolError,
+    encode_body,
     error_reply,
     ok_reply,
     to_reference_reply,
@@ -55,6 +55,7 @@ class Job:
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
+    wire: str = "msgpack"  # the request's wire mode, which the reply uses
 
     @property
     def rows(self) -> int:
@@ -229,13 +230,13 @@ class Batcher:
 
     def _send(self, sock: zmq.Socket, job: Job, reply: dict[str, Any], code: str | None) -> None:
         try:
-            body = packb(reply)
+            body = encode_body(reply, job.wire)
         except (TypeError, ValueError) as exc:  # a reply we cannot encode is our bug: say so
             log.exception("cannot encode a reply")
             code = INTERNAL
-            body = packb(error_reply(INTERNAL, f"reply could not be encoded: {exc}",
-                                     request_id=_request_id(job)))
-        sock.send_multipart([*job.envelope, body])
+            body = encode_body(error_reply(INTERNAL, f"reply could not be encoded: {exc}",
+                                           request_id=_request_id(job)), job.wire)
+        sock.send_multipart([*job.envelope, *body], copy=False)
         self._on_reply(job.cmd, (time.perf_counter() - job.received) * 1000.0, code)
         with self._cond:
             left = self._pending_by_session.get(job.session, 1) - 1

@@ -5,8 +5,11 @@ One thread owns the ROUTER socket. It decodes and validates each message, answer
 session (tactile baselines, step counter) in arrival order, and queues it for the inference
 worker, whose replies come back over an inproc PAIR socket and are forwarded here.
 
-Envelopes: `[identity, b"", body]` (REQ, or a DEALER sending an empty delimiter) and
-`[identity, body]` (plain DEALER); the reply goes back in the envelope the request came in.
+Envelopes: `[identity, b"", body...]` (REQ, or a DEALER sending an empty delimiter) and
+`[identity, body...]` (plain DEALER); the reply goes back in the envelope the request came in.
+The body is one msgpack frame, or a msgpack header plus one frame per array (the multipart wire
+mode, `client.codec.pack_frames`); the reply uses the request's mode. Frames are received without
+copying, so the arrays of a multipart request are views of the received ZeroMQ frames.
 
 Oversize messages: a body above `max_message_bytes` is answered `too_large`. ZeroMQ's own
 MAXMSGSIZE is set to twice that as a backstop against memory exhaustion; a message above it is
@@ -26,23 +29,26 @@ from typing import Any
 import numpy as np
 import zmq
 
-from client.codec import Limits, packb
+from client.codec import Limits
 from client.protocol import (
     BAD_REQUEST,
     INTERNAL,
     NOT_READY,
     OVERLOADED,
     PROTOCOL_VERSION,
+    WIRE_MODES,
     PredictRequest,
     ProtocolError,
     Request,
     ResetRequest,
     bad_request,
     decode_message,
+    encode_body,
     error_reply,
     ok_reply,
     parse_request,
     request_id_of,
+    wire_of,
 )
 from server.batching import Batcher, Job
 from server.policy import Policy
@@ -114,11 +120,15 @@ class ServerStats:
             return text
 
 
-def split_envelope(frames: list[bytes]) -> tuple[list[bytes], list[bytes]]:
-    """ROUTER frames -> (envelope to reply with, body frames)."""
-    if len(frames) >= 3 and frames[1] == b"":
-        return frames[:2], frames[2:]
-    return frames[:1], frames[1:]
+def split_envelope(frames: list[Any]) -> tuple[list[bytes], list[Any]]:
+    """ROUTER frames (bytes or zmq.Frames) -> (envelope to reply with, as bytes; body frames)."""
+    if len(frames) >= 3 and len(frames[1]) == 0:  # a body frame is never empty: the delimiter
+        return [_bytes(frames[0]), b""], frames[2:]
+    return [_bytes(frames[0])], frames[1:]
+
+
+def _bytes(frame: Any) -> bytes:
+    return frame.bytes if isinstance(frame, zmq.Frame) else frame
 
 
 def identity_session(identity: bytes) -> str:
@@ -184,7 +194,7 @@ class Server:
                 if self.router in events:
                     for _ in range(64):  # bounded, so worker replies are forwarded promptly
                         try:
-                            frames = self.router.recv_multipart(zmq.NOBLOCK)
+                            frames = self.router.recv_multipart(zmq.NOBLOCK, copy=False)
                         except zmq.Again:
                             break
                         self._handle(frames)
@@ -213,10 +223,10 @@ class Server:
                 self._forward_replies()
             try:
                 while True:
-                    frames = self.router.recv_multipart(zmq.NOBLOCK)
-                    envelope, _ = split_envelope(frames)
-                    self.router.send_multipart([*envelope, packb(error_reply(
-                        NOT_READY, "the server is shutting down"))])
+                    frames = self.router.recv_multipart(zmq.NOBLOCK, copy=False)
+                    envelope, body = split_envelope(frames)
+                    self.router.send_multipart([*envelope, *encode_body(error_reply(
+                        NOT_READY, "the server is shutting down"), wire_of(body))], copy=False)
             except zmq.Again:
                 pass
         stopper.join()
@@ -227,25 +237,26 @@ class Server:
     def _forward_replies(self) -> None:
         while True:
             try:
-                frames = self.replies.recv_multipart(zmq.NOBLOCK)
+                frames = self.replies.recv_multipart(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 return
-            self.router.send_multipart(frames)
+            self.router.send_multipart(frames, copy=False)
 
     # ---- one request ---------------------------------------------------------------------------
-    def _handle(self, frames: list[bytes]) -> None:
+    def _handle(self, frames: list[zmq.Frame]) -> None:
         received = time.perf_counter()
         envelope, body = split_envelope(frames)
+        wire = wire_of(body)
         msg: Any = None
         cmd = "?"
         try:
-            if len(body) != 1:
-                raise bad_request(f"expected one message frame after the envelope, got {len(body)}")
-            msg = decode_message(body[0], self.limits)
+            if not body:
+                raise bad_request("expected a message after the envelope, got no frames")
+            msg = decode_message(body, self.limits)
             request = parse_request(msg, self.policy.spec, self.limits)
             decode_ms = (time.perf_counter() - received) * 1000.0
             cmd = request.cmd
-            reply = self._dispatch(request, envelope, received, decode_ms)
+            reply = self._dispatch(request, envelope, received, decode_ms, wire)
         except ProtocolError as exc:
             reply = exc.reply(request_id_of(msg))
         except Exception as exc:  # a bug must cost one reply, not the server
@@ -253,14 +264,14 @@ class Server:
             reply = error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request_id_of(msg))
         if reply is None:  # queued for the inference worker, which replies
             return
-        self.router.send_multipart([*envelope, packb(reply)])
+        self.router.send_multipart([*envelope, *encode_body(reply, wire)], copy=False)
         code = reply.get("code") if reply.get("status") == "error" else None
         self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
         if code is not None and code != BAD_REQUEST:
             log.info("%s -> %s: %s", cmd, code, reply.get("message"))
 
     def _dispatch(self, request: Request, envelope: list[bytes], received: float,
-                  decode_ms: float) -> dict[str, Any] | None:
+                  decode_ms: float, wire: str) -> dict[str, Any] | None:
         name = request.session or identity_session(envelope[0])
         if request.cmd == "info":
             return ok_reply(request.id, **self.info())
@@ -270,26 +281,28 @@ class Server:
             assert isinstance(request, ResetRequest)
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
-            return self._after_queued(ok_reply(request.id, session=name), name, envelope, received, "reset")
+            return self._after_queued(ok_reply(request.id, session=name), name, envelope, received, "reset",
+                                      wire)
         if request.cmd == "close":
             closed = self.sessions.close(name)
             if closed:
                 self._on_close(name)
             return self._after_queued(ok_reply(request.id, session=name, closed=closed), name, envelope,
-                                      received, "close")
+                                      received, "close", wire)
         assert isinstance(request, PredictRequest)
-        return self._predict(request, name, envelope, received, decode_ms)
+        return self._predict(request, name, envelope, received, decode_ms, wire)
 
     def _after_queued(self, reply: dict[str, Any], name: str, envelope: list[bytes], received: float,
-                      cmd: str) -> dict[str, Any] | None:
+                      cmd: str, wire: str) -> dict[str, Any] | None:
         """Answer now, or, while a predict of the session is queued, behind it (order per session)."""
         if not self.batcher.pending(name):
             return reply
-        self.batcher.submit(Job(envelope=envelope, session=name, received=received, cmd=cmd, reply=reply))
+        self.batcher.submit(Job(envelope=envelope, session=name, received=received, cmd=cmd, reply=reply,
+                                wire=wire))
         return None
 
     def _predict(self, request: PredictRequest, name: str, envelope: list[bytes], received: float,
-                 decode_ms: float) -> None:
+                 decode_ms: float, wire: str) -> None:
         if not self.batcher.has_room():
             raise ProtocolError(OVERLOADED, f"{self.batcher.queued()} predicts are queued (limit "
                                 f"{self.config.max_queue}); retry later")
@@ -314,7 +327,7 @@ class Server:
         job = Job(envelope=envelope, session=name, received=received, request=request,
                   observation=observation, step=session.step,
                   captured=list(observation.tactile.captured) if observation.tactile else [],
-                  implicit_reset=implicit, decode_ms=decode_ms,
+                  implicit_reset=implicit, decode_ms=decode_ms, wire=wire,
                   preprocess_ms=(time.perf_counter() - started) * 1000.0)
         session.step += 1
         self.batcher.submit(job)
@@ -331,5 +344,6 @@ class Server:
             "max_sessions": self.config.max_sessions,
             "batch_sizes": {str(k): v for k, v in sorted(self.stats.batch_sizes.items())},
             "probe": self.config.probe,
+            "wire_modes": list(WIRE_MODES),
             **self._extra_info(),
         }

@@ -22,7 +22,9 @@ from client.codec import (
     decode_image,
     encode_image,
     image_header_size,
+    pack_frames,
     packb,
+    unpack_frames,
     unpackb,
 )
 
@@ -204,3 +206,78 @@ def test_garbage_image_bytes_are_refused(data):
 def test_encode_refuses_object_arrays():
     with pytest.raises(TypeError):
         packb(np.array([object()], dtype=object))
+
+
+# ---------------------------------------------------------------------------------------------
+# Multipart wire mode: a msgpack header plus one frame per array
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(st.sampled_from(DTYPES), hnp.array_shapes(min_dims=0, max_dims=4, max_side=5)))
+def test_frames_round_trip_property(arr):
+    frames = pack_frames({"a": [arr, {"x": arr}], "s": "text", "n": 3})
+    assert len(frames) == 3  # header + one frame per array
+    out = unpack_frames(frames)
+    assert out["s"] == "text" and out["n"] == 3
+    for got in (out["a"][0], out["a"][1]["x"]):
+        assert got.dtype == arr.dtype and got.shape == arr.shape
+        np.testing.assert_array_equal(got, arr)
+
+
+def test_frames_are_views_not_copies():
+    arr = np.arange(1 << 16, dtype=np.uint8)
+    frames = pack_frames({"a": arr})
+    assert np.shares_memory(np.frombuffer(frames[1], np.uint8), arr)  # the send side does not copy
+    received = [bytes(f) for f in frames]
+    out = unpack_frames(received)["a"]
+    assert np.shares_memory(out, np.frombuffer(received[1], np.uint8))  # nor does the receive side
+    assert not out.flags.writeable
+    np.testing.assert_array_equal(out, arr)
+
+
+def test_frames_header_is_msgpack_numpy_form_with_a_frame_index():
+    header = msgpack.unpackb(pack_frames({"a": np.zeros((2, 3), np.float32)})[0], raw=False)
+    assert header["a"] == {b"nd": True, b"type": "<f4", b"kind": b"", b"shape": [2, 3], b"frame": 0}
+
+
+def _header(**array_fields) -> bytes:
+    return msgpack.packb({"a": {"nd": True, "type": "<f4", "kind": b"", "shape": [2], **array_fields}},
+                         use_bin_type=True)
+
+
+@pytest.mark.parametrize("frames, message", [
+    ([_header(frame=1), b"\x00" * 8], "array frame 1: the message has 1 array frames"),
+    ([_header(frame=-1), b"\x00" * 8], "array frame -1"),
+    ([_header(frame="0"), b"\x00" * 8], "expected a frame index"),
+    ([_header(frame=True), b"\x00" * 8], "expected a frame index"),
+    ([_header(frame=0), b"\x00" * 7], "array data is 7 bytes"),
+    ([_header(frame=0), b"\x00" * 8, b"extra"], "array frames [1] are not referenced"),
+    ([_header(frame=0, data=b"\x00" * 8), b"\x00" * 8], "both 'data' and 'frame'"),
+    ([b"", b"\x00" * 8], "empty message"),
+    ([], "empty message"),
+])
+def test_broken_multipart_messages_are_refused(frames, message):
+    with pytest.raises(DecodeError) as err:
+        unpack_frames(frames)
+    assert message in str(err.value)
+
+
+def test_a_frame_referenced_twice_is_refused():
+    header = msgpack.packb({"a": {"nd": True, "type": "<f4", "kind": b"", "shape": [2], "frame": 0},
+                            "b": {"nd": True, "type": "<f4", "kind": b"", "shape": [2], "frame": 0}},
+                           use_bin_type=True)
+    with pytest.raises(DecodeError, match="referenced twice") as err:
+        unpack_frames([header, b"\x00" * 8])
+    assert err.value.field == "b"
+
+
+def test_frame_reference_in_a_single_frame_message_is_refused():
+    with pytest.raises(DecodeError, match="single msgpack frame"):
+        unpackb(_header(frame=0))
+
+
+def test_multipart_size_and_frame_count_are_bounded():
+    with pytest.raises(MessageTooLarge):
+        unpack_frames([_header(frame=0), b"\x00" * 2000], Limits(max_message_bytes=1000))
+    with pytest.raises(DecodeError, match="at most 4 accepted"):
+        unpack_frames([_header(frame=0)] + [b""] * 5, Limits(max_frames=4))

@@ -18,7 +18,7 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from client.codec import DecodeError, packb, unpackb
+from client.codec import DecodeError, pack_frames, packb, unpack_frames, unpackb
 from client.protocol import ERROR_CODES, ModelSpec, ProtocolError, decode_message, parse_request
 from tests.conftest import start_server
 from tests.fuzzing import hostile_messages, mutate, valid_predict
@@ -95,10 +95,12 @@ def test_live_server_answers_every_hostile_request(server):
     rng = np.random.default_rng(0)
     bystander = valid_predict(rng, session="bystander", noise=True)
 
-    def ask(sock, body: bytes) -> dict:
-        sock.send(body)
+    def ask(sock, body: bytes | list[bytes]) -> dict:
+        sent = [body] if isinstance(body, bytes) else body
+        sock.send_multipart(sent)
         assert sock.poll(60_000), "no reply"
-        reply = unpackb(sock.recv())
+        frames = sock.recv_multipart()
+        reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
         assert isinstance(reply, dict) and reply.get("status") in ("ok", "error"), reply
         if reply["status"] == "error":
             assert reply["code"] in ERROR_CODES and isinstance(reply["message"], str)
@@ -117,6 +119,7 @@ def test_live_server_answers_every_hostile_request(server):
     after = ask(good, packb(bystander))
     np.testing.assert_array_equal(after["actions"], before)
     assert after["implicit_reset"] is False
+    np.testing.assert_array_equal(ask(good, pack_frames(bystander))["actions"], before)
     assert server.alive()
     good.close()
     hostile.close()

@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 import zmq
 
-from client.codec import encode_image, packb, unpackb
-from client.protocol import PredictRequest, ProtocolError, predict_request, reset_request
+from client.codec import encode_image, packb, unpack_frames, unpackb
+from client.n0_client import N0Client
+from client.protocol import PredictRequest, ProtocolError, encode_body, predict_request, reset_request
 from client.security import apply_client_keys, generate_keypair, load_keys
 from server.batching import Batcher, Job
 from server.cli import build_parser
@@ -254,7 +255,58 @@ def test_dealer_with_and_without_delimiter(server, dealer):
     sock.send_multipart([packb({"cmd": "ping"}), b"extra"])
     assert sock.poll(10_000)
     reply = unpackb(sock.recv_multipart()[-1])
-    assert reply["code"] == "bad_request" and "one message frame" in reply["message"]
+    assert reply["code"] == "bad_request" and "not referenced by the header" in reply["message"]
+
+
+def test_multipart_wire_mode_matches_msgpack(server, dealer):
+    """The same predict as one msgpack frame and as header + array frames: identical actions, and
+    each reply comes back in its request's mode (actions in a frame of its own for multipart)."""
+    assert call(server.address, {"cmd": "info"})["wire_modes"] == ["msgpack", "frames"]
+    sock = dealer(server.address)
+    replies = {}
+    for wire in ("msgpack", "frames"):
+        session = f"wire-{wire}"
+        reset(server.address, session)
+        request = predict_request(session, images={"base_0_rgb": IMAGE}, tactile={"left_wrist_left": F0},
+                                  state=STATE, noise=NOISE)
+        sock.send_multipart([b"", *encode_body(request, wire)], copy=False)
+        assert sock.poll(30_000)
+        frames = sock.recv_multipart()
+        assert frames[0] == b""
+        if wire == "frames":
+            assert len(frames) == 3 and len(frames[2]) == H * D * 4  # header + the actions frame
+            replies[wire] = unpack_frames(frames[1:])
+        else:
+            assert len(frames) == 2
+            replies[wire] = unpackb(frames[1])
+        assert replies[wire]["status"] == "ok", replies[wire]
+    np.testing.assert_array_equal(replies["frames"]["actions"], replies["msgpack"]["actions"])
+    # A broken multipart request is refused with the field named; the session carries on.
+    good = encode_body(predict_request("wire-frames", images={"base_0_rgb": IMAGE},
+                                       tactile={"left_wrist_left": F1}, state=STATE, noise=NOISE), "frames")
+    sock.send_multipart([b"", *good[:-1]])  # one array frame short
+    assert sock.poll(30_000)
+    refused = unpackb(sock.recv_multipart()[1])
+    assert refused["code"] == "bad_request" and "array frame" in refused["message"]
+    assert predict(server.address, "wire-frames", {"left_wrist_left": F1})["step"] == 1
+
+
+def test_client_negotiates_the_wire_mode_through_info(server):
+    client = N0Client(server.address, session="negotiated", timeout_s=30)
+    try:
+        assert client.wire == "msgpack"  # nothing known about the server yet
+        client.reset()
+        first = client.predict({"base_0_rgb": IMAGE}, {"left_wrist_left": F0}, STATE, noise=NOISE)
+        client.info()
+        assert client.wire == "frames"
+        second = client.predict({"base_0_rgb": IMAGE}, {"left_wrist_left": F0}, STATE, noise=NOISE)
+        np.testing.assert_array_equal(first.actions, second.actions)
+        assert second.step == 1
+    finally:
+        client.close()
+    assert N0Client(server.address, wire="msgpack").wire == "msgpack"
+    with pytest.raises(ValueError, match="wire"):
+        N0Client(server.address, wire="json")
 
 
 def test_reference_format_from_a_req_socket(server):
