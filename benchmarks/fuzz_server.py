@@ -62,6 +62,8 @@ def main() -> int:
         if len(replies) != 1:
             raise SystemExit(f"FAIL: {len(replies)} replies to one request")
         frames = replies[0]
+        if len(frames) > 1 and frames[0] == b"":  # a body opening with an empty frame reads as a REQ envelope
+            frames = frames[1:]
         reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
         if not isinstance(reply, dict) or reply.get("status") not in ("ok", "error"):
             raise SystemExit(f"FAIL: malformed reply {reply!r}")
@@ -79,6 +81,8 @@ def main() -> int:
         for i, body in enumerate(gen, 1):
             reply = ask(hostile, body)
             codes[reply.get("code", "ok")] += 1
+            if reply.get("code") == "internal":  # hostile input must be refused, never reach a bug
+                raise SystemExit(f"FAIL: case {i} got an internal error: {reply.get('message')}")
             if i % args.check_every == 0:
                 again = ask(good, packb(bystander))
                 if not np.array_equal(again["actions"], expected) or again["implicit_reset"]:

@@ -242,7 +242,7 @@ def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> Predic
         probe = PROBE_MODES[0]
     elif probe is False or probe is None:
         probe = None
-    elif probe not in PROBE_MODES:
+    elif not isinstance(probe, str) or probe not in PROBE_MODES:  # (an array has no plain `in`)
         raise bad_request(f"probe: expected a bool or one of {list(PROBE_MODES)}, got {_describe(probe)}",
                           "probe")
     return PredictRequest(**common, images=images, tactile=tactile, state=_state(msg["state"], spec),

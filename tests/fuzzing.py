@@ -91,7 +91,7 @@ class _Boom:
         return (exec, ("raise SystemExit('unpickled a hostile payload')",))
 
 
-def _hostile_values(rng: np.random.Generator) -> list:
+def hostile_values(rng: np.random.Generator) -> list:
     deep: object = 1
     for _ in range(200):
         deep = [deep]
@@ -113,7 +113,7 @@ def _hostile_values(rng: np.random.Generator) -> list:
 def hostile_messages(rng: random.Random, nprng: np.random.Generator, n: int) -> Iterator[list[bytes]]:
     """`n` request bodies, each as its list of frames: random bytes, forged arrays, wrong types in
     every field, byte mutations, and broken multipart (header + array frames) messages."""
-    values = _hostile_values(nprng)
+    values = hostile_values(nprng)
     fields = ["cmd", "session", "id", "images", "tactile", "state", "prompt", "robot", "noise", "probe",
               "tactile_views", "observation/image", "observation/left_wrist_left_tactile"]
     template = packb(valid_predict(nprng, session="hostile"))

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from client.codec import DecodeError, pack_frames, packb, unpack_frames, unpackb
 from client.protocol import ERROR_CODES, ModelSpec, ProtocolError, decode_message, parse_request
 from tests.conftest import start_server
-from tests.fuzzing import hostile_messages, mutate, valid_predict
+from tests.fuzzing import hostile_messages, hostile_values, mutate, valid_predict
 
 SPEC = ModelSpec(cameras=("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"),
                  tactile_views=("left_wrist_left", "left_wrist_right", "right_wrist_left",
@@ -59,6 +59,26 @@ _objects = st.recursive(_scalars, lambda children: st.one_of(
 def test_structured_messages_validate_or_fail_cleanly(obj):
     body = msgpack.packb(obj, use_bin_type=True, strict_types=False)
     _decode_and_parse(body)
+
+
+PREDICT_FIELDS = ("cmd", "session", "id", "images", "tactile", "state", "prompt", "robot", "noise", "probe",
+                  "tactile_views")
+
+
+@pytest.mark.parametrize("wire", ["msgpack", "frames"])
+def test_every_hostile_value_in_every_field_fails_cleanly(wire):
+    """Each field of a valid predict replaced by each hostile value (arrays included), in both wire
+    modes: a ProtocolError naming a code every time, never another exception."""
+    rng = np.random.default_rng(3)
+    for field_name in PREDICT_FIELDS:
+        for value in hostile_values(rng):
+            msg = valid_predict(rng, session="fuzz")
+            msg[field_name] = value
+            frames = [bytes(f) for f in pack_frames(msg)] if wire == "frames" else [packb(msg)]
+            try:
+                parse_request(decode_message(frames), SPEC)
+            except ProtocolError as exc:
+                assert exc.code in ERROR_CODES and exc.message
 
 
 @settings(max_examples=600, deadline=None)
@@ -100,10 +120,13 @@ def test_live_server_answers_every_hostile_request(server):
         sock.send_multipart(sent)
         assert sock.poll(60_000), "no reply"
         frames = sock.recv_multipart()
+        if len(frames) > 1 and frames[0] == b"":  # a body opening with an empty frame reads as a REQ envelope
+            frames = frames[1:]
         reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
         assert isinstance(reply, dict) and reply.get("status") in ("ok", "error"), reply
         if reply["status"] == "error":
             assert reply["code"] in ERROR_CODES and isinstance(reply["message"], str)
+            assert reply["code"] != "internal", f"hostile input reached a server bug: {reply['message']}"
         return reply
 
     assert ask(good, packb({"cmd": "reset", "session": "bystander"}))["status"] == "ok"
