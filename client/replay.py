@@ -107,11 +107,14 @@ def chunk_noise(seed: int, episode: int, frame: int, horizon: int) -> np.ndarray
 
 def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, convention: str,
                    robot: str | None = None, prompt: str | None = None, probe: bool = False,
-                   seed: int | None = None, inspector: Any = None) -> EpisodeReport:
+                   seed: int | None = None, inspector: Any = None,
+                   accepted: tuple[Sequence[str], Sequence[str]] | None = None) -> EpisodeReport:
     """Replay one episode; protocol errors end the episode and are recorded in the report.
 
     With `seed`, each chunk's noise is `chunk_noise(seed, episode, frame)`: the replay is
-    reproducible and comparable across checkpoints."""
+    reproducible and comparable across checkpoints. `accepted`: the (cameras, tactile views) the
+    server takes (its `info`); other streams of the dataset are not sent, so a dataset recorded
+    with touch replays against a model without it."""
     episode = dataset.episode(index)
     if episode.state is None or episode.actions is None:
         raise ValueError(f"episode {index}: the dataset has no state or action column "
@@ -128,8 +131,12 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
             frame = episode.frame(i)
             state = np.asarray(frame["state"], np.float32)
             noise = None if seed is None else chunk_noise(seed, index, i, horizon)
-            result = client.predict(frame["cameras"], frame["tactile"], state, prompt=task, noise=noise,
-                                    probe=probe)
+            cameras, tactile = frame["cameras"], frame["tactile"]
+            if accepted is not None:
+                cameras = {k: v for k, v in cameras.items() if k in accepted[0]}
+                tactile = {k: v for k, v in tactile.items() if k in accepted[1]}
+            result = client.predict(cameras, tactile or None, state, prompt=task, noise=noise,
+                                    probe=probe and bool(tactile))
             for key in ("roundtrip_ms", "total_ms", "infer_ms", "queue_ms"):
                 if key in result.timing:
                     report.latency_ms.setdefault(key, []).append(result.timing[key])
@@ -139,10 +146,10 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
             logged[:, : episode.actions.shape[1]] = episode.actions[i : i + horizon]
             report.chunks.append(compare_chunk(predicted, logged, num_arms, i))
             if inspector is not None:
-                for view, image in frame["tactile"].items():
+                for view, image in tactile.items():
                     baselines.setdefault(view, image.astype(np.float32))
                 diffs = {view: np.transpose((image - baselines[view]) / 127.5, (2, 0, 1))
-                         for view, image in frame["tactile"].items()}
+                         for view, image in tactile.items()}
                 inspector.submit(_inspection_record(client.session, result, frame, diffs, reference,
                                                     convention, task))
     except N0ClientError as exc:
@@ -188,10 +195,15 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         info = client.info()
         horizon = int(info["action_horizon"])
         convention = str(info.get("action_convention", "world_delta"))
+        accepted = (list(info.get("cameras", ())), list(info.get("tactile_views", ())))
+        features = dataset.feature_map
+        not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
+        if not_sent:
+            log.info("not sent (the served model does not take them): %s", ", ".join(not_sent))
         for index in tqdm(chosen, desc="episodes", unit="ep", disable=not progress):
             reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
                                           robot=robot, prompt=prompt, probe=probe, seed=seed,
-                                          inspector=inspector))
+                                          inspector=inspector, accepted=accepted))
     wall_s = time.perf_counter() - started
     if inspector is not None:
         inspector.close()
@@ -206,7 +218,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         "dataset": str(dataset_root), "server": server, "model": info.get("model"),
         "action_convention": convention, "action_horizon": horizon,
         "episodes": [r.to_dict() for r in reports], "overall": overall,
-        "wall_s": wall_s, "frames_per_s": frames / wall_s if wall_s > 0 else 0.0,
+        "wall_s": wall_s, "frames_per_s": frames / wall_s if wall_s > 0 else 0.0, "not_sent": not_sent,
         "errors": [r.error for r in reports if r.error],
     }
 

@@ -110,3 +110,18 @@ def test_replay_logs_to_rerun_with_probe(server, dataset, tmp_path):
     assert sorted(entities["/world/arm0/chunk"]) == [0, 1, 2]  # the server's step counter
     assert "/tactile/left_wrist_left" in entities
     assert "/probe/action_divergence" in entities
+
+
+def test_replay_sends_only_the_streams_the_served_model_takes(dataset, tmp_path):
+    """A dataset recorded with touch replays against a model without a tactile pathway."""
+    import model as n0
+    from model.checkpoint import build_model
+    from model.config import preset
+
+    cfg = preset("tiny")
+    cfg.tactile.enabled = False
+    n0.save(build_model(cfg, seed=0), tmp_path / "no-touch")
+    with start_server("--checkpoint", str(tmp_path / "no-touch")) as server:
+        report = replay(dataset, server.address, episodes=[0], seed=0, progress=False)
+    assert report["errors"] == [] and report["overall"]["chunks"] == 3
+    assert report["not_sent"] == sorted(open_dataset(dataset).feature_map.tactile)
