@@ -147,12 +147,19 @@ def _tiny() -> ModelConfig:
     )
 
 
-def _tiny_lowres() -> ModelConfig:
-    """`tiny` at 112 px (64 patches per camera, 8x8 tactile grid): small enough to train on a CPU."""
+def _tiny_train() -> ModelConfig:
+    """`tiny` sized to train on a CPU: 112 px cameras and tactile (64 patches per camera, an 8x8
+    tactile grid) and a 128-wide action expert.
+
+    At `tiny`'s expert width of 32, equal to the action dim, the RMS norms in front of every expert
+    block leave each action token little more than its direction, and the flow-matching loss
+    stalls (8 fixed samples: 0.22 after 400 full-batch steps, against 0.03 at width 128)."""
     cfg = _tiny()
-    cfg.name = "tiny-lowres"
+    cfg.name = "tiny-train"
     cfg.vision.image_size = 112
     cfg.tactile.encoder.image_size = 112
+    cfg.expert.width = 128
+    cfg.expert.mlp = 256
     return cfg
 
 
@@ -179,7 +186,7 @@ def _pi05() -> ModelConfig:
     return cfg
 
 
-PRESETS = {"tiny": _tiny, "tiny-lowres": _tiny_lowres, "mid": _mid, "n0-vtla": _n0vtla, "pi05": _pi05}
+PRESETS = {"tiny": _tiny, "tiny-train": _tiny_train, "mid": _mid, "n0-vtla": _n0vtla, "pi05": _pi05}
 
 
 def preset(name: str) -> ModelConfig:

@@ -418,12 +418,32 @@ def parameter_dtypes(model: N0VTLA, dtype: torch.dtype) -> dict[str, torch.dtype
 INIT_STD = 0.02
 
 
+def sincos_grid(width: int, grid: int, amplitude: float = 0.5) -> Tensor:
+    """(grid*grid, width) 2-D sin-cos position codes, row-major like the patch sequence.
+
+    Half the channels encode the row, half the column, each as sin/cos over geometric frequencies.
+    A from-scratch ViT starts out knowing where each patch is, which small models trained on little
+    data otherwise learn slowly. `amplitude` keeps them on the scale of the patch embeddings."""
+    if width % 4:
+        raise ValueError(f"sincos_grid: width {width} must be a multiple of 4")
+    quarter = width // 4
+    freqs = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float64) / quarter))
+    coords = torch.arange(grid, dtype=torch.float64)
+    rows, cols = torch.meshgrid(coords, coords, indexing="ij")
+    parts = []
+    for axis in (rows.reshape(-1), cols.reshape(-1)):
+        angle = axis[:, None] * freqs[None]
+        parts += [torch.sin(angle), torch.cos(angle)]
+    return (amplitude * torch.cat(parts, dim=1)).float()
+
+
 @torch.no_grad()
 def init_weights(model: N0VTLA, generator: torch.Generator) -> None:
     """Random init like the real models, tensor by tensor, deterministic for a generator.
 
     Linear/conv weights ~ N(0, 1/fan_in) (std ~0.02 at the real widths, and still
-    signal-preserving in the small presets), embeddings and learned tokens ~ N(0, 0.02), biases
+    signal-preserving in the small presets), embeddings and learned tokens ~ N(0, 0.02) (SigLIP's
+    position embeddings: a 2-D sin-cos grid, `sincos_grid`), biases
     0; (1 + w) RMSNorm weights 0; LayerNorm 1/0; adaRMS dense weight N(0, 0.02) with bias
     (scale 0, shift 0, gate 1) so each residual branch starts open; DINOv2 layer scale at its
     configured init; z_gate 1.
@@ -444,7 +464,10 @@ def init_weights(model: N0VTLA, generator: torch.Generator) -> None:
             module.weight.fill_(1.0)
             module.bias.zero_()
         elif isinstance(module, nn.Embedding):
-            normal(module.weight)
+            if mname.endswith("position_embedding"):  # SigLIP: a 2-D sin-cos grid, as MAE starts from
+                module.weight.copy_(sincos_grid(module.weight.shape[1], round(module.weight.shape[0] ** 0.5)))
+            else:
+                normal(module.weight)
         elif isinstance(module, (nn.Linear, nn.Conv2d)):
             if mname.endswith("layernorm.dense"):  # adaRMS modulation: (scale, shift, gate)
                 normal(module.weight)

@@ -114,12 +114,15 @@ def build_for_stage(init: str | Path | ModelConfig, stage: str, *, tactile: bool
                     tactile_backbone: str | Path | None = None) -> N0VTLA:
     """The model a stage starts from, in fp32, train mode, requires_grad set for the stage.
 
-    `init`: a preset or ModelConfig (random init) or a checkpoint dir. Stage 1 adds a reconstruction
+    `init`: a preset, a config JSON file (as a checkpoint's config.json: preset + overrides + cameras ...)
+    or a ModelConfig (random init), or a checkpoint dir. Stage 1 adds a reconstruction
     head if there is none; the other stages drop it (Stage-1-only, never served). A checkpoint
     without a tactile pathway gets a freshly initialized one when the stage trains it.
     """
     if stage not in STAGES:
         raise ValueError(f"stage: expected one of {STAGES}, got {stage!r}")
+    if isinstance(init, (str, Path)) and str(init).endswith(".json") and Path(init).is_file():
+        init = load_config_json(init)[0]
     if isinstance(init, ModelConfig) or (isinstance(init, str) and init in PRESETS):
         cfg = copy.deepcopy(init) if isinstance(init, ModelConfig) else preset(init)
         cfg.tactile.enabled = tactile
@@ -567,7 +570,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="LeRobot dataset root (v3.0 or v2.1)")
     p.add_argument("--out", required=True, help="output checkpoint directory")
     p.add_argument("--stage", choices=STAGES, default="3")
-    p.add_argument("--init", default="tiny", help=f"preset {sorted(PRESETS)} or checkpoint directory")
+    p.add_argument("--init", default="tiny",
+                   help=f"preset {sorted(PRESETS)}, config JSON (random init) or checkpoint directory")
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=8, help="per process")
     p.add_argument("--lr", type=float, default=2.5e-5)
@@ -607,7 +611,8 @@ def _stats_only(args: argparse.Namespace) -> Path:
             horizon = horizon or preset(args.init).action_horizon
             convention = convention or "world_delta"
         else:
-            m_cfg, deploy = load_config_json(Path(args.init) / "config.json")
+            path = Path(args.init)
+            m_cfg, deploy = load_config_json(path if path.suffix == ".json" else path / "config.json")
             horizon = horizon or m_cfg.action_horizon
             convention = convention or deploy.action_convention
     train_eps = split_episodes(open_dataset(args.data).episodes, args.holdout)[0]

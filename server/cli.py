@@ -31,8 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--checkpoint", metavar="DIR",
                         help="checkpoint folder (config.json, model.safetensors, tokenizer, assets/)")
     source.add_argument("--preset", metavar="NAME",
-                        help="serve a built-in preset with seeded random weights (tiny, mid, n0-vtla, pi05); "
-                             "default: tiny when --checkpoint is not given")
+                        help="serve a built-in preset with seeded random weights (tiny, tiny-train, mid, "
+                             "n0-vtla, pi05); without --checkpoint or --preset the bundled checkpoint "
+                             "trained on the synthetic grasp task is served")
     p.add_argument("--bind", default="tcp://127.0.0.1:5556",
                    help="ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one "
                         "(default: %(default)s)")
@@ -100,6 +101,18 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def default_source() -> str:
+    """What `n0-serve` serves without --checkpoint or --preset: the bundled checkpoint trained on
+    the synthetic grasp task (model/assets/grasp-tiny), or the tiny preset where it is missing."""
+    from model.assets import GRASP_CHECKPOINT
+
+    if (GRASP_CHECKPOINT / "model.safetensors").is_file():
+        return str(GRASP_CHECKPOINT)
+    log.warning("the bundled checkpoint %s is missing; serving the random-weight tiny preset",
+                GRASP_CHECKPOINT)
+    return "tiny"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -111,7 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from server.policy import Policy
     from server.transport import Server, ServerConfig
 
-    source = args.checkpoint or args.preset or "tiny"
+    source = args.checkpoint or args.preset or default_source()
     log.info("loading %s on %s (%s)", source, args.device, args.dtype)
     policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed)
     config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,

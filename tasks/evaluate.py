@@ -3,7 +3,9 @@
     python -m tasks.evaluate --checkpoint DIR [--checkpoint DIR2 ...] --episodes 50 --seed 1000
 
 Each checkpoint is served by its own `n0-serve --checkpoint DIR` on loopback and drives
-`GraspTask` episodes through `N0Client` with full-chunk execution (`closed_loop_eval`). The same
+`GraspTask` episodes through `N0Client` with full-chunk execution (`closed_loop_eval`); for a
+model with a tactile pathway every predict also runs the touch-removed probe, reported split by
+whether the pads were in contact. The same
 seeds are run by the scripted expert (reads touch) and the vision-only baseline (a fixed closure
 from the seen diameter), so every success rate in the report is on identical scenes. Seeds of the
 training data should not overlap the evaluation seeds (`n0-make-task-data` uses 0.. for train).
@@ -44,6 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, result in report["policies"].items():
         print(f"{name}: success {result['success_rate']:.1%} over {args.episodes} episodes "
               f"(seeds {args.seed}..{args.seed + args.episodes - 1})")
+        for where, d in (result.get("probe") or {}).items():
+            if d["predicts"]:
+                print(f"  probe, {where:7s}: latent divergence {d['latent_divergence_mean']:.4f}, "
+                      f"action divergence {d['action_divergence_mean']:.4f} "
+                      f"(mean over {d['predicts']} predicts)")
     if args.report:
         args.report.write_text(json.dumps(report, indent=2, default=str) + "\n")
     return 0

@@ -62,7 +62,7 @@ class GraspConfig:
     """Task constants. Defaults are the published task; tests shorten ``episode_ticks``."""
 
     fps: int = 30
-    episode_ticks: int = 240  # 8 s
+    episode_ticks: int = 300  # 10 s
     chunk_horizon: int = 50
     camera_size: tuple[int, int] = (224, 224)
     tactile_size: tuple[int, int] = (240, 320)  # rows along the pad's length (z), columns across it (x)
@@ -82,17 +82,20 @@ class GraspConfig:
     # Balls.
     width_range: tuple[float, float] = (0.045, 0.075)  # diameter, m (visible)
     stiffness_range: tuple[float, float] = (100.0, 6000.0)  # N/m, log-uniform (not visible)
-    object_x_range: tuple[float, float] = (0.40, 0.50)
-    object_y_range: tuple[float, float] = (-0.06, 0.06)
+    object_x_range: tuple[float, float] = (0.42, 0.48)
+    object_y_range: tuple[float, float] = (-0.03, 0.03)
     mass: float = 0.15  # kg, the same for every ball
     friction_static: float = 0.7
     friction_kinetic: float = 0.5
     crush_force: float = 5.0  # N per finger
     lift_success_m: float = 0.05
     # Start pose of the arm.
-    start_x_range: tuple[float, float] = (0.32, 0.40)
-    start_y_range: tuple[float, float] = (-0.08, 0.08)
-    start_z_range: tuple[float, float] = (0.18, 0.24)
+    # Start pose of the arm: above the placement area, so the wrist camera sees the ball from the
+    # first frame. (A start anywhere in a wider box, 0.32-0.40 x +/-0.08 m, with balls over
+    # 0.40-0.50 x +/-0.06 m, left small models trained here unable to localize the ball at all.)
+    start_x_range: tuple[float, float] = (0.41, 0.49)
+    start_y_range: tuple[float, float] = (-0.04, 0.04)
+    start_z_range: tuple[float, float] = (0.14, 0.18)
 
     @property
     def dt(self) -> float:
@@ -216,7 +219,7 @@ def _table_texture(seed: int) -> np.ndarray:
     grain = np.sin(y * 0.11 + 6.0 * noise) * 0.5 + 0.5
     tint = rng.uniform(0.9, 1.1)
     base = np.array([150.0, 118.0, 84.0]) * tint
-    texture = base[None, None, :] * (0.82 + 0.18 * grain[..., None]) + 10.0 * noise[..., None]
+    texture = base[None, None, :] * (0.92 + 0.08 * grain[..., None]) + 5.0 * noise[..., None]
     return np.clip(texture, 0, 255).astype(np.uint8)
 
 
@@ -251,7 +254,9 @@ class _Renderer:
         self.config = config
         h, w = config.camera_size
         self.table = _table_texture(texture_seed)
-        self.base_camera = _Camera(np.array([1.00, -0.40, 0.46]), np.array([0.44, 0.0, 0.06]), 400.0, (h, w))
+        # Framed on the ball's placement area (it spans most of the image width), so a model at a
+        # reduced input resolution still sees position to a few millimetres.
+        self.base_camera = _Camera(np.array([0.95, -0.30, 0.40]), np.array([0.45, 0.0, 0.03]), 700.0, (h, w))
         self.base_background = self._draw_base_background()
         th, tw = config.tactile_size
         self.tactile_px_per_m = th / config.pad_length  # 8 px/mm along both pad axes
@@ -872,7 +877,7 @@ def evaluate_scripted(episodes: int, seed: int, config: GraspConfig | None = Non
 
 def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
                      prompt: str = DEFAULT_PROMPT, robot: str | None = None,
-                     timeout_s: float = 30.0) -> dict[str, Any]:
+                     timeout_s: float = 30.0, probe: bool = True) -> dict[str, Any]:
     """Drive ``episodes`` episodes (seeds ``seed ..``) through the policy served at ``server_address``.
 
     Per episode: reset the env and the server session; at every chunk boundary send the observation,
@@ -880,6 +885,10 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     relative to the state sent, and execute every one of its ``action_horizon`` steps before asking
     again (full-chunk execution, enforced by ``client.executor.ChunkExecutor``). ``robot`` names the
     norm-stat schema sent with reset and predict (None: the server's default).
+
+    ``probe`` (for a model with a tactile pathway): every predict also asks for the touch-removed
+    counterfactual, and the report splits its latent and action divergences by whether the pads
+    were in contact when the observation was taken (``probe`` in the result).
     """
     from client.executor import ChunkExecutor
     from client.n0_client import N0Client
@@ -899,6 +908,9 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
             raise ValueError(
                 f"server cameras {info.get('cameras')}: none of the task's cameras {list(CAMERAS)}")
         views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
+        probing = probe and bool(info.get("tactile")) and bool(views)
+        divergences: dict[str, dict[str, list[float]]] = {
+            where: {"latent": [], "action": []} for where in ("contact", "free")}
         for episode in range(episodes):
             env = GraspTask(seed + episode, cfg)
             obs = env.reset()
@@ -909,8 +921,12 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
                 if executor.needs_chunk:
                     state = obs["state"]
                     result = client.predict({c: obs["images"][c] for c in cameras},
-                                            {v: obs["tactile"][v] for v in views}, state)
+                                            {v: obs["tactile"][v] for v in views}, state, probe=probing)
                     predicts += 1
+                    if probing and result.probe is not None:
+                        where = divergences["contact" if env.holding else "free"]
+                        where["latent"].append(float(result.probe["latent_divergence"]))
+                        where["action"].append(float(np.mean(result.probe["action_divergence"])))
                     call_ms.append(float(result.timing.get("call_ms", 0.0)))
                     chunk = to_absolute(result.actions, state, convention, num_arms=1).astype(np.float32)
                     chunk[:, 10:] = 0.0  # single arm: slot 1 and padding carry nothing
@@ -933,6 +949,10 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
         "success_rate": successes / episodes,
         "predicts": sum(o["predicts"] for o in outcomes),
         "mean_call_ms": float(np.mean(call_ms)) if call_ms else 0.0,
+        "probe": {where: {"predicts": len(d["latent"]),
+                          "latent_divergence_mean": float(np.mean(d["latent"])) if d["latent"] else None,
+                          "action_divergence_mean": float(np.mean(d["action"])) if d["action"] else None}
+                  for where, d in divergences.items()} if probing else None,
         "wall_s": time.perf_counter() - started,
         "config": {k: v for k, v in asdict(cfg).items() if k in ("fps", "episode_ticks", "chunk_horizon")},
     }

@@ -385,3 +385,20 @@ def test_mid_preset_config_is_consistent():
     cfg = preset("mid")
     cfg.validate()
     assert cfg.llm.heads * cfg.llm.head_dim and cfg.expert.head_dim == cfg.llm.head_dim
+
+
+def test_siglip_position_embeddings_start_as_a_2d_sincos_grid():
+    from model.checkpoint import build_model
+    from model.config import preset
+    from model.n0vtla import sincos_grid
+
+    grid = sincos_grid(64, 8)
+    assert grid.shape == (64, 64)
+    # Every patch gets its own code, and neighbours are closer than far-apart patches.
+    distances = torch.cdist(grid, grid)
+    assert torch.all(distances + torch.eye(64) * 1e3 > 1e-3)
+    assert distances[0, 1] < distances[0, 7] and distances[0, 8] < distances[0, 56]
+    m = build_model(preset("tiny-train"), seed=0)
+    torch.testing.assert_close(m.vision.embeddings.position_embedding.weight.detach(), grid)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        sincos_grid(30, 4)

@@ -250,3 +250,9 @@ def test_closed_loop_eval_through_tiny_server(tiny_server):
     assert isinstance(episode["success"], bool)
     assert report["success_rate"] == float(episode["success"]) and report["successes"] in (0, 1)
     assert report["mean_call_ms"] > 0
+    # Every predict ran the touch-removed probe, filed under contact or free space.
+    probe = report["probe"]
+    assert probe["contact"]["predicts"] + probe["free"]["predicts"] == 2
+    for d in probe.values():
+        if d["predicts"]:
+            assert d["latent_divergence_mean"] >= 0.0 and d["action_divergence_mean"] >= 0.0
