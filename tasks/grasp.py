@@ -89,7 +89,6 @@ class GraspConfig:
     friction_kinetic: float = 0.5
     crush_force: float = 5.0  # N per finger
     lift_success_m: float = 0.05
-    # Start pose of the arm.
     # Start pose of the arm: above the placement area, so the wrist camera sees the ball from the
     # first frame. (A start anywhere in a wider box, 0.32-0.40 x +/-0.08 m, with balls over
     # 0.40-0.50 x +/-0.06 m, left small models trained here unable to localize the ball at all.)
