@@ -32,7 +32,7 @@ import zmq
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import figures, standard_predict, start_server
-from client.codec import unpack_frames, unpackb
+from client.codec import unpack_body
 from client.protocol import WIRE_MODES, encode_body
 
 
@@ -48,10 +48,6 @@ def echo_server(address_file: str, reply_dir: str) -> None:
         if frames[-1].bytes == b"stop":
             break
         sock.send_multipart([frames[0], *reply], copy=False)
-
-
-def decode(frames: list) -> dict:
-    return unpackb(frames[0].buffer) if len(frames) == 1 else unpack_frames(frames)
 
 
 PARTS = ("client encode", "server decode + validate", "hand-over to the inference thread",
@@ -75,7 +71,7 @@ def measure_ours(address: str, wire: str, msg: dict, warmup: int, requests: int
         sock.send_multipart(body, copy=False)
         frames = sock.recv_multipart(copy=False)
         t_received = time.perf_counter()
-        reply = decode(frames)
+        reply = unpack_body(frames)
         t_decoded = time.perf_counter()
         rt = (t_decoded - t0) * 1e3
         assert reply["status"] == "ok", reply

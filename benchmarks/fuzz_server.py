@@ -25,7 +25,7 @@ import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from client.codec import packb, unpack_frames, unpackb
+from client.codec import packb, unpack_body
 from client.local_server import start_server
 from tests.fuzzing import hostile_messages, valid_predict
 
@@ -64,7 +64,7 @@ def main() -> int:
         frames = replies[0]
         if len(frames) > 1 and frames[0] == b"":  # a body opening with an empty frame reads as a REQ envelope
             frames = frames[1:]
-        reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
+        reply = unpack_body(frames)
         if not isinstance(reply, dict) or reply.get("status") not in ("ok", "error"):
             raise SystemExit(f"FAIL: malformed reply {reply!r}")
         return reply

@@ -162,6 +162,14 @@ def unpack_frames(frames: list[Any], limits: Limits = DEFAULT_LIMITS) -> Any:
     return obj
 
 
+def unpack_body(frames: list[Any], limits: Limits = DEFAULT_LIMITS) -> Any:
+    """Decode a message's body frames (bytes, memoryviews or zmq.Frames, none copied): one frame
+    is plain msgpack, several are the multipart mode (header + array frames)."""
+    if len(frames) == 1:
+        return unpackb(_as_view(frames[0]), limits)
+    return unpack_frames(frames, limits)
+
+
 def _as_view(frame: Any) -> memoryview:
     buffer = getattr(frame, "buffer", frame)  # zmq.Frame -> its memoryview
     view = memoryview(buffer)

@@ -278,9 +278,7 @@ class N0Client:
                 frames = frames[1:]
             decode_start = time.perf_counter()
             try:
-                # One frame: msgpack; several: a header plus array frames (the multipart mode).
-                reply = (codec.unpackb(frames[0].buffer) if len(frames) == 1
-                         else codec.unpack_frames(frames))
+                reply = codec.unpack_body(frames)
             except codec.DecodeError as exc:
                 raise MalformedReply(cmd, f"not a valid message: {exc.message}", exc.field) from None
             decode_ms = (time.perf_counter() - decode_start) * 1e3

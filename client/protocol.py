@@ -28,7 +28,7 @@ from client.codec import (
     decode_image,
     pack_frames,
     packb,
-    unpack_frames,
+    unpack_body,
     unpackb,
 )
 
@@ -150,11 +150,7 @@ def decode_message(body: Any, limits: Limits = DEFAULT_LIMITS) -> Any:
     `body`: one msgpack frame (bytes or a buffer), or the list of body frames: a single frame is
     plain msgpack, several are the multipart wire mode (header + array frames)."""
     try:
-        if isinstance(body, list):
-            if len(body) == 1:
-                return unpackb(_buffer(body[0]), limits)
-            return unpack_frames(body, limits)
-        return unpackb(body, limits)
+        return unpack_body(body, limits) if isinstance(body, list) else unpackb(body, limits)
     except MessageTooLarge as exc:
         raise ProtocolError(TOO_LARGE, exc.message, exc.field) from None
     except DecodeError as exc:
@@ -174,10 +170,6 @@ def encode_body(message: Any, wire: str = "msgpack") -> list[Any]:
 def wire_of(body: list[Any]) -> str:
     """The wire mode a list of body frames was sent in (several frames: the multipart mode)."""
     return "frames" if len(body) > 1 else "msgpack"
-
-
-def _buffer(frame: Any) -> Any:
-    return getattr(frame, "buffer", frame)  # a zmq.Frame -> its bytes, uncopied
 
 
 def request_id_of(msg: Any) -> Any:

@@ -24,6 +24,7 @@ from client.codec import (
     image_header_size,
     pack_frames,
     packb,
+    unpack_body,
     unpack_frames,
     unpackb,
 )
@@ -281,3 +282,11 @@ def test_multipart_size_and_frame_count_are_bounded():
         unpack_frames([_header(frame=0), b"\x00" * 2000], Limits(max_message_bytes=1000))
     with pytest.raises(DecodeError, match="at most 4 accepted"):
         unpack_frames([_header(frame=0)] + [b""] * 5, Limits(max_frames=4))
+
+
+def test_unpack_body_reads_either_wire_mode():
+    msg = {"a": np.arange(6, dtype=np.int16).reshape(2, 3), "s": "x"}
+    for frames in ([packb(msg)], [bytes(f) for f in pack_frames(msg)], [memoryview(packb(msg))]):
+        out = unpack_body(frames)
+        assert out["s"] == "x"
+        np.testing.assert_array_equal(out["a"], msg["a"])

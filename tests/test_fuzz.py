@@ -18,7 +18,7 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from client.codec import DecodeError, pack_frames, packb, unpack_frames, unpackb
+from client.codec import DecodeError, pack_frames, packb, unpack_body, unpackb
 from client.protocol import ERROR_CODES, ModelSpec, ProtocolError, decode_message, parse_request
 from tests.conftest import start_server
 from tests.fuzzing import hostile_messages, hostile_values, mutate, valid_predict
@@ -122,7 +122,7 @@ def test_live_server_answers_every_hostile_request(server):
         frames = sock.recv_multipart()
         if len(frames) > 1 and frames[0] == b"":  # a body opening with an empty frame reads as a REQ envelope
             frames = frames[1:]
-        reply = unpackb(frames[0]) if len(frames) == 1 else unpack_frames(frames)
+        reply = unpack_body(frames)
         assert isinstance(reply, dict) and reply.get("status") in ("ok", "error"), reply
         if reply["status"] == "error":
             assert reply["code"] in ERROR_CODES and isinstance(reply["message"], str)
