@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -555,17 +555,27 @@ class Episode:
         stop: int | None = None,
         decode: bool = True,
         tolerance_s: float | None = None,
+        streams: Collection[str] | None = None,
     ) -> Iterator[dict[str, Any]]:
         """Frames ``start..stop-1`` in order, one at a time.
 
         Each frame is ``{"index", "timestamp", "task", "state", "action", "cameras": {camera: HxWx3 uint8},
-        "tactile": {view: HxWx3 uint8}, "data": {column: value}}``; with ``decode=False`` images are skipped.
+        "tactile": {view: HxWx3 uint8}, "data": {column: value}}``; with ``decode=False`` images are skipped,
+        with ``streams`` (camera and tactile view names) only those are decoded.
         """
         stop = self.length if stop is None else min(stop, self.length)
         if not 0 <= start <= stop:
             raise IndexError(f"episode {self.index}: frame range {start}:{stop} outside 0:{self.length}")
         fmap = self.dataset.feature_map
         keys = fmap.visual_keys() if decode else []
+        if streams is not None:
+            named = {**fmap.cameras, **fmap.tactile}
+            unknown = sorted(set(streams) - set(named))
+            if unknown:
+                raise KeyError(f"episode {self.index}: streams {unknown} not in the dataset "
+                               f"(cameras {sorted(fmap.cameras)}, tactile {sorted(fmap.tactile)})")
+            wanted = {named[n] for n in streams}
+            keys = [k for k in keys if k in wanted]
         sources = self._visual_sources(keys)
         readers: dict[str, VideoStreamReader] = {}
         try:

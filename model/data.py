@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from client.dataset import DatasetError, LeRobotDataset, open_dataset
+from client.recorder import CHUNK_VALID_KEY
 from kinematics.relative import check_convention, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
 
@@ -79,7 +80,7 @@ class FrameCache:
         ep = self.dataset.episode(episode)
         out: dict[tuple[str, int], np.ndarray] = {
             (n, s): np.zeros((ep.length, s, s, 3), np.uint8) for n, s in names}
-        for i, frame in enumerate(ep.frames()):
+        for i, frame in enumerate(ep.frames(streams=[n for n, _ in names])):
             images = {**frame["cameras"], **frame["tactile"]}
             for n, s in names:
                 out[(n, s)][i] = resize_with_pad(images[n], s)
@@ -210,7 +211,7 @@ class TrainingData(torch.utils.data.Dataset):
                  convention: str = "world_delta", episodes: Sequence[int] | None = None,
                  tactile: bool = True, future: bool = False, future_offset: int | None = None,
                  recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
-                 progress: bool = False):
+                 progress: bool = False, chunk_weight: int = 1):
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
         self.pre = pre
         self.cfg = pre.cfg
@@ -238,6 +239,11 @@ class TrainingData(torch.utils.data.Dataset):
         self.cache = FrameCache(self.ds, cache_dir)
         self.episodes = [self._load_episode(e) for e in (self.ds.episodes if episodes is None else episodes)]
         self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
+        if chunk_weight < 1:
+            raise ValueError(f"chunk_weight: expected >= 1, got {chunk_weight}")
+        if chunk_weight > 1:
+            self.index += [(k, t) for k, ep in enumerate(self.episodes)
+                           for t in self._chunk_frames(ep.index)] * (chunk_weight - 1)
         if decode:
             self.prepare(progress)
 
@@ -247,11 +253,21 @@ class TrainingData(torch.utils.data.Dataset):
         tasks = [self.ds.tasks.get(int(i), ep.task) for i in ep.task_indices]
         return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks)
 
+    def _chunk_frames(self, index: int) -> np.ndarray:
+        """Frames of an episode that carry a recorded ``action.chunk`` (where its policy was queried)."""
+        ep = self.ds.episode(index)
+        if CHUNK_VALID_KEY not in ep.columns:
+            raise DatasetError(f"{self.ds.root}: episode {index} has no {CHUNK_VALID_KEY!r} column; "
+                               "chunk_weight > 1 needs episodes recorded with their chunks")
+        return np.flatnonzero(np.asarray(ep.column(CHUNK_VALID_KEY), bool).reshape(ep.length))
+
     def prepare(self, progress: bool = False) -> None:
         """Decode every episode that the cache lacks (call on one process first under DDP)."""
-        todo = [ep.index for ep in self.episodes if not self.cache.has(ep.index, self.streams)]
-        for index in tqdm(todo, desc="decoding episodes", disable=not progress or not todo):
-            self.cache.decode(index, self.streams)
+        missing = {ep.index: [s for s in self.streams if not self.cache.has(ep.index, [s])]
+                   for ep in self.episodes}
+        todo = [(index, streams) for index, streams in missing.items() if streams]
+        for index, streams in tqdm(todo, desc="decoding episodes", disable=not progress or not todo):
+            self.cache.decode(index, streams)
 
     def __len__(self) -> int:
         return len(self.index)

@@ -387,6 +387,10 @@ class TrainConfig:
     max_stats_frames: int | None = 200_000
     eval_retrieval: bool = False
     pool_size: int = 32
+    # Frames where the demonstrator planned a chunk (recorded `action.chunk`) appear this many times
+    # per epoch. A policy served with full-chunk execution is only ever asked at such frames; between
+    # them a chunk target also holds the next plan's start, decided on what is seen only later.
+    chunk_weight: int = 1
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -482,12 +486,12 @@ def train(cfg: TrainConfig) -> Path:
     tokenizer = _tokenizer_for(model)
     pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
 
-    def dataset(episodes: list[int], future: bool) -> TrainingData:
+    def dataset(episodes: list[int], future: bool, chunk_weight: int = 1) -> TrainingData:
         return TrainingData(ds, pre, robot, convention=convention, episodes=episodes, tactile=cfg.tactile,
                             future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
-                            cache_dir=cfg.cache_dir, decode=False)
+                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight)
 
-    data = dataset(train_eps, future=cfg.stage == "1")
+    data = dataset(train_eps, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight)
     # Decode once: rank 0 fills the disk cache, the others then read it (in memory: each its own).
     if main or cfg.cache_dir is None:
         data.prepare(progress=main)
@@ -516,7 +520,10 @@ def train(cfg: TrainConfig) -> Path:
 
     log_file = (out / LOG_FILE).open("a") if main else None
     if main:
-        print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {len(data)} frames "
+        frames = sum(ep.length for ep in data.episodes)
+        weighting = (f", {len(data)} samples an epoch (chunk frames x{cfg.chunk_weight})"
+                     if cfg.chunk_weight > 1 else "")
+        print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {frames} frames{weighting} "
               f"({len(train_eps)} episodes), robot {robot!r}, convention {convention}, device {device}"
               f"{' bf16' if bf16 else ''}, world {world}")
     bar = tqdm(total=cfg.steps, disable=not main, desc=f"stage {cfg.stage}")
@@ -600,6 +607,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-retrieval", action="store_true",
                    help="after training, Stage-1 retrieval top-1 on the held-out episodes")
     p.add_argument("--pool-size", type=int, default=32)
+    p.add_argument("--chunk-weight", type=int, default=1,
+                   help="repeat the frames carrying a recorded action.chunk this many times per epoch")
     return p
 
 
@@ -638,7 +647,7 @@ def main(argv: list[str] | None = None) -> None:
         recon_mode=args.recon, holdout=args.holdout, cache_dir=args.cache_dir, workers=args.workers,
         log_every=args.log_every, save_every=args.save_every, bf16=args.bf16, device=args.device,
         seed=args.seed, max_stats_frames=args.max_stats_frames, eval_retrieval=args.eval_retrieval,
-        pool_size=args.pool_size)
+        pool_size=args.pool_size, chunk_weight=args.chunk_weight)
     train(cfg)
 
 

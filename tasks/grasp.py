@@ -72,7 +72,9 @@ class GraspConfig:
     gripper_stall_force: float = 20.0  # N per finger: the motor cannot squeeze harder
     pad_length: float = 0.030  # m along z, from the fingertip up
     pad_width: float = 0.040  # m along x
-    gel_stiffness: float = 2500.0  # N/m, in series with the ball
+    # N/m, in series with the ball. It bounds how stiff the hardest grasp feels: at 1500 the hardest
+    # ball is crushed 4.6 mm past first contact, room for a learned probe's error (2500 gave 2.8 mm).
+    gel_stiffness: float = 1500.0
     finger_length: float = 0.045
     finger_thickness: float = 0.012
     # Arm.
@@ -81,7 +83,7 @@ class GraspConfig:
     workspace_max: tuple[float, float, float] = (0.75, 0.30, 0.45)
     # Balls.
     width_range: tuple[float, float] = (0.045, 0.075)  # diameter, m (visible)
-    stiffness_range: tuple[float, float] = (100.0, 6000.0)  # N/m, log-uniform (not visible)
+    stiffness_range: tuple[float, float] = (50.0, 4000.0)  # N/m, log-uniform (not visible)
     object_x_range: tuple[float, float] = (0.42, 0.48)
     object_y_range: tuple[float, float] = (-0.03, 0.03)
     mass: float = 0.15  # kg, the same for every ball
@@ -743,8 +745,10 @@ class ScriptedExpert:
     """
 
     probe_m = 0.0015
+    first_look_sigma_m = 0.006  # position error per axis of a look from above first_look_above_m
+    first_look_above_m = 0.11
     target_force = 2.0  # N per finger: inside the slip..crush window of every ball
-    vision_compression_m = 0.003  # best single compression for the stiffness prior (see docs)
+    vision_compression_m = 0.004  # best single compression for the stiffness prior (see docs)
 
     def __init__(self, seed: int, config: GraspConfig | None = None, use_touch: bool = True,
                  action_noise: bool = True):
@@ -755,6 +759,9 @@ class ScriptedExpert:
         self.rng = np.random.default_rng([seed, 0xE4F])  # per-tick noise, drawn as plans are made
         self.perception_xy = rng.normal(0.0, 0.0015, size=2)
         self.perception_width = float(rng.normal(0.0, 0.0004))
+        # From high above (the start pose) the ball's position is seen coarsely; the next plan, made
+        # from close by, corrects the approach. So the demonstrations show how to correct an offset.
+        self.first_look_xy = rng.normal(0.0, self.first_look_sigma_m, size=2)
         self.grasp_z_offset = float(rng.uniform(-0.003, 0.003))
         self.pregrasp_height = float(rng.uniform(0.05, 0.08))
         self.baseline_ticks = int(rng.integers(18, 25))  # 0.6-0.8 s still at the start
@@ -768,7 +775,8 @@ class ScriptedExpert:
 
     def _seen(self, env: GraspTask) -> tuple[np.ndarray, float]:
         """Ball centre (x, y) and diameter as the cameras give them."""
-        return env.ball_bottom[:2] + self.perception_xy, 2 * env.radius + self.perception_width
+        error = self.perception_xy + (self.first_look_xy if env.ee[2] > self.first_look_above_m else 0.0)
+        return env.ball_bottom[:2] + error, 2 * env.radius + self.perception_width
 
     def _felt(self, env: GraspTask) -> ContactReading:
         reading = env.contact_readings()[TACTILE_VIEWS[0]]

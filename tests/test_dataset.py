@@ -86,6 +86,14 @@ def test_record_then_read_round_trip(tmp_path):
     )
     window = list(episode.frames(start=10, stop=13))
     assert [f["index"] for f in window] == [10, 11, 12]
+    # Decoding only some streams gives the same pixels for those and nothing for the rest.
+    some = list(episode.frames(start=10, stop=13, streams=["left_wrist_right"]))
+    assert all(f["cameras"] == {} and list(f["tactile"]) == ["left_wrist_right"] for f in some)
+    for full, part in zip(window, some, strict=True):
+        np.testing.assert_array_equal(part["tactile"]["left_wrist_right"],
+                                      full["tactile"]["left_wrist_right"])
+    with pytest.raises(KeyError, match="wrist_middle"):
+        next(episode.frames(streams=["wrist_middle"]))
     assert check_dataset(tmp_path / "ds") == []
 
 

@@ -140,6 +140,38 @@ def test_disk_cache_matches_memory(env, tmp_path):
 
 
 # ------------------------------------------------------------------------------ losses
+def test_cache_decodes_only_the_missing_streams(env, tmp_path):
+    cameras_only = TrainingData(env.ds, env.pre, ROBOT, episodes=[0], tactile=False, cache_dir=tmp_path)
+    files = {p.name: p.stat().st_mtime_ns for p in tmp_path.rglob("*.npy")}
+    assert len(files) == 2 and all("rgb" in name for name in files)
+    with_touch = TrainingData(env.ds, env.pre, ROBOT, episodes=[0], cache_dir=tmp_path)
+    after = {p.name: p.stat().st_mtime_ns for p in tmp_path.rglob("*.npy")}
+    assert len(after) == 4 and all(after[name] == mtime for name, mtime in files.items())  # not rewritten
+    np.testing.assert_array_equal(with_touch[3]["images"], cameras_only[3]["images"])
+    np.testing.assert_array_equal(with_touch[3]["tactile"], env.data[3]["tactile"])
+
+
+def test_chunk_weight_repeats_the_frames_that_carry_a_recorded_chunk(env):
+    weighted = TrainingData(env.ds, env.pre, ROBOT, chunk_weight=5)
+    lengths = [env.ds.episode(e).length for e in env.ds.episodes]
+    planned = [(k, t) for k, e in enumerate(env.ds.episodes)
+               for t in np.flatnonzero(env.ds.episode(e).column("action.chunk_valid"))]
+    assert planned and len(planned) < sum(lengths)  # chunks every 10th frame, not on every frame
+    assert len(weighted) == sum(lengths) + 4 * len(planned)
+    counts = {}
+    for k_t in weighted.index:
+        counts[k_t] = counts.get(k_t, 0) + 1
+    assert all(counts[p] == 5 for p in planned)
+    assert sum(counts.values()) - 5 * len(planned) == sum(lengths) - len(planned)  # the rest once
+    k, t = planned[1]
+    repeat = weighted[len(weighted) - len(planned) + 1]  # a repeat of the same frame: the same sample
+    for key, value in env.data[sum(lengths[:k]) + t].items():
+        if key in repeat:
+            np.testing.assert_array_equal(repeat[key], value)
+    with pytest.raises(ValueError, match="chunk_weight"):
+        TrainingData(env.ds, env.pre, ROBOT, chunk_weight=0)
+
+
 def test_info_nce_matches_hand_computation():
     g = torch.Generator().manual_seed(0)
     z, zs = torch.randn(4, 3, 6, generator=g), torch.randn(4, 10, 6, generator=g)

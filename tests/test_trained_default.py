@@ -10,9 +10,9 @@ from model.assets import GRASP_CHECKPOINT
 from tasks.make_dataset import write_dataset
 from tests.conftest import call, start_server
 
-HELD_OUT_SEED = 5000  # the checkpoint was trained on seeds 0..119 (docs/training.md)
-# Median position error of the replayed chunks: 4.9 mm when the checkpoint was made (seed 0
-# noise; docs/training.md), 2281 mm for the untrained preset.
+HELD_OUT_SEED = 5000  # the checkpoint was trained on seeds 0..239 (docs/training.md)
+# Median position error of the replayed chunks: 3.5 mm when the checkpoint was made (seed 0
+# noise; docs/training.md), 2277 mm for the untrained preset.
 BOUND_MM = 15.0
 
 
