@@ -73,7 +73,8 @@ class GraspConfig:
     pad_length: float = 0.030  # m along z, from the fingertip up
     pad_width: float = 0.040  # m along x
     # N/m, in series with the ball. It bounds how stiff the hardest grasp feels: at 1500 the hardest
-    # ball is crushed 4.6 mm past first contact, room for a learned probe's error (2500 gave 2.8 mm).
+    # ball is crushed 4.6 mm past first contact, room for a learned probe's error (2500 N/m with
+    # balls up to 6000 N/m gave 2.8 mm).
     gel_stiffness: float = 1500.0
     finger_length: float = 0.045
     finger_thickness: float = 0.012
