@@ -197,6 +197,7 @@ class _Episode:
     state: np.ndarray  # (T, 32)
     actions: np.ndarray  # (T, 32) absolute
     tasks: list[str]  # per frame
+    planned: np.ndarray | None = None  # frames with a recorded action.chunk (read for chunk_weight > 1)
 
 
 class TrainingData(torch.utils.data.Dataset):
@@ -236,38 +237,39 @@ class TrainingData(torch.utils.data.Dataset):
         self.tactile_size = self.cfg.tactile.encoder.image_size
         self.streams = ([(c, self.camera_size) for c in self.cameras]
                         + [(v, self.tactile_size) for v in self.views])
-        self.cache = FrameCache(self.ds, cache_dir)
-        self.episodes = [self._load_episode(e) for e in (self.ds.episodes if episodes is None else episodes)]
-        self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
         if chunk_weight < 1:
             raise ValueError(f"chunk_weight: expected >= 1, got {chunk_weight}")
+        self.cache = FrameCache(self.ds, cache_dir)
+        self.episodes = [self._load_episode(e, planned=chunk_weight > 1)
+                         for e in (self.ds.episodes if episodes is None else episodes)]
+        self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
         if chunk_weight > 1:
-            self.index += [(k, t) for k, ep in enumerate(self.episodes)
-                           for t in self._chunk_frames(ep.index)] * (chunk_weight - 1)
+            self.index += [(k, int(t)) for k, ep in enumerate(self.episodes)
+                           for t in ep.planned] * (chunk_weight - 1)
         if decode:
             self.prepare(progress)
 
-    def _load_episode(self, index: int) -> _Episode:
+    def _load_episode(self, index: int, planned: bool = False) -> _Episode:
+        """An episode's numeric columns; with `planned`, also the frames that carry a recorded
+        ``action.chunk`` (where its policy, or planner, was queried)."""
         state, actions = _episode_numeric(self.ds, index)
         ep = self.ds.episode(index)
         tasks = [self.ds.tasks.get(int(i), ep.task) for i in ep.task_indices]
-        return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks)
-
-    def _chunk_frames(self, index: int) -> np.ndarray:
-        """Frames of an episode that carry a recorded ``action.chunk`` (where its policy was queried)."""
-        ep = self.ds.episode(index)
-        if CHUNK_VALID_KEY not in ep.columns:
-            raise DatasetError(f"{self.ds.root}: episode {index} has no {CHUNK_VALID_KEY!r} column; "
-                               "chunk_weight > 1 needs episodes recorded with their chunks")
-        return np.flatnonzero(np.asarray(ep.column(CHUNK_VALID_KEY), bool).reshape(ep.length))
+        frames = None
+        if planned:
+            if CHUNK_VALID_KEY not in ep.columns:
+                raise DatasetError(f"{self.ds.root}: episode {index} has no {CHUNK_VALID_KEY!r} column; "
+                                   "chunk_weight > 1 needs episodes recorded with their chunks")
+            frames = np.flatnonzero(np.asarray(ep.column(CHUNK_VALID_KEY), bool).reshape(ep.length))
+        return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks,
+                        frames)
 
     def prepare(self, progress: bool = False) -> None:
         """Decode every episode that the cache lacks (call on one process first under DDP)."""
-        missing = {ep.index: [s for s in self.streams if not self.cache.has(ep.index, [s])]
-                   for ep in self.episodes}
-        todo = [(index, streams) for index, streams in missing.items() if streams]
+        todo = [(ep.index, missing) for ep in self.episodes
+                if (missing := [s for s in self.streams if not self.cache.has(ep.index, [s])])]
         for index, streams in tqdm(todo, desc="decoding episodes", disable=not progress or not todo):
-            self.cache.decode(index, streams)
+            self.cache.decode(index, streams)  # only the streams this episode lacks
 
     def __len__(self) -> int:
         return len(self.index)
