@@ -35,8 +35,8 @@ from torch import Tensor, nn
 
 from model.config import DeployConfig, ModelConfig, dump_config_json, load_config_json
 from model.dinov2 import hub_to_hf_keys
-from model.n0vtla import N0VTLA, init_weights, parameter_dtypes
-from model.preprocess import NormStats, save_norm_stats
+from model.n0vtla import N0VTLA, init_state_bin_embeddings, init_weights, parameter_dtypes
+from model.preprocess import TINY_VOCAB_SIZE, NormStats, PromptTokenizer, save_norm_stats
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -229,6 +229,8 @@ def build_model(cfg: ModelConfig, device: str | torch.device = "cpu", dtype: tor
         shape = model.get_parameter(name).shape
         _set_parameter(model, name, torch.empty(shape, dtype=target, device=device))
     init_weights(model, torch.Generator().manual_seed(seed))
+    if cfg.vocab_size == TINY_VOCAB_SIZE:  # the bundled tokenizer: one piece per state bin
+        init_state_bin_embeddings(model, PromptTokenizer.bundled_tiny().state_bin_ids())
     return _finish(model, deploy or DeployConfig(), None)
 
 

@@ -21,6 +21,7 @@ fp32, as openpi keeps its top-level projections.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -435,6 +436,37 @@ def sincos_grid(width: int, grid: int, amplitude: float = 0.5) -> Tensor:
         angle = axis[:, None] * freqs[None]
         parts += [torch.sin(angle), torch.cos(angle)]
     return (amplitude * torch.cat(parts, dim=1)).float()
+
+
+def state_bin_codes(width: int, bins: int = 256, amplitude: float = INIT_STD * math.sqrt(2.0)) -> Tensor:
+    """(bins, width) smooth codes of the state bins 0..bins-1: sin/cos of the bin's value over
+    geometric frequencies, from a quarter turn across the whole range (monotone, near linear) to
+    a period of about 4 bins (neighbours stay apart).
+
+    pi0.5 reads the state as number tokens, whose embeddings in a pretrained Gemma already lie
+    on a curve ordered by value. Randomly initialized, every bin is an unrelated vector, and a
+    small model trained on little data learns each one from the few frames whose state fell
+    into it: its actions then jump when the state crosses a bin. `amplitude` gives the codes the
+    RMS of the other token embeddings."""
+    if width % 2:
+        raise ValueError(f"state_bin_codes: width {width} must be even")
+    half = width // 2
+    value = torch.arange(bins, dtype=torch.float64)[:, None] / (bins - 1)
+    freqs = (math.pi / 2) * 2.0 ** torch.linspace(0.0, math.log2(bins / 2), half, dtype=torch.float64)
+    angle = value * freqs[None]
+    return (amplitude * torch.cat([torch.sin(angle), torch.cos(angle)], dim=1)).float()
+
+
+@torch.no_grad()
+def init_state_bin_embeddings(model: N0VTLA, bin_token_ids: Sequence[int]) -> None:
+    """Set the token embeddings of the state bins (``bin_token_ids[b]`` is bin b's token) to
+    `state_bin_codes`. For randomly initialized models whose tokenizer has one piece per bin."""
+    table = model.llm.embed_tokens.weight
+    ids = torch.as_tensor(list(bin_token_ids), dtype=torch.int64)
+    if ids.ndim != 1 or ids.numel() < 2 or int(ids.min()) < 0 or int(ids.max()) >= table.shape[0]:
+        raise ValueError(f"bin_token_ids: expected {table.shape[0]}-vocabulary ids, one per bin, "
+                         f"got {ids.numel()} ids in [{int(ids.min())}, {int(ids.max())}]")
+    table[ids] = state_bin_codes(table.shape[1], ids.numel()).to(table)
 
 
 @torch.no_grad()

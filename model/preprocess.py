@@ -226,6 +226,12 @@ class PromptTokenizer:
     def vocab_size(self) -> int:
         return self.processor.get_piece_size()
 
+    def state_bin_ids(self) -> list[int] | None:
+        """Token id of each state bin as it follows a space in the prompt ("\u2581173"), or None
+        when some bin is not a single piece (Gemma splits numbers into digits)."""
+        ids = [self.processor.piece_to_id(f"\u2581{b}") for b in range(STATE_BINS)]
+        return None if self.processor.unk_id() in ids else ids
+
     def prompt_text(self, prompt: str, state: np.ndarray | None, advantage: bool = False) -> str:
         """The text that is tokenized (pi0.5 format with state, pi0 format without)."""
         text = clean_prompt(prompt)

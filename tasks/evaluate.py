@@ -20,16 +20,19 @@ from pathlib import Path
 from typing import Any
 
 from client.local_server import start_server
-from tasks.grasp import closed_loop_eval, evaluate_scripted
+from tasks.grasp import closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
-def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0) -> dict[str, Any]:
+def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
+             squeeze: int = 0) -> dict[str, Any]:
     report: dict[str, Any] = {"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}}
     for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
         report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch)
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
             result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s)
+            if squeeze:
+                result["squeeze"] = squeeze_eval(server.address, squeeze, seed, timeout_s=timeout_s)
             report["policies"][checkpoint] = result
             server.stop()
     return report
@@ -41,8 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="first scene seed")
     parser.add_argument("--report", type=Path, default=None, help="write the full JSON report here")
+    parser.add_argument("--squeeze", type=int, default=0, metavar="N",
+                        help="also the squeeze each checkpoint picks at the expert's probe, on the "
+                             "first N scenes (squeeze_eval)")
     args = parser.parse_args(argv)
-    report = evaluate(args.checkpoint, args.episodes, args.seed)
+    report = evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze)
     for name, result in report["policies"].items():
         print(f"{name}: success {result['success_rate']:.1%} over {args.episodes} episodes "
               f"(seeds {args.seed}..{args.seed + args.episodes - 1})")
@@ -51,6 +57,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  probe, {where:7s}: latent divergence {d['latent_divergence_mean']:.4f}, "
                       f"action divergence {d['action_divergence_mean']:.4f} "
                       f"(mean over {d['predicts']} predicts)")
+        if "squeeze" in result:
+            sq = result["squeeze"]
+            print(f"  squeeze at the expert's probe: {sq['in_window']}/{len(sq['episodes'])} in the "
+                  f"{sq['window_n'][0]:.2f}-{sq['window_n'][1]:.1f} N window (the expert's plan "
+                  f"{sq['expert_in_window']}), median gripper error {sq['median_gripper_error']:.3f}")
     if args.report:
         args.report.write_text(json.dumps(report, indent=2, default=str) + "\n")
     return 0

@@ -736,7 +736,8 @@ class ScriptedExpert:
     Each plan is made from the current observation alone:
 
     - gripper open, nothing felt: approach (after the still baseline period at the episode start),
-      descend so the pads face the ball's equator, close to a light probe squeeze of ``probe_m``;
+      descend so the pads face the ball's equator, close to a light probe squeeze (per episode, in
+      ``probe_range_m``);
     - probe closed and contact felt: estimate the ball's stiffness from the reading
       (``k = R F / a^2``), squeeze to ``target_force``, settle, lift; once lifted, hold;
     - gripper closed but nothing felt (missed, dropped): open and back off above the ball.
@@ -745,7 +746,11 @@ class ScriptedExpert:
     ``vision_compression_m`` of the seen diameter, and it cannot tell a miss from a grasp.
     """
 
-    probe_m = 0.0015
+    # Probe squeeze past first contact, drawn per episode. A learned policy's probe closes a few
+    # millimetres off the expert's; demonstrations whose probes spread over this range show the
+    # squeeze that follows from each reading (a single 1.5 mm probe left the models trained here
+    # reading forces at contact they had never seen).
+    probe_range_m = (0.001, 0.0035)
     first_look_sigma_m = 0.006  # position error per axis of a look from above first_look_above_m
     first_look_above_m = 0.11
     target_force = 2.0  # N per finger: inside the slip..crush window of every ball
@@ -758,12 +763,12 @@ class ScriptedExpert:
         self.action_noise = action_noise
         rng = np.random.default_rng([seed, 0xE4E])
         self.rng = np.random.default_rng([seed, 0xE4F])  # per-tick noise, drawn as plans are made
-        self.perception_xy = rng.normal(0.0, 0.0015, size=2)
+        self.perception_xy = rng.normal(0.0, 0.0025, size=2)
         self.perception_width = float(rng.normal(0.0, 0.0004))
         # From high above (the start pose) the ball's position is seen coarsely; the next plan, made
         # from close by, corrects the approach. So the demonstrations show how to correct an offset.
         self.first_look_xy = rng.normal(0.0, self.first_look_sigma_m, size=2)
-        self.grasp_z_offset = float(rng.uniform(-0.003, 0.003))
+        self.grasp_z_offset = float(rng.uniform(-0.005, 0.005))
         self.pregrasp_height = float(rng.uniform(0.05, 0.08))
         self.baseline_ticks = int(rng.integers(18, 25))  # 0.6-0.8 s still at the start
         self.approach_speed = float(rng.uniform(0.10, 0.14))
@@ -773,6 +778,7 @@ class ScriptedExpert:
         self.settle_ticks = int(rng.integers(4, 9))
         self.lift_m = float(rng.uniform(0.08, 0.12))
         self.lift_ticks = int(rng.integers(22, 29))
+        self.probe_m = float(rng.uniform(*self.probe_range_m))
 
     def _seen(self, env: GraspTask) -> tuple[np.ndarray, float]:
         """Ball centre (x, y) and diameter as the cameras give them."""
@@ -797,8 +803,9 @@ class ScriptedExpert:
         gripper_now = cfg.gripper_of(env.gap)
         command = env.gripper_command
         probe = cfg.gripper_of(width - self.probe_m)
-        closed = gripper_now >= probe - 0.02
         reading = self._felt(env) if self.use_touch else NO_CONTACT
+        # Closed: at the probe or tighter, or holding the ball after easing a firm probe to the target.
+        closed = gripper_now >= probe - 0.02 or reading.in_contact
         plan = _Plan()
         if closed and (reading.in_contact or not self.use_touch):
             if self.use_touch:
@@ -966,10 +973,71 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     }
 
 
+def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
+                 prompt: str = DEFAULT_PROMPT, timeout_s: float = 30.0) -> dict[str, Any]:
+    """The squeeze a served policy picks where the expert's probe leaves the gripper, without the
+    errors of its own approach: the scripted expert drives each scene (seeds ``seed ..``), whole
+    chunks at a time, to the first chunk boundary with the pads holding the ball; the policy, whose
+    session saw the episode's first frame (its tactile baseline), then plans one chunk from there
+    (fixed noise per seed). Per scene: the force the
+    chunk's firmest gripper command would give on this ball (``F = k_eff (w - gap)``), against the
+    expert's own next plan, and whether it lies in the slip..crush window."""
+    from client.n0_client import N0Client
+
+    if episodes < 1:
+        raise ValueError(f"episodes: expected at least 1, got {episodes}")
+    cfg = config or GraspConfig()
+    window = (cfg.mass * GRAVITY / (2 * cfg.friction_static), cfg.crush_force)
+    scenes = []
+    with N0Client(server_address, timeout_s=timeout_s) as client:
+        info = client.info()
+        convention = check_convention(str(info.get("action_convention", "world_delta")))
+        cameras = [c for c in CAMERAS if c in info.get("cameras", CAMERAS)]
+        views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
+        for episode in range(episodes):
+            env, expert = GraspTask(seed + episode, cfg), ScriptedExpert(seed + episode, cfg)
+            obs = env.reset()
+            client.reset(prompt=prompt, tactile_views=views or None)
+            noise = np.random.default_rng(seed + episode).standard_normal(
+                (int(info["action_horizon"]), int(info["action_dim"]))).astype(np.float32)
+
+            def ask(o: dict[str, Any], noise: np.ndarray = noise) -> np.ndarray:
+                result = client.predict({c: o["images"][c] for c in cameras},
+                                        {v: o["tactile"][v] for v in views}, o["state"], noise=noise)
+                return to_absolute(result.actions, o["state"], convention, num_arms=1)
+
+            ask(obs)  # the first frame: the session's tactile baseline, taken untouched
+            while not env.holding and not env.done:  # whole chunks: it asks where it would be asked
+                for action in expert.plan(env):
+                    if env.done:
+                        break
+                    obs = env.step(action)
+            if not env.holding:
+                raise RuntimeError(f"seed {seed + episode}: the scripted expert never held the ball")
+            k_eff, width = cfg.effective_stiffness(env.params.stiffness), 2 * env.radius
+
+            def force(gripper: float, k_eff: float = k_eff, width: float = width) -> float:
+                return k_eff * max(0.0, width - cfg.gap_of(gripper))
+
+            policy_g = float(np.max(ask(obs)[:, 9]))
+            expert_g = float(np.max(expert.plan(env)[:, 9]))
+            scenes.append({"seed": seed + episode, "stiffness_n_per_m": env.params.stiffness,
+                           "width_m": width, "probe_force_n": env.force,
+                           "gripper": policy_g, "expert_gripper": expert_g,
+                           "force_n": force(policy_g), "expert_force_n": force(expert_g),
+                           "in_window": window[0] <= force(policy_g) <= window[1]})
+    return {"server": server_address, "model": info.get("model"), "window_n": list(window),
+            "episodes": scenes, "in_window": sum(s["in_window"] for s in scenes),
+            "expert_in_window": sum(window[0] <= s["expert_force_n"] <= window[1] for s in scenes),
+            "median_gripper_error": float(np.median([abs(s["gripper"] - s["expert_gripper"])
+                                                     for s in scenes]))}
+
+
 def task_description(config: GraspConfig | None = None) -> Mapping[str, Any]:
     """The task's constants, as written next to generated datasets."""
     cfg = config or GraspConfig()
     return {"task": "compliant_grasp_and_lift", "prompt": DEFAULT_PROMPT, "robot": ROBOT_NAME,
             "cameras": list(CAMERAS), "tactile_views": list(TACTILE_VIEWS), "config": asdict(cfg),
-            "expert": {"probe_m": ScriptedExpert.probe_m, "target_force_n": ScriptedExpert.target_force,
+            "expert": {"probe_range_m": list(ScriptedExpert.probe_range_m),
+                       "target_force_n": ScriptedExpert.target_force,
                        "vision_compression_m": ScriptedExpert.vision_compression_m}}

@@ -402,3 +402,40 @@ def test_siglip_position_embeddings_start_as_a_2d_sincos_grid():
     torch.testing.assert_close(m.vision.embeddings.position_embedding.weight.detach(), grid)
     with pytest.raises(ValueError, match="multiple of 4"):
         sincos_grid(30, 4)
+
+
+def test_state_bin_embeddings_start_as_smooth_codes_of_the_bin_value():
+    from model.checkpoint import build_model
+    from model.n0vtla import INIT_STD, init_state_bin_embeddings, state_bin_codes
+    from model.preprocess import PromptTokenizer, discretize_state
+
+    codes = state_bin_codes(64)
+    assert codes.shape == (256, 64)
+    assert abs(float(codes.pow(2).mean().sqrt()) - INIT_STD) < 1e-3  # the RMS of the other rows
+    # Neighbouring bins are closer than distant ones, and every bin keeps its own code.
+    distances = torch.cdist(codes, codes)
+    assert torch.all(distances + torch.eye(256) * 1e3 > 1e-3)
+    assert distances[100, 101] < distances[100, 110] < distances[100, 200]
+    assert torch.all(codes[1:, 0] > codes[:-1, 0])  # the slowest channel is monotone in the value
+
+    tokenizer = PromptTokenizer.bundled_tiny()
+    ids = tokenizer.state_bin_ids()
+    assert ids is not None and len(set(ids)) == 256
+    # The prompt's state tokens are exactly these pieces.
+    state = torch.linspace(-0.99, 0.99, 32).numpy()
+    tokens, mask = tokenizer.encode("pick up the object", state, max_len=96)
+    bins = discretize_state(state)
+    sent = [int(t) for t in tokens[mask]]
+    start = sent.index(tokenizer.processor.piece_to_id("\u2581State")) + 2  # past "State:"
+    # (the last bin is glued to the ";" that follows it)
+    assert sent[start:start + 31] == [ids[b] for b in bins[:-1]]
+    m = build_model(preset("tiny-train"), seed=0)
+    table = m.llm.embed_tokens.weight.detach()
+    torch.testing.assert_close(table[ids], codes)
+    other = torch.ones(1024, dtype=torch.bool)
+    other[ids] = False
+    assert abs(float(table[other].std()) - INIT_STD) < 2e-3  # the rest stays N(0, 0.02)
+    with pytest.raises(ValueError, match="bin_token_ids"):
+        init_state_bin_embeddings(m, [0, 5000])
+    with pytest.raises(ValueError, match="even"):
+        state_bin_codes(63)

@@ -27,6 +27,7 @@ from tasks.grasp import (
     container,
     evaluate_scripted,
     run_scripted_episode,
+    squeeze_eval,
 )
 from tasks.make_dataset import main as make_task_data
 from tasks.make_dataset import write_dataset
@@ -170,6 +171,23 @@ def test_expert_succeeds_and_vision_only_fails_a_clear_fraction(monkeypatch):
     assert max(soft_fail) < min(hard_fail)  # slips are the soft balls, crushes the hard ones
 
 
+def test_expert_probes_spread_and_a_firm_probe_is_eased_back_to_the_target():
+    probes = [ScriptedExpert(seed).probe_m for seed in range(100)]
+    lo, hi = ScriptedExpert.probe_range_m
+    assert lo <= min(probes) and max(probes) <= hi and max(probes) - min(probes) > 0.8 * (hi - lo)
+    # A hard ball under a firm probe feels more than the target force; the expert eases the squeeze
+    # back (its gripper then more open than the probe) and must still count itself closed, and lift.
+    def eased_back_m(seed: int) -> float:  # how far the gripper opens from the probe to the target
+        k_eff = CONFIG.effective_stiffness(SceneParams.sample(seed, CONFIG).stiffness)
+        return ScriptedExpert(seed).probe_m - ScriptedExpert.target_force / k_eff
+
+    seed = max(range(300), key=eased_back_m)
+    assert eased_back_m(seed) > 0.0014  # about the tolerance of "at the probe or tighter" (0.02)
+    outcome = run_scripted_episode(seed)
+    assert outcome["peak_force_n"] > ScriptedExpert.target_force + 0.5, outcome
+    assert outcome["success"] and outcome["lift_height_m"] > CONFIG.lift_success_m, outcome
+
+
 def test_tasks_do_not_import_torch():
     code = ("import sys, tasks, tasks.grasp, tasks.make_dataset, client.n0_client, client.executor, "
             "client.recorder; assert 'torch' not in sys.modules, 'torch imported'")
@@ -261,3 +279,23 @@ def test_closed_loop_eval_through_tiny_server(tiny_server):
     for d in probe.values():
         if d["predicts"]:
             assert d["latent_divergence_mean"] >= 0.0 and d["action_divergence_mean"] >= 0.0
+
+
+def test_squeeze_eval_asks_at_the_experts_probe(tiny_server):
+    first = squeeze_eval(tiny_server.address, episodes=1, seed=5)
+    (scene,) = first["episodes"]
+    low, high = first["window_n"]
+    assert low == pytest.approx(CONFIG.mass * 9.81 / (2 * CONFIG.friction_static))
+    assert high == CONFIG.crush_force
+    assert scene["seed"] == 5 and scene["probe_force_n"] > 0.0  # the pads held the ball when it asked
+    params = SceneParams.sample(5, CONFIG)
+    k_eff = CONFIG.effective_stiffness(params.stiffness)
+    expected = k_eff * max(0.0, scene["width_m"] - CONFIG.gap_of(scene["gripper"]))
+    assert scene["force_n"] == pytest.approx(expected)
+    assert scene["in_window"] == (low <= scene["force_n"] <= high)
+    assert first["expert_in_window"] == 1  # the expert's own squeeze is a good one
+    assert first["median_gripper_error"] == pytest.approx(abs(scene["gripper"] - scene["expert_gripper"]))
+    # Fixed noise per seed: the same scene asks the same question and gets the same answer.
+    assert squeeze_eval(tiny_server.address, episodes=1, seed=5)["episodes"] == first["episodes"]
+    with pytest.raises(ValueError, match="episodes"):
+        squeeze_eval(tiny_server.address, episodes=0, seed=5)

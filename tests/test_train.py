@@ -35,7 +35,7 @@ from model.train import (
     stats_main,
     to_device,
 )
-from tests.synthetic import write_synthetic_dataset
+from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
 
 H = 8  # action horizon of the test model
 FUTURE = 4  # z* horizon in the tests
@@ -170,6 +170,19 @@ def test_chunk_weight_repeats_the_frames_that_carry_a_recorded_chunk(env):
             np.testing.assert_array_equal(repeat[key], value)
     with pytest.raises(ValueError, match="chunk_weight"):
         TrainingData(env.ds, env.pre, ROBOT, chunk_weight=0)
+
+
+def test_chunk_weight_refuses_episodes_recorded_without_their_chunks(env, tmp_path):
+    from client.dataset import DatasetError
+
+    # A v2.1 dataset as LeRobot writes it: executed actions only, no action.chunk columns.
+    root = write_v21_dataset(tmp_path / "v21", episodes=1, config=SyntheticConfig(length=24),
+                             camera_codec="h264")
+    ds = open_dataset(root)
+    assert "action.chunk_valid" not in ds.episode(ds.episodes[0]).columns
+    assert len(TrainingData(ds, env.pre, ROBOT)) == 24  # unweighted, it trains as any dataset
+    with pytest.raises(DatasetError, match=r"action\.chunk_valid.*chunk_weight > 1"):
+        TrainingData(ds, env.pre, ROBOT, chunk_weight=3)
 
 
 def test_info_nce_matches_hand_computation():
