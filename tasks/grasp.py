@@ -979,9 +979,9 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
     errors of its own approach: the scripted expert drives each scene (seeds ``seed ..``), whole
     chunks at a time, to the first chunk boundary with the pads holding the ball; the policy, whose
     session saw the episode's first frame (its tactile baseline), then plans one chunk from there
-    (fixed noise per seed). Per scene: the force the
-    chunk's firmest gripper command would give on this ball (``F = k_eff (w - gap)``), against the
-    expert's own next plan, and whether it lies in the slip..crush window."""
+    (fixed noise per seed). Per scene: the force the chunk's firmest gripper command would give on
+    this ball (``F = k_eff (w - gap)``), the same for the expert's own next plan, and whether the
+    policy's lies in the slip..crush window."""
     from client.n0_client import N0Client
 
     if episodes < 1:
