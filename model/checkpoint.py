@@ -229,8 +229,10 @@ def build_model(cfg: ModelConfig, device: str | torch.device = "cpu", dtype: tor
         shape = model.get_parameter(name).shape
         _set_parameter(model, name, torch.empty(shape, dtype=target, device=device))
     init_weights(model, torch.Generator().manual_seed(seed))
-    if cfg.vocab_size == TINY_VOCAB_SIZE:  # the bundled tokenizer: one piece per state bin
-        init_state_bin_embeddings(model, PromptTokenizer.bundled_tiny().state_bin_ids())
+    if cfg.vocab_size == TINY_VOCAB_SIZE:  # the bundled tokenizer
+        bin_ids = PromptTokenizer.bundled_tiny().state_bin_ids()
+        if bin_ids is not None:  # one piece per state bin
+            init_state_bin_embeddings(model, bin_ids)
     return _finish(model, deploy or DeployConfig(), None)
 
 

@@ -112,6 +112,11 @@ class GraspConfig:
     def effective_stiffness(self, stiffness: float) -> float:
         return 1.0 / (1.0 / stiffness + 1.0 / self.gel_stiffness)
 
+    @property
+    def hold_force(self) -> float:
+        """N per finger below which a ball held still slips out (static friction on both pads)."""
+        return self.mass * GRAVITY / (2.0 * self.friction_static)
+
 
 @dataclass(frozen=True)
 class SceneParams:
@@ -674,6 +679,13 @@ class GraspTask:
 
     # -- sensing ---------------------------------------------------------------------------------------
 
+    def squeeze_force(self, gripper: float) -> float:
+        """N per finger that gripper command ``gripper`` would press this ball with once the gap
+        settles (0 where it leaves the ball free; the motor's stall limit not applied)."""
+        cfg = self.config
+        compression = max(0.0, 2 * self.radius - cfg.gap_of(gripper))
+        return cfg.effective_stiffness(self.params.stiffness) * compression
+
     def contact_readings(self) -> dict[str, ContactReading]:
         """Per tactile view, the contact its image renders (both pads feel the same squeeze)."""
         if not self.holding or self.force <= 0.0:
@@ -748,8 +760,8 @@ class ScriptedExpert:
 
     # Probe squeeze past first contact, drawn per episode. A learned policy's probe closes a few
     # millimetres off the expert's; demonstrations whose probes spread over this range show the
-    # squeeze that follows from each reading (a single 1.5 mm probe left the models trained here
-    # reading forces at contact they had never seen).
+    # squeeze that follows from each reading (after a fixed 1.5 mm probe, which presses the hardest
+    # ball with 1.6 N, the models trained here met probe forces of 3 N and more in their rollouts).
     probe_range_m = (0.001, 0.0035)
     first_look_sigma_m = 0.006  # position error per axis of a look from above first_look_above_m
     first_look_above_m = 0.11
@@ -890,6 +902,16 @@ def evaluate_scripted(episodes: int, seed: int, config: GraspConfig | None = Non
 # --------------------------------------------------------------------------------------------------
 
 
+def _served_layout(info: Mapping[str, Any]) -> tuple[str, list[str], list[str]]:
+    """From a server's ``info``: its action convention, and the task's cameras and tactile views it takes."""
+    convention = check_convention(str(info.get("action_convention", "world_delta")))
+    cameras = [c for c in CAMERAS if c in info.get("cameras", CAMERAS)]
+    if not cameras:
+        raise ValueError(f"server cameras {info.get('cameras')}: none of the task's cameras {list(CAMERAS)}")
+    views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
+    return convention, cameras, views
+
+
 def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
                      prompt: str = DEFAULT_PROMPT, robot: str | None = None,
                      timeout_s: float = 30.0, probe: bool = True) -> dict[str, Any]:
@@ -916,13 +938,8 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     started = time.perf_counter()
     with N0Client(server_address, timeout_s=timeout_s, robot=robot) as client:
         info = client.info()
-        convention = check_convention(str(info.get("action_convention", "world_delta")))
+        convention, cameras, views = _served_layout(info)
         horizon = int(info["action_horizon"])
-        cameras = [c for c in CAMERAS if c in info.get("cameras", CAMERAS)]
-        if not cameras:
-            raise ValueError(
-                f"server cameras {info.get('cameras')}: none of the task's cameras {list(CAMERAS)}")
-        views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
         probing = probe and bool(info.get("tactile")) and bool(views)
         divergences: dict[str, dict[str, list[float]]] = {
             where: {"latent": [], "action": []} for where in ("contact", "free")}
@@ -980,33 +997,31 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
     chunks at a time, to the first chunk boundary with the pads holding the ball; the policy, whose
     session saw the episode's first frame (its tactile baseline), then plans one chunk from there
     (fixed noise per seed). Per scene: the force the chunk's firmest gripper command would give on
-    this ball (``F = k_eff (w - gap)``), the same for the expert's own next plan, and whether the
+    this ball (``GraspTask.squeeze_force``), the same for the expert's own next plan, and whether the
     policy's lies in the slip..crush window."""
     from client.n0_client import N0Client
 
     if episodes < 1:
         raise ValueError(f"episodes: expected at least 1, got {episodes}")
     cfg = config or GraspConfig()
-    window = (cfg.mass * GRAVITY / (2 * cfg.friction_static), cfg.crush_force)
+    window = (cfg.hold_force, cfg.crush_force)
     scenes = []
     with N0Client(server_address, timeout_s=timeout_s) as client:
         info = client.info()
-        convention = check_convention(str(info.get("action_convention", "world_delta")))
-        cameras = [c for c in CAMERAS if c in info.get("cameras", CAMERAS)]
-        views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
+        convention, cameras, views = _served_layout(info)
+        shape = (int(info["action_horizon"]), int(info["action_dim"]))
+
+        def ask(o: dict[str, Any], noise: np.ndarray) -> np.ndarray:
+            result = client.predict({c: o["images"][c] for c in cameras},
+                                    {v: o["tactile"][v] for v in views}, o["state"], noise=noise)
+            return to_absolute(result.actions, o["state"], convention, num_arms=1)
+
         for episode in range(episodes):
             env, expert = GraspTask(seed + episode, cfg), ScriptedExpert(seed + episode, cfg)
             obs = env.reset()
             client.reset(prompt=prompt, tactile_views=views or None)
-            noise = np.random.default_rng(seed + episode).standard_normal(
-                (int(info["action_horizon"]), int(info["action_dim"]))).astype(np.float32)
-
-            def ask(o: dict[str, Any], noise: np.ndarray = noise) -> np.ndarray:
-                result = client.predict({c: o["images"][c] for c in cameras},
-                                        {v: o["tactile"][v] for v in views}, o["state"], noise=noise)
-                return to_absolute(result.actions, o["state"], convention, num_arms=1)
-
-            ask(obs)  # the first frame: the session's tactile baseline, taken untouched
+            noise = np.random.default_rng(seed + episode).standard_normal(shape).astype(np.float32)
+            ask(obs, noise)  # the first frame: the session's tactile baseline, taken untouched
             while not env.holding and not env.done:  # whole chunks: it asks where it would be asked
                 for action in expert.plan(env):
                     if env.done:
@@ -1014,18 +1029,14 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
                     obs = env.step(action)
             if not env.holding:
                 raise RuntimeError(f"seed {seed + episode}: the scripted expert never held the ball")
-            k_eff, width = cfg.effective_stiffness(env.params.stiffness), 2 * env.radius
-
-            def force(gripper: float, k_eff: float = k_eff, width: float = width) -> float:
-                return k_eff * max(0.0, width - cfg.gap_of(gripper))
-
-            policy_g = float(np.max(ask(obs)[:, 9]))
+            policy_g = float(np.max(ask(obs, noise)[:, 9]))
             expert_g = float(np.max(expert.plan(env)[:, 9]))
+            force = env.squeeze_force(policy_g)
             scenes.append({"seed": seed + episode, "stiffness_n_per_m": env.params.stiffness,
-                           "width_m": width, "probe_force_n": env.force,
+                           "width_m": 2 * env.radius, "probe_force_n": env.force,
                            "gripper": policy_g, "expert_gripper": expert_g,
-                           "force_n": force(policy_g), "expert_force_n": force(expert_g),
-                           "in_window": window[0] <= force(policy_g) <= window[1]})
+                           "force_n": force, "expert_force_n": env.squeeze_force(expert_g),
+                           "in_window": window[0] <= force <= window[1]})
     return {"server": server_address, "model": info.get("model"), "window_n": list(window),
             "episodes": scenes, "in_window": sum(s["in_window"] for s in scenes),
             "expert_in_window": sum(window[0] <= s["expert_force_n"] <= window[1] for s in scenes),
