@@ -465,6 +465,7 @@ class EpisodeRecorder:
         camera_codec: str | None = None,
         tactile_codec: str | None = None,
         chunk_representation: str = "chunk_relative",
+        chunk_convention: str | None = None,
         max_queued_frames: int = 64,
     ):
         self.root = Path(root)
@@ -495,6 +496,7 @@ class EpisodeRecorder:
                     camera_codec,
                     tactile_codec,
                     chunk_representation,
+                    chunk_convention,
                 )
         except BaseException:
             self._release_lock()
@@ -535,6 +537,7 @@ class EpisodeRecorder:
         camera_codec: str | None,
         tactile_codec: str | None,
         chunk_representation: str,
+        chunk_convention: str | None = None,
     ) -> None:
         if fps <= 0 or state_dim <= 0 or action_dim <= 0 or chunk_horizon <= 0:
             raise ValueError("fps, state_dim, action_dim and chunk_horizon must be positive")
@@ -602,6 +605,7 @@ class EpisodeRecorder:
                 "action_units": "m",
                 "action_stats": "absolute",
                 "chunk_representation": chunk_representation,
+                **({} if chunk_convention is None else {"chunk_convention": chunk_convention}),
                 "chunk_horizon": chunk_horizon,
                 "cameras": {name: camera_key(name) for name in cameras},
                 "tactile": {view: tactile_key(view) for view in tactile},

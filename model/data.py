@@ -4,9 +4,12 @@ One sample is one frame τ of one episode (see docs/training.md for the full lay
 
     images          (C, 3, S, S) float32 in [-1, 1], one per config camera (zeros + mask False if absent)
     tokens, token_mask   pi0.5 prompt "Task: ..., State: <256-bin state>;\\nAction: " (Preprocessor.tokens)
-    actions         (H, 32) the next H absolute actions a_τ..a_{τ+H-1} made chunk-relative to state_τ
-                    (kinematics.relative.to_relative), then quantile-normalized
-    action_is_pad   (H,) True where τ+k is past the episode end (the chunk repeats the last action there)
+    actions         (H, 32) target "executed": the next H absolute actions a_τ..a_{τ+H-1} made
+                    chunk-relative to state_τ (kinematics.relative.to_relative); target "recorded": the
+                    chunk recorded on frame τ (``action.chunk``, only frames that carry one are samples),
+                    in the training convention; then quantile-normalized
+    action_is_pad   (H,) True where τ+k is past the episode end (the chunk repeats the last action there;
+                    a recorded chunk is never padded)
     tactile         (V, 3, St, St) contact difference tac_τ − tac_0 in [-2, 2]; tactile_mask (V,)
     tactile_future  (V, 3, St, St) tac_{τ+F} − tac_τ (F = future_offset, index clamped at the episode end)
     future_valid    True when τ+F lies inside the episode (Stage 1 drops clamped rows)
@@ -33,11 +36,14 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from client.dataset import DatasetError, LeRobotDataset, open_dataset
-from client.recorder import CHUNK_VALID_KEY
-from kinematics.relative import check_convention, to_relative
+from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from kinematics.relative import check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
 
 RECON_MODES = ("magnitude", "signed")
+# What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
+# (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
+TARGETS = ("executed", "recorded")
 
 
 # ------------------------------------------------------------------------------ frame cache
@@ -134,19 +140,80 @@ def stats_of(values: np.ndarray) -> NormStats:
                      mean=values.mean(axis=0), std=values.std(axis=0))
 
 
-def compute_norm_stats(dataset: LeRobotDataset | str | Path, horizon: int, convention: str = "world_delta",
-                       episodes: Sequence[int] | None = None, max_frames: int | None = None,
-                       seed: int = 0) -> dict[str, NormStats]:
+def recorded_chunk_convention(ds: LeRobotDataset) -> str:
+    """The convention the dataset's recorded ``action.chunk`` is relative in (info.json
+    ``n0.chunk_convention``); a dataset that does not say cannot be trained on its chunks."""
+    n0 = ds.info.get("n0") or {}
+    if n0.get("chunk_representation", "chunk_relative") != "chunk_relative" or "chunk_convention" not in n0:
+        raise DatasetError(f"{ds.root}: info.json n0 does not give the recorded chunks' convention "
+                           f"(chunk_representation {n0.get('chunk_representation')!r}, chunk_convention "
+                           f"{n0.get('chunk_convention')!r}); target 'recorded' needs chunk-relative chunks "
+                           "in world_delta or body")
+    return check_convention(str(n0["chunk_convention"]))
+
+
+def recorded_chunks(ds: LeRobotDataset, index: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """An episode's recorded chunks (T, H, D) and the frames that carry one."""
+    ep = ds.episode(index)
+    missing = [k for k in (CHUNK_KEY, CHUNK_VALID_KEY) if k not in ep.columns]
+    if missing:
+        raise DatasetError(f"{ds.root}: episode {index} has no {missing} column(s); training on "
+                           "recorded chunks needs episodes recorded with them")
+    chunks = np.asarray(ep.column(CHUNK_KEY), np.float32)
+    if chunks.ndim != 3 or chunks.shape[:2] != (ep.length, horizon):
+        raise DatasetError(f"{ds.root}: episode {index} {CHUNK_KEY!r} has shape {chunks.shape}; expected "
+                           f"({ep.length}, {horizon}, D) for the model's action horizon {horizon}")
+    frames = np.flatnonzero(np.asarray(ep.column(CHUNK_VALID_KEY), bool).reshape(ep.length))
+    return chunks, frames
+
+
+def convert_chunk(chunk: np.ndarray, state: np.ndarray, source: str, target: str) -> np.ndarray:
+    """A chunk relative to ``state`` in convention ``source`` -> the same motion in ``target``."""
+    if source == target:
+        return chunk.astype(np.float32)
+    return to_relative(to_absolute(chunk, state, source), state, target).astype(np.float32)
+
+
+def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDataset | str | Path],
+                       horizon: int, convention: str = "world_delta",
+                       episodes: Sequence[int] | Sequence[Sequence[int]] | None = None,
+                       max_frames: int | None = None, seed: int = 0,
+                       target: str = "executed") -> dict[str, NormStats]:
     """{"state", "actions"} statistics, actions taken in the chunk-relative representation.
 
-    Every chunk start τ contributes its H relative actions (padding steps excluded) and its state.
-    `max_frames` subsamples chunk starts (seeded) to bound memory on large datasets.
+    Every chunk start τ contributes its H relative actions (padding steps excluded) and its state;
+    with target "recorded" the chunk starts are the frames carrying a recorded chunk, and that chunk
+    (in ``convention``) is what they contribute. `max_frames` subsamples chunk starts (seeded) to
+    bound memory on large datasets. Given several datasets (then `episodes` is one list per dataset,
+    or None), the statistics are those of their union.
     """
     check_convention(convention)
-    ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
-    episodes = list(ds.episodes if episodes is None else episodes)
-    numeric = [_episode_numeric(ds, e) for e in episodes]
-    starts = [(k, t) for k, (state, _) in enumerate(numeric) for t in range(len(state))]
+    if target not in TARGETS:
+        raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
+    several = isinstance(dataset, (list, tuple))
+    datasets = [d if isinstance(d, LeRobotDataset) else open_dataset(d)
+                for d in (dataset if several else [dataset])]
+    if episodes is None:
+        chosen = [list(d.episodes) for d in datasets]
+    elif several:
+        chosen = [list(e) for e in episodes]  # type: ignore[arg-type]
+        if len(chosen) != len(datasets):
+            raise ValueError(f"episodes: expected one list per dataset ({len(datasets)}), got {len(chosen)}")
+    else:
+        chosen = [list(episodes)]  # type: ignore[arg-type]
+    numeric, recorded, sources = [], [], []
+    for ds, eps in zip(datasets, chosen, strict=True):
+        if target == "recorded":
+            sources += [recorded_chunk_convention(ds)] * len(eps)
+            recorded += [recorded_chunks(ds, e, horizon) for e in eps]
+        numeric += [_episode_numeric(ds, e) for e in eps]
+    if target == "recorded":
+        starts = [(k, int(t)) for k, (_, frames) in enumerate(recorded) for t in frames]
+    else:
+        starts = [(k, t) for k, (state, _) in enumerate(numeric) for t in range(len(state))]
+    if not starts:
+        raise DatasetError(f"{', '.join(str(d.root) for d in datasets)}: no frames to compute action "
+                           f"statistics from (target {target!r})")
     if max_frames is not None and len(starts) > max_frames:
         pick = np.random.default_rng(seed).choice(len(starts), max_frames, replace=False)
         starts = [starts[i] for i in sorted(pick)]
@@ -154,8 +221,11 @@ def compute_norm_stats(dataset: LeRobotDataset | str | Path, horizon: int, conve
     rel = []
     for k, t in starts:
         state, actions = numeric[k]
-        chunk, is_pad = relative_chunk(actions, state, t, horizon, convention)
-        rel.append(chunk[~is_pad])
+        if target == "recorded":
+            rel.append(convert_chunk(recorded[k][0][t], state[t], sources[k], convention))
+        else:
+            chunk, is_pad = relative_chunk(actions, state, t, horizon, convention)
+            rel.append(chunk[~is_pad])
     rel = np.concatenate(rel)
     n = used_dims(states, np.concatenate([a for _, a in numeric]))
     return {"state": stats_of(states[:, :n]), "actions": stats_of(rel[:, :n])}
@@ -197,7 +267,8 @@ class _Episode:
     state: np.ndarray  # (T, 32)
     actions: np.ndarray  # (T, 32) absolute
     tasks: list[str]  # per frame
-    planned: np.ndarray | None = None  # frames with a recorded action.chunk (read for chunk_weight > 1)
+    planned: np.ndarray | None = None  # frames with a recorded action.chunk (read when needed)
+    chunks: np.ndarray | None = None  # (T, H, D) recorded chunks in the training convention ("recorded")
 
 
 class TrainingData(torch.utils.data.Dataset):
@@ -212,7 +283,7 @@ class TrainingData(torch.utils.data.Dataset):
                  convention: str = "world_delta", episodes: Sequence[int] | None = None,
                  tactile: bool = True, future: bool = False, future_offset: int | None = None,
                  recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
-                 progress: bool = False, chunk_weight: int = 1):
+                 progress: bool = False, chunk_weight: int = 1, target: str = "executed"):
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
         self.pre = pre
         self.cfg = pre.cfg
@@ -239,10 +310,22 @@ class TrainingData(torch.utils.data.Dataset):
                         + [(v, self.tactile_size) for v in self.views])
         if chunk_weight < 1:
             raise ValueError(f"chunk_weight: expected >= 1, got {chunk_weight}")
+        if target not in TARGETS:
+            raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
+        if target == "recorded" and chunk_weight > 1:
+            raise ValueError("chunk_weight > 1 repeats the frames carrying a recorded chunk; with target "
+                             "'recorded' those are every sample already")
+        self.target = target
         self.cache = FrameCache(self.ds, cache_dir)
         self.episodes = [self._load_episode(e, planned=chunk_weight > 1)
                          for e in (self.ds.episodes if episodes is None else episodes)]
-        self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
+        if target == "recorded":
+            self.index = [(k, int(t)) for k, ep in enumerate(self.episodes) for t in ep.planned]
+            if not self.index:
+                raise DatasetError(f"{self.ds.root}: no frame of the chosen episodes carries a "
+                                   "recorded chunk")
+        else:
+            self.index = [(k, t) for k, ep in enumerate(self.episodes) for t in range(ep.length)]
         if chunk_weight > 1:
             self.index += [(k, int(t)) for k, ep in enumerate(self.episodes)
                            for t in ep.planned] * (chunk_weight - 1)
@@ -255,6 +338,14 @@ class TrainingData(torch.utils.data.Dataset):
         state, actions = _episode_numeric(self.ds, index)
         ep = self.ds.episode(index)
         tasks = [self.ds.tasks.get(int(i), ep.task) for i in ep.task_indices]
+        if self.target == "recorded":
+            chunks, frames = recorded_chunks(self.ds, index, self.horizon)
+            source = recorded_chunk_convention(self.ds)
+            converted = np.zeros((ep.length, self.horizon, chunks.shape[-1]), np.float32)
+            for t in frames:
+                converted[t] = convert_chunk(chunks[t], state[t], source, self.convention)
+            return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks,
+                            frames, converted)
         frames = None
         if planned:
             if CHUNK_VALID_KEY not in ep.columns:
@@ -294,7 +385,10 @@ class TrainingData(torch.utils.data.Dataset):
             image_masks[c] = True
         state = ep.state[t]
         tokens, token_mask = self.pre.tokens(ep.tasks[t], state, self.robot)
-        chunk, is_pad = relative_chunk(ep.actions, ep.state, t, self.horizon, self.convention)
+        if ep.chunks is not None:
+            chunk, is_pad = ep.chunks[t], np.zeros(self.horizon, bool)
+        else:
+            chunk, is_pad = relative_chunk(ep.actions, ep.state, t, self.horizon, self.convention)
         sample = {
             "images": images, "image_masks": image_masks, "tokens": tokens, "token_mask": token_mask,
             "state": state, "actions": self.stats["actions"].normalize(chunk).astype(np.float32),

@@ -37,10 +37,10 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import model as n0
-from client.dataset import open_dataset
+from client.dataset import DatasetError, LeRobotDataset, open_dataset
 from model.checkpoint import SafetensorsFile, build_model
 from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
-from model.data import TrainingData, compute_norm_stats, split_episodes
+from model.data import TARGETS, TrainingData, compute_norm_stats, split_episodes
 from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA, Prefix
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
@@ -356,7 +356,7 @@ def stage1_retrieval(model: N0VTLA, data: TrainingData, pool_size: int = 32, bat
 # ===================================================================================== loop
 @dataclass
 class TrainConfig:
-    data: str
+    data: str | list[str]  # one dataset root, or several trained on together
     out: str
     stage: str = "3"
     init: str | ModelConfig = "tiny"  # preset, checkpoint dir, or a ModelConfig (random init)
@@ -391,6 +391,9 @@ class TrainConfig:
     # per epoch. A policy served with full-chunk execution is only ever asked at such frames; between
     # them a chunk target also holds the next plan's start, decided on what is seen only later.
     chunk_weight: int = 1
+    # "executed": a frame's target is the H actions executed after it; "recorded": the chunk recorded
+    # on it (action.chunk), trained on the frames that carry one. See model.data.TARGETS.
+    target: str = "executed"
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -424,6 +427,21 @@ def _device(cfg: TrainConfig, local_rank: int) -> str:
     return "cpu"
 
 
+def open_datasets(roots: str | Path | list[str]) -> list[LeRobotDataset]:
+    """The dataset(s) a run trains on; several must agree on robot type and frame rate."""
+    datasets = [open_dataset(r) for r in ([roots] if isinstance(roots, (str, Path)) else roots)]
+    if not datasets:
+        raise ValueError("data: expected at least one dataset root")
+    first = datasets[0]
+    for ds in datasets[1:]:
+        for what, mine, theirs in (("robot_type", ds.info.get("robot_type"), first.info.get("robot_type")),
+                                   ("fps", ds.fps, first.fps)):
+            if mine != theirs:
+                raise DatasetError(f"{ds.root}: {what} {mine!r} differs from {first.root}'s {theirs!r}; "
+                                   "datasets trained on together must share robot type and frame rate")
+    return datasets
+
+
 def dataset_robot(dataset_root: str | Path, robot: str | None = None) -> str:
     """The asset id the stats are filed under: given, else info.json robot_type, else the folder name."""
     if robot:
@@ -432,12 +450,15 @@ def dataset_robot(dataset_root: str | Path, robot: str | None = None) -> str:
     return str(ds.info.get("robot_type") or ds.root.name)
 
 
-def write_stats(dataset_root: str | Path, out: str | Path, horizon: int, convention: str,
+def write_stats(dataset_root: str | Path | list[str], out: str | Path, horizon: int, convention: str,
                 robot: str | None = None, max_frames: int | None = None,
-                episodes: list[int] | None = None) -> tuple[str, dict[str, NormStats], Path]:
-    """Compute chunk-relative statistics and write <out>/assets/<robot>/norm_stats.json."""
-    robot = dataset_robot(dataset_root, robot)
-    stats = compute_norm_stats(dataset_root, horizon, convention, episodes=episodes, max_frames=max_frames)
+                episodes: list[int] | list[list[int]] | None = None,
+                target: str = "executed") -> tuple[str, dict[str, NormStats], Path]:
+    """Compute chunk-relative statistics and write <out>/assets/<robot>/norm_stats.json (several
+    dataset roots: the statistics of their union, ``episodes`` one list per root)."""
+    robot = dataset_robot(dataset_root if isinstance(dataset_root, (str, Path)) else dataset_root[0], robot)
+    stats = compute_norm_stats(dataset_root, horizon, convention, episodes=episodes, max_frames=max_frames,
+                               target=target)
     return robot, stats, save_norm_stats(out, robot, stats)
 
 
@@ -474,29 +495,37 @@ def train(cfg: TrainConfig) -> Path:
     model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
                             tactile_backbone=cfg.tactile_backbone)
     convention = cfg.convention or model.deploy.action_convention
-    robot = dataset_robot(cfg.data, cfg.robot)
-    ds = open_dataset(cfg.data)
-    train_eps, held_eps = split_episodes(ds.episodes, cfg.holdout)
-    stats = compute_norm_stats(ds, model.config.action_horizon, convention, episodes=train_eps,
-                               max_frames=cfg.max_stats_frames, seed=cfg.seed)
+    datasets = open_datasets(cfg.data)
+    robot = dataset_robot(datasets[0].root, cfg.robot)
+    splits = [split_episodes(ds.episodes, cfg.holdout) for ds in datasets]
+    stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
+                               episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
+                               seed=cfg.seed, target=cfg.target)
     model.deploy = DeployConfig(
         action_convention=convention, advantage_tag=model.deploy.advantage_tag, default_robot=robot,
-        robots={robot: {"dataset": ds.root.name, "fps": ds.fps, "dims": stats["actions"].dim,
-                        "horizon": model.config.action_horizon}})
+        robots={robot: {"dataset": "+".join(ds.root.name for ds in datasets), "fps": datasets[0].fps,
+                        "dims": stats["actions"].dim, "horizon": model.config.action_horizon}})
     tokenizer = _tokenizer_for(model)
     pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
 
-    def dataset(episodes: list[int], future: bool, chunk_weight: int = 1) -> TrainingData:
-        return TrainingData(ds, pre, robot, convention=convention, episodes=episodes, tactile=cfg.tactile,
+    def dataset(part: int, future: bool, chunk_weight: int = 1, target: str = "executed",
+                held: bool = False) -> TrainingData:
+        train_eps, held_eps = splits[part]
+        return TrainingData(datasets[part], pre, robot, convention=convention,
+                            episodes=(held_eps or train_eps) if held else train_eps, tactile=cfg.tactile,
                             future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
-                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight)
+                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target)
 
-    data = dataset(train_eps, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight)
+    parts = [dataset(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=cfg.target)
+             for i in range(len(datasets))]
     # Decode once: rank 0 fills the disk cache, the others then read it (in memory: each its own).
-    if main or cfg.cache_dir is None:
-        data.prepare(progress=main)
+    for part in parts:
+        if main or cfg.cache_dir is None:
+            part.prepare(progress=main)
     _barrier()
-    data.prepare()
+    for part in parts:
+        part.prepare()
+    data = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
     if len(data) < cfg.batch_size * world:
         raise ValueError(f"dataset has {len(data)} frames, fewer than one global batch "
                          f"({cfg.batch_size} x {world})")
@@ -520,12 +549,13 @@ def train(cfg: TrainConfig) -> Path:
 
     log_file = (out / LOG_FILE).open("a") if main else None
     if main:
-        frames = sum(ep.length for ep in data.episodes)
+        frames = sum(ep.length for part in parts for ep in part.episodes)
         weighting = (f", {len(data)} samples an epoch (chunk frames x{cfg.chunk_weight})"
-                     if cfg.chunk_weight > 1 else "")
+                     if cfg.chunk_weight > 1 else
+                     f", {len(data)} with a recorded chunk (the targets)" if cfg.target == "recorded" else "")
         print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {frames} frames{weighting} "
-              f"({len(train_eps)} episodes), robot {robot!r}, convention {convention}, device {device}"
-              f"{' bf16' if bf16 else ''}, world {world}")
+              f"({sum(len(part.episodes) for part in parts)} episodes of {len(parts)} dataset(s)), robot "
+              f"{robot!r}, convention {convention}, device {device}{' bf16' if bf16 else ''}, world {world}")
     bar = tqdm(total=cfg.steps, disable=not main, desc=f"stage {cfg.stage}")
     batches = _batches(loader, sampler)
     window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
@@ -559,10 +589,12 @@ def train(cfg: TrainConfig) -> Path:
         save_checkpoint(model, out, tokenizer, robot, stats)
         (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
         if cfg.eval_retrieval:
-            held = dataset(held_eps or train_eps, future=True)
-            held.prepare()
+            held_parts = [dataset(i, future=True, held=True) for i in range(len(datasets))]
+            for part in held_parts:
+                part.prepare()
+            held = held_parts[0] if len(held_parts) == 1 else torch.utils.data.ConcatDataset(held_parts)
             result = stage1_retrieval(model, held, cfg.pool_size, device=device)
-            result["held_out"] = bool(held_eps)
+            result["held_out"] = all(bool(held_eps) for _, held_eps in splits)
             (out / "retrieval.json").write_text(json.dumps(result, indent=2) + "\n")
             print(json.dumps(result))
         log_file.close()
@@ -574,7 +606,9 @@ def train(cfg: TrainConfig) -> Path:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="n0-train",
                                 description="Train N0-VTLA (three-stage recipe or free-latent).")
-    p.add_argument("--data", required=True, help="LeRobot dataset root (v3.0 or v2.1)")
+    p.add_argument("--data", required=True, action="append",
+                   help="LeRobot dataset root (v3.0 or v2.1); repeat to train on several together "
+                        "(statistics of their union; --holdout applies to each)")
     p.add_argument("--out", required=True, help="output checkpoint directory")
     p.add_argument("--stage", choices=STAGES, default="3")
     p.add_argument("--init", default="tiny",
@@ -609,6 +643,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pool-size", type=int, default=32)
     p.add_argument("--chunk-weight", type=int, default=1,
                    help="repeat the frames carrying a recorded action.chunk this many times per epoch")
+    p.add_argument("--target", choices=TARGETS, default="executed",
+                   help="action target: the actions executed after each frame (default), or the chunk "
+                        "recorded on it (action.chunk; only frames carrying one are trained on)")
     return p
 
 
@@ -624,9 +661,11 @@ def _stats_only(args: argparse.Namespace) -> Path:
             m_cfg, deploy = load_config_json(path if path.suffix == ".json" else path / "config.json")
             horizon = horizon or m_cfg.action_horizon
             convention = convention or deploy.action_convention
-    train_eps = split_episodes(open_dataset(args.data).episodes, args.holdout)[0]
-    robot, stats, path = write_stats(args.data, args.out, horizon, convention, args.robot,
-                                     args.max_stats_frames, train_eps)
+    roots = args.data if isinstance(args.data, list) else [args.data]
+    train_eps = [split_episodes(ds.episodes, args.holdout)[0] for ds in open_datasets(roots)]
+    robot, stats, path = write_stats(roots if len(roots) > 1 else roots[0], args.out, horizon, convention,
+                                     args.robot, args.max_stats_frames,
+                                     train_eps if len(roots) > 1 else train_eps[0], args.target)
     a = stats["actions"]
     print(f"{path}: robot {robot!r}, {a.dim} dims, horizon {horizon}, {convention}; "
           f"actions q01 {np.round(a.q01, 4).tolist()} q99 {np.round(a.q99, 4).tolist()}")
@@ -639,7 +678,8 @@ def main(argv: list[str] | None = None) -> None:
         _stats_only(args)
         return
     cfg = TrainConfig(
-        data=args.data, out=args.out, stage=args.stage, init=args.init, steps=args.steps,
+        data=args.data[0] if len(args.data) == 1 else args.data, out=args.out, stage=args.stage,
+        init=args.init, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
         weight_decay=args.weight_decay, grad_clip=args.grad_clip, tactile=args.tactile == "on",
         tactile_backbone=args.tactile_backbone, robot=args.robot, convention=args.convention,
@@ -647,7 +687,7 @@ def main(argv: list[str] | None = None) -> None:
         recon_mode=args.recon, holdout=args.holdout, cache_dir=args.cache_dir, workers=args.workers,
         log_every=args.log_every, save_every=args.save_every, bf16=args.bf16, device=args.device,
         seed=args.seed, max_stats_frames=args.max_stats_frames, eval_retrieval=args.eval_retrieval,
-        pool_size=args.pool_size, chunk_weight=args.chunk_weight)
+        pool_size=args.pool_size, chunk_weight=args.chunk_weight, target=args.target)
     train(cfg)
 
 
@@ -655,7 +695,8 @@ def stats_main(argv: list[str] | None = None) -> None:
     """n0-stats: chunk-relative normalization statistics only."""
     p = argparse.ArgumentParser(prog="n0-stats", description="Write assets/<robot>/norm_stats.json "
                                 "(chunk-relative actions and state) for a LeRobot dataset.")
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", required=True, action="append",
+                   help="LeRobot dataset root; repeat for the statistics of several together")
     p.add_argument("--out", required=True, help="checkpoint directory the assets/ folder goes into")
     p.add_argument("--init", default="tiny", help="preset or checkpoint: horizon and convention default")
     p.add_argument("--horizon", type=int, default=None)
@@ -663,6 +704,8 @@ def stats_main(argv: list[str] | None = None) -> None:
     p.add_argument("--robot", default=None)
     p.add_argument("--holdout", type=float, default=0.0)
     p.add_argument("--max-stats-frames", type=int, default=200_000)
+    p.add_argument("--target", choices=TARGETS, default="executed",
+                   help="statistics of the executed actions (default) or of the recorded chunks")
     _stats_only(p.parse_args(argv))
 
 

@@ -765,7 +765,11 @@ class ScriptedExpert:
     probe_range_m = (0.001, 0.0035)
     first_look_sigma_m = 0.006  # position error per axis of a look from above first_look_above_m
     first_look_above_m = 0.11
-    target_force = 2.0  # N per finger: inside the slip..crush window of every ball
+    # N per finger: the middle of the slip..crush window (hold_force 1.05 N .. crush_force 5 N). A
+    # gripper command maps to force linearly on each ball, so the middle leaves the most room for a
+    # learned squeeze's error either way (at 2 N a policy 0.02 of the gripper range short of the
+    # expert's squeeze let soft-ish balls slip at lift).
+    target_force = 3.0
     vision_compression_m = 0.004  # best single compression for the stiffness prior (see docs)
 
     def __init__(self, seed: int, config: GraspConfig | None = None, use_touch: bool = True,
@@ -902,14 +906,41 @@ def evaluate_scripted(episodes: int, seed: int, config: GraspConfig | None = Non
 # --------------------------------------------------------------------------------------------------
 
 
-def _served_layout(info: Mapping[str, Any]) -> tuple[str, list[str], list[str]]:
-    """From a server's ``info``: its action convention, and the task's cameras and tactile views it takes."""
-    convention = check_convention(str(info.get("action_convention", "world_delta")))
-    cameras = [c for c in CAMERAS if c in info.get("cameras", CAMERAS)]
-    if not cameras:
-        raise ValueError(f"server cameras {info.get('cameras')}: none of the task's cameras {list(CAMERAS)}")
-    views = [v for v in TACTILE_VIEWS if v in info.get("tactile_views", ())]
-    return convention, cameras, views
+class ServedPolicy:
+    """A policy behind ``n0-serve``, as the grasp task drives it through an ``N0Client``.
+
+    From the server's ``info``: its action convention and horizon, and which of the task's cameras
+    and tactile views it takes. ``plan(obs)`` sends one observation and returns the chunk as the
+    task's ABSOLUTE commands (H, 32) (mapped through the state sent; slot 1 and padding zeroed), with
+    the raw ``PredictResult``.
+    """
+
+    def __init__(self, client: Any, prompt: str = DEFAULT_PROMPT):
+        self.client = client
+        self.prompt = prompt
+        self.info = client.info()
+        self.convention = check_convention(str(self.info.get("action_convention", "world_delta")))
+        self.cameras = [c for c in CAMERAS if c in self.info.get("cameras", CAMERAS)]
+        if not self.cameras:
+            raise ValueError(f"server cameras {self.info.get('cameras')}: none of the task's cameras "
+                             f"{list(CAMERAS)}")
+        self.views = [v for v in TACTILE_VIEWS if v in self.info.get("tactile_views", ())]
+        self.horizon = int(self.info["action_horizon"])
+
+    @property
+    def has_touch(self) -> bool:
+        return bool(self.info.get("tactile")) and bool(self.views)
+
+    def reset(self) -> None:
+        """A new episode: the session's next predict takes its tactile baseline."""
+        self.client.reset(prompt=self.prompt, tactile_views=self.views or None)
+
+    def plan(self, obs: Mapping[str, Any], **predict: Any) -> tuple[np.ndarray, Any]:
+        result = self.client.predict({c: obs["images"][c] for c in self.cameras},
+                                     {v: obs["tactile"][v] for v in self.views}, obs["state"], **predict)
+        chunk = to_absolute(result.actions, obs["state"], self.convention, num_arms=1).astype(np.float32)
+        chunk[:, 10:] = 0.0  # single arm: slot 1 and padding carry nothing
+        return chunk, result
 
 
 def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
@@ -937,31 +968,25 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     call_ms: list[float] = []
     started = time.perf_counter()
     with N0Client(server_address, timeout_s=timeout_s, robot=robot) as client:
-        info = client.info()
-        convention, cameras, views = _served_layout(info)
-        horizon = int(info["action_horizon"])
-        probing = probe and bool(info.get("tactile")) and bool(views)
+        policy = ServedPolicy(client, prompt)
+        probing = probe and policy.has_touch
         divergences: dict[str, dict[str, list[float]]] = {
             where: {"latent": [], "action": []} for where in ("contact", "free")}
         for episode in range(episodes):
             env = GraspTask(seed + episode, cfg)
             obs = env.reset()
-            client.reset(prompt=prompt, tactile_views=views or None)
-            executor: ChunkExecutor[np.ndarray] = ChunkExecutor(horizon)
+            policy.reset()
+            executor: ChunkExecutor[np.ndarray] = ChunkExecutor(policy.horizon)
             predicts = 0
             while not env.done:
                 if executor.needs_chunk:
-                    state = obs["state"]
-                    result = client.predict({c: obs["images"][c] for c in cameras},
-                                            {v: obs["tactile"][v] for v in views}, state, probe=probing)
+                    chunk, result = policy.plan(obs, probe=probing)
                     predicts += 1
                     if probing and result.probe is not None:
                         where = divergences["contact" if env.holding else "free"]
                         where["latent"].append(float(result.probe["latent_divergence"]))
                         where["action"].append(float(np.mean(result.probe["action_divergence"])))
                     call_ms.append(float(result.timing.get("call_ms", 0.0)))
-                    chunk = to_absolute(result.actions, state, convention, num_arms=1).astype(np.float32)
-                    chunk[:, 10:] = 0.0  # single arm: slot 1 and padding carry nothing
                     executor.load(list(chunk))
                 obs = env.step(executor.next_step())
             executor.abort()  # the episode ended inside a chunk: its tail is dropped on purpose
@@ -971,11 +996,11 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     successes = sum(o["success"] for o in outcomes)
     return {
         "server": server_address,
-        "model": info.get("model"),
-        "action_convention": convention,
-        "action_horizon": horizon,
-        "cameras": cameras,
-        "tactile_views": views,
+        "model": policy.info.get("model"),
+        "action_convention": policy.convention,
+        "action_horizon": policy.horizon,
+        "cameras": policy.cameras,
+        "tactile_views": policy.views,
         "episodes": outcomes,
         "successes": successes,
         "success_rate": successes / episodes,
@@ -1007,21 +1032,14 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
     window = (cfg.hold_force, cfg.crush_force)
     scenes = []
     with N0Client(server_address, timeout_s=timeout_s) as client:
-        info = client.info()
-        convention, cameras, views = _served_layout(info)
-        shape = (int(info["action_horizon"]), int(info["action_dim"]))
-
-        def ask(o: dict[str, Any], noise: np.ndarray) -> np.ndarray:
-            result = client.predict({c: o["images"][c] for c in cameras},
-                                    {v: o["tactile"][v] for v in views}, o["state"], noise=noise)
-            return to_absolute(result.actions, o["state"], convention, num_arms=1)
-
+        policy = ServedPolicy(client, prompt)
+        shape = (policy.horizon, int(policy.info["action_dim"]))
         for episode in range(episodes):
             env, expert = GraspTask(seed + episode, cfg), ScriptedExpert(seed + episode, cfg)
             obs = env.reset()
-            client.reset(prompt=prompt, tactile_views=views or None)
+            policy.reset()
             noise = np.random.default_rng(seed + episode).standard_normal(shape).astype(np.float32)
-            ask(obs, noise)  # the first frame: the session's tactile baseline, taken untouched
+            policy.plan(obs, noise=noise)  # the first frame: the session's tactile baseline, taken untouched
             while not env.holding and not env.done:  # whole chunks: it asks where it would be asked
                 for action in expert.plan(env):
                     if env.done:
@@ -1029,7 +1047,7 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
                     obs = env.step(action)
             if not env.holding:
                 raise RuntimeError(f"seed {seed + episode}: the scripted expert never held the ball")
-            policy_g = float(np.max(ask(obs, noise)[:, 9]))
+            policy_g = float(np.max(policy.plan(obs, noise=noise)[0][:, 9]))
             expert_g = float(np.max(expert.plan(env)[:, 9]))
             force = env.squeeze_force(policy_g)
             scenes.append({"seed": seed + episode, "stiffness_n_per_m": env.params.stiffness,
@@ -1037,7 +1055,7 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
                            "gripper": policy_g, "expert_gripper": expert_g,
                            "force_n": force, "expert_force_n": env.squeeze_force(expert_g),
                            "in_window": window[0] <= force <= window[1]})
-    return {"server": server_address, "model": info.get("model"), "window_n": list(window),
+    return {"server": server_address, "model": policy.info.get("model"), "window_n": list(window),
             "episodes": scenes, "in_window": sum(s["in_window"] for s in scenes),
             "expert_in_window": sum(window[0] <= s["expert_force_n"] <= window[1] for s in scenes),
             "median_gripper_error": float(np.median([abs(s["gripper"] - s["expert_gripper"])

@@ -6,21 +6,30 @@ writes ``OUT/train`` (seeds ``S .. S+N-1``) and ``OUT/holdout`` (seeds ``S+N .. 
 dataset root that ``n0-check`` and ``client.dataset.open_dataset`` take directly, plus ``OUT/task.json``
 (the task's constants, the seeds and the expert's success rates). Episodes go through
 ``client.recorder.EpisodeRecorder``: state = measured pose + gripper, action = the commanded absolute
-container, cameras at 224x224, tactile at the sensors' native 240x320 (lossless), the expert's plan as
-``action.chunk`` (chunk-relative, ``world_delta``) on the frames where it was made, outcome
-success/failure, and the episode's hidden parameters (stiffness, diameter, peak force) as notes.
+container, cameras at 224x224, tactile at the sensors' native 240x320 (lossless), ``action.chunk``
+(chunk-relative, ``world_delta``) on every frame: the expert's plan where it planned, elsewhere the
+plan it would make from there (``--chunks plans``: only the former), outcome success/failure, and the
+episode's hidden parameters (stiffness, diameter, peak force) as notes.
+
+    n0-make-task-data OUT --episodes 100 --seed 2000 --policy CKPT [--expert-chunks 0.2]
+
+records DAgger-style relabelled episodes instead: the policy served from ``CKPT`` (or a running
+server's address) drives each scene, the expert labels every frame.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from kinematics.relative import to_relative
 from tasks.grasp import (
@@ -31,10 +40,12 @@ from tasks.grasp import (
     GraspConfig,
     GraspTask,
     ScriptedExpert,
+    ServedPolicy,
     task_description,
 )
 
 CHUNK_CONVENTION = "world_delta"
+CHUNK_LABELS = ("every-frame", "plans")
 
 
 def open_recorder(root: Path | str, config: GraspConfig):
@@ -50,38 +61,86 @@ def open_recorder(root: Path | str, config: GraspConfig):
         action_dim=32,
         robot=ROBOT_NAME,
         chunk_horizon=config.chunk_horizon,
+        chunk_convention=CHUNK_CONVENTION,
     )
 
 
 def record_episode(recorder, seed: int, config: GraspConfig | None = None,
-                   prompt: str = DEFAULT_PROMPT) -> dict[str, Any]:
-    """Run the scripted expert on seed ``seed`` and record every tick; returns the episode's outcome."""
+                   prompt: str = DEFAULT_PROMPT, chunks: str = "every-frame",
+                   policy: ServedPolicy | None = None, expert_chunks: float = 0.0) -> dict[str, Any]:
+    """Run the scripted expert on seed ``seed`` and record every tick; returns the episode's outcome.
+
+    ``chunks`` says which frames carry an ``action.chunk``: ``"plans"``, the frames where the expert
+    planned (every H ticks; the chunk it then executed), or ``"every-frame"``, those plus, on every
+    other frame, the chunk the expert would plan from there (same view of the scene, no command
+    noise; not executed): the label ``n0-train --target recorded`` trains on.
+
+    With ``policy`` (DAgger-style relabelling) the served policy drives the scene instead, one whole
+    chunk per request (full-chunk execution), except that with probability ``expert_chunks`` a
+    chunk boundary's expert plan runs in its place. The recorded actions are what ran; the labels,
+    on every frame, are the expert's.
+    """
+    if chunks not in CHUNK_LABELS:
+        raise ValueError(f"chunks: expected one of {CHUNK_LABELS}, got {chunks!r}")
+    if policy is not None and chunks != "every-frame":
+        raise ValueError("chunks: a policy-driven episode is labelled on every frame ('every-frame')")
+    if not 0.0 <= expert_chunks <= 1.0:
+        raise ValueError(f"expert_chunks: expected a probability in [0, 1], got {expert_chunks}")
     env = GraspTask(seed, config)
+    if policy is not None and policy.horizon != env.config.chunk_horizon:
+        raise ValueError(f"policy: serves chunks of {policy.horizon} steps; the task's expert plans "
+                         f"{env.config.chunk_horizon}")
     expert = ScriptedExpert(seed, env.config)
+    # Same per-episode perception and timing as the expert (seeded alike), its own noise stream,
+    # so labelling never changes what the expert executes.
+    labeller = ScriptedExpert(seed, env.config, action_noise=False)
+    mixing = np.random.default_rng([seed, 0xDA66E2])
     obs = env.reset()
+    if policy is not None:
+        policy.reset()
     recorder.start_episode(prompt)
+    policy_chunks = 0
     try:
         while not env.done:
-            plan = expert.plan(env)
-            chunk = to_relative(plan, obs["state"], CHUNK_CONVENTION, num_arms=1).astype("float32")
+            by_expert = policy is None
+            if policy is not None:
+                # Asked at every boundary, even when the expert's plan runs: the session then sees
+                # the episode as served (its tactile baseline is the first frame).
+                plan, _ = policy.plan(obs)
+                by_expert = bool(mixing.random() < expert_chunks)
+                policy_chunks += not by_expert
+            if by_expert:
+                plan = expert.plan(env)
             for k, action in enumerate(plan):
                 if env.done:
                     break
+                if k == 0 and by_expert:
+                    label = plan  # the plan that runs
+                else:
+                    label = labeller.plan(env) if chunks == "every-frame" else None
+                chunk = (None if label is None else
+                         to_relative(label, obs["state"], CHUNK_CONVENTION, num_arms=1).astype("float32"))
                 recorder.add_frame(state=obs["state"], action=action, cameras=obs["images"],
-                                   tactile=obs["tactile"], chunk=chunk if k == 0 else None)
+                                   tactile=obs["tactile"], chunk=chunk)
                 obs = env.step(action)
     except BaseException:
         recorder.discard_episode()
         raise
     outcome = env.outcome()
+    outcome["driver"] = "expert" if policy is None else "policy"
+    if policy is not None:
+        outcome["policy_chunks"] = policy_chunks
     outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
                                                     notes=json.dumps(outcome, sort_keys=True))
     return outcome
 
 
 def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | None = None,
-                  prompt: str = DEFAULT_PROMPT, progress: bool = False) -> dict[str, Any]:
-    """Record one expert episode per seed into a new dataset at ``root``; returns a summary."""
+                  prompt: str = DEFAULT_PROMPT, progress: bool = False,
+                  chunks: str = "every-frame", policy: ServedPolicy | None = None,
+                  expert_chunks: float = 0.0) -> dict[str, Any]:
+    """Record one episode per seed (the expert's, or with ``policy`` the policy's, relabelled) into a
+    new dataset at ``root``; returns a summary."""
     root = Path(root)
     if (root / "meta" / "info.json").exists():
         raise FileExistsError(f"{root}: a dataset is already there; choose a new output directory")
@@ -90,27 +149,50 @@ def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | 
     outcomes = []
     with open_recorder(root, config) as recorder:
         for i, seed in enumerate(seeds):
-            outcomes.append(record_episode(recorder, seed, config, prompt))
+            outcomes.append(record_episode(recorder, seed, config, prompt, chunks, policy, expert_chunks))
             if progress:
                 print(f"  {root.name}: episode {i + 1}/{len(seeds)} (seed {seed}) "
                       f"{'success' if outcomes[-1]['success'] else 'failure'}", file=sys.stderr, flush=True)
     successes = sum(o["success"] for o in outcomes)
     return {
         "root": str(root),
+        "driver": "expert" if policy is None else "policy",
+        "policy": None if policy is None else policy.info.get("model"),
+        "expert_chunks": expert_chunks if policy is not None else None,
         "seeds": [int(s) for s in seeds],
         "episodes": len(outcomes),
         "frames": sum(o["ticks"] for o in outcomes),
         "successes": successes,
-        "expert_success_rate": successes / max(1, len(outcomes)),
+        "success_rate": successes / max(1, len(outcomes)),
         "wall_s": round(time.perf_counter() - started, 2),
     }
+
+
+@contextlib.contextmanager
+def served_policy(source: str, prompt: str = DEFAULT_PROMPT) -> Iterator[ServedPolicy]:
+    """A ``ServedPolicy`` for ``source``: a server address (``tcp://...``, ``ipc://...``), or a
+    checkpoint directory served for the duration by its own ``n0-serve`` on loopback."""
+    from client.local_server import start_server
+    from client.n0_client import N0Client
+
+    if "://" in source:
+        with N0Client(source, timeout_s=60.0) as client:
+            yield ServedPolicy(client, prompt)
+        return
+    if not Path(source).is_dir():
+        raise FileNotFoundError(f"--policy {source!r}: neither a server address nor a checkpoint directory")
+    with start_server("--checkpoint", source, "--log-interval-s", "3600") as server:
+        with N0Client(server.address, timeout_s=60.0) as client:
+            yield ServedPolicy(client, prompt)
+        server.stop()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="n0-make-task-data",
         description="Record scripted-expert episodes of the compliant grasp-and-lift task as LeRobot v3.0 "
-        "datasets: OUT/train and OUT/holdout (disjoint seeds), plus OUT/task.json.",
+        "datasets: OUT/train and OUT/holdout (disjoint seeds), plus OUT/task.json; with --policy, "
+        "episodes a served policy drives, relabelled by the expert.",
     )
     parser.add_argument("out", type=Path, help="output directory (must not hold datasets already)")
     parser.add_argument("--episodes", type=int, default=100, help="training episodes (default 100)")
@@ -120,8 +202,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episode-ticks", type=int, default=None,
                         help=f"ticks per episode at 30 fps (default {GraspConfig().episode_ticks})")
     parser.add_argument("--prompt", default=DEFAULT_PROMPT, help=f"task prompt (default {DEFAULT_PROMPT!r})")
+    parser.add_argument("--chunks", choices=CHUNK_LABELS, default="every-frame",
+                        help="frames that carry an action.chunk: every frame (the expert's plan from "
+                             "there; default) or only where it planned")
+    parser.add_argument("--policy", default=None, metavar="CKPT_OR_ADDRESS",
+                        help="DAgger-style relabelling: this policy (a checkpoint directory, served on "
+                             "loopback for the run, or a running server's address) drives every "
+                             "episode and the expert labels every frame")
+    parser.add_argument("--expert-chunks", type=float, default=0.0, metavar="P",
+                        help="with --policy: the probability that a chunk boundary runs the expert's "
+                             "plan instead of the policy's (default 0)")
     parser.add_argument("--progress", action="store_true", help="print one line per episode to stderr")
     args = parser.parse_args(argv)
+    if args.policy is None and args.expert_chunks:
+        parser.error("--expert-chunks: only with --policy")
+    if not 0.0 <= args.expert_chunks <= 1.0:
+        parser.error(f"--expert-chunks: expected a probability in [0, 1], got {args.expert_chunks}")
+    if args.policy is not None and args.chunks != "every-frame":
+        parser.error("--chunks plans: a policy-driven episode is labelled on every frame")
     if args.episodes < 1:
         parser.error(f"--episodes: expected at least 1, got {args.episodes}")
     if args.holdout < 0:
@@ -142,16 +240,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {"splits": {}}
     started = time.perf_counter()
-    for name, seeds in splits.items():
-        result = write_dataset(args.out / name, seeds, config, args.prompt, progress=args.progress)
-        summary["splits"][name] = result
-        print(f"{name}: {result['episodes']} episodes, {result['frames']} frames, expert success "
-              f"{result['successes']}/{result['episodes']} ({result['expert_success_rate']:.0%}), seeds "
-              f"{seeds[0]}..{seeds[-1]}, {result['wall_s']:.1f} s -> {result['root']}")
+    with contextlib.ExitStack() as stack:
+        policy = None if args.policy is None else stack.enter_context(served_policy(args.policy, args.prompt))
+        for name, seeds in splits.items():
+            result = write_dataset(args.out / name, seeds, config, args.prompt, progress=args.progress,
+                                   chunks=args.chunks, policy=policy, expert_chunks=args.expert_chunks)
+            summary["splits"][name] = result
+            print(f"{name}: {result['episodes']} episodes, {result['frames']} frames, {result['driver']} "
+                  f"success {result['successes']}/{result['episodes']} ({result['success_rate']:.0%}), "
+                  f"seeds {seeds[0]}..{seeds[-1]}, {result['wall_s']:.1f} s -> {result['root']}")
     summary["wall_s"] = round(time.perf_counter() - started, 2)
     description = dict(task_description(config))
     description["prompt"] = args.prompt
     description["chunk_convention"] = CHUNK_CONVENTION
+    description["chunks"] = args.chunks
     (args.out / "task.json").write_text(json.dumps({**description, **summary}, indent=2))
     print(f"total: {summary['wall_s']:.1f} s; task description in {args.out / 'task.json'}")
     return 0

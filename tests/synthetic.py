@@ -239,6 +239,7 @@ def make_recorder(root: Path | str, config: SyntheticConfig, robot: str = "synth
         action_dim=32,
         robot=robot,
         chunk_horizon=config.chunk_horizon,
+        chunk_convention="world_delta",  # what SyntheticEpisode.chunk returns
     )
 
 

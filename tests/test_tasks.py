@@ -30,7 +30,7 @@ from tasks.grasp import (
     squeeze_eval,
 )
 from tasks.make_dataset import main as make_task_data
-from tasks.make_dataset import write_dataset
+from tasks.make_dataset import served_policy, write_dataset
 from tests.conftest import REPO, start_server
 
 CONFIG = GraspConfig()
@@ -171,12 +171,14 @@ def test_expert_succeeds_and_vision_only_fails_a_clear_fraction(monkeypatch):
     assert max(soft_fail) < min(hard_fail)  # slips are the soft balls, crushes the hard ones
 
 
-def test_expert_probes_spread_and_a_firm_probe_is_eased_back_to_the_target():
+def test_expert_probes_spread_and_a_firm_probe_is_eased_back_to_the_target(monkeypatch):
     probes = [ScriptedExpert(seed).probe_m for seed in range(100)]
     lo, hi = ScriptedExpert.probe_range_m
     assert lo <= min(probes) and max(probes) <= hi and max(probes) - min(probes) > 0.8 * (hi - lo)
     # A hard ball under a firm probe feels more than the target force; the expert eases the squeeze
     # back (its gripper then more open than the probe) and must still count itself closed, and lift.
+    # At a lower target force than the default the easing is wide enough to leave "at the probe".
+    monkeypatch.setattr(ScriptedExpert, "target_force", 2.0)
     def eased_back_m(seed: int) -> float:  # how far the gripper opens from the probe to the target
         k_eff = CONFIG.effective_stiffness(SceneParams.sample(seed, CONFIG).stiffness)
         return ScriptedExpert(seed).probe_m - ScriptedExpert.target_force / k_eff
@@ -222,12 +224,20 @@ def test_dataset_passes_n0_check_and_reads_back(tmp_path):
     observations, actions, _, env = run_expert(3, config, render=False)
     np.testing.assert_array_equal(episode.actions, actions.astype(np.float32))
     np.testing.assert_array_equal(episode.state, np.stack([o["state"] for o in observations]))
-    valid = episode.column(CHUNK_VALID_KEY).reshape(-1)
-    assert np.flatnonzero(valid).tolist() == [0, 50]
-    chunk = episode.column(CHUNK_KEY)[0]  # the first plan, relative to the first state (world_delta)
-    np.testing.assert_allclose(chunk[:, :3] + episode.state[0, :3], actions[0:50, :3], atol=1e-6)
-    np.testing.assert_allclose(episode.column(CHUNK_KEY)[50][:20, :3] + episode.state[50, :3],
-                               actions[50:70, :3], atol=1e-6)
+    assert episode.column(CHUNK_VALID_KEY).all()  # a chunk on every frame (the default labels)
+    assert ds.info["n0"]["chunk_convention"] == "world_delta"
+    chunks = episode.column(CHUNK_KEY)
+    # Where the expert planned: the plan it executed, relative to that frame's state (world_delta).
+    np.testing.assert_allclose(chunks[0][:, :3] + episode.state[0, :3], actions[0:50, :3], atol=1e-6)
+    np.testing.assert_allclose(chunks[50][:20, :3] + episode.state[50, :3], actions[50:70, :3], atol=1e-6)
+    # Between plans: what the expert would plan from that frame (no command noise), not what ran next.
+    replay = GraspTask(3, config, render=False)
+    for action in actions[:30]:
+        replay.step(action)
+    label = ScriptedExpert(3, config, action_noise=False).plan(replay)
+    np.testing.assert_allclose(chunks[30][:, :3] + episode.state[30, :3], label[:, :3], atol=1e-6)
+    np.testing.assert_allclose(chunks[30][:, 9], label[:, 9], atol=1e-6)
+    assert np.abs(chunks[30][:20, :3] + episode.state[30, :3] - actions[30:50, :3]).max() > 1e-3
     meta = ds.episode_meta(0)
     assert meta["outcome"] == ("success" if env.success else "failure")
     assert json.loads(meta["notes"])["stiffness_n_per_m"] == round(env.params.stiffness, 1)
@@ -237,6 +247,10 @@ def test_dataset_passes_n0_check_and_reads_back(tmp_path):
         np.testing.assert_array_equal(first["tactile"][view], rendered["tactile"][view])
     with pytest.raises(FileExistsError, match="already there"):
         write_dataset(tmp_path / "train", [4], config)
+    plans = open_dataset(write_dataset(tmp_path / "plans", [3], config, chunks="plans")["root"]).episode(0)
+    assert np.flatnonzero(plans.column(CHUNK_VALID_KEY)).tolist() == [0, 50]
+    np.testing.assert_array_equal(plans.column(CHUNK_KEY)[[0, 50]], chunks[[0, 50]])
+    np.testing.assert_array_equal(plans.actions, episode.actions)  # labelling never changes the episode
 
 
 def test_make_task_data_cli(tmp_path, capsys):
@@ -299,3 +313,45 @@ def test_squeeze_eval_asks_at_the_experts_probe(tiny_server):
     assert squeeze_eval(tiny_server.address, episodes=1, seed=5)["episodes"] == first["episodes"]
     with pytest.raises(ValueError, match="episodes"):
         squeeze_eval(tiny_server.address, episodes=0, seed=5)
+
+
+def test_relabelled_episodes_run_the_policy_and_carry_the_experts_labels(tiny_server, tmp_path):
+    config = replace(CONFIG, episode_ticks=100)
+    with served_policy(tiny_server.address) as policy:
+        summary = write_dataset(tmp_path / "dagger", [7], config, policy=policy)
+        expert_run = write_dataset(tmp_path / "mixed", [7], config, policy=policy, expert_chunks=1.0)
+        with pytest.raises(ValueError, match="every frame"):
+            write_dataset(tmp_path / "plans", [7], config, chunks="plans", policy=policy)
+        with pytest.raises(ValueError, match="expert_chunks"):
+            write_dataset(tmp_path / "bad", [7], config, policy=policy, expert_chunks=1.5)
+    assert summary["driver"] == "policy" and summary["policy"] == "tiny" and summary["frames"] == 100
+    ds = open_dataset(tmp_path / "dagger")
+    episode = ds.episode(0)
+    notes = json.loads(ds.episode_meta(0)["notes"])
+    assert notes["driver"] == "policy" and notes["policy_chunks"] == 2
+    assert episode.column(CHUNK_VALID_KEY).all()
+    _, expert_actions, _, _ = run_expert(7, config, render=False)
+    assert np.abs(episode.actions[:, :3] - expert_actions[:, :3]).max() > 0.01  # the policy ran
+    # Replaying the recorded actions reproduces the recorded states, and each frame's label is the
+    # expert's plan from that state (checked while nothing has touched the ball: the expert's
+    # reading noise is drawn only at contact).
+    replay, labeller = GraspTask(7, config, render=False), ScriptedExpert(7, config, action_noise=False)
+    checked, chunks = 0, episode.column(CHUNK_KEY)
+    for t, action in enumerate(episode.actions):
+        np.testing.assert_allclose(replay.state, episode.state[t], atol=1e-6)
+        if replay.peak_force == 0.0 and t % 7 == 0:
+            label = labeller.plan(replay)
+            np.testing.assert_allclose(chunks[t][:, :3] + episode.state[t, :3], label[:, :3], atol=1e-5)
+            np.testing.assert_allclose(chunks[t][:, 9], label[:, 9], atol=1e-6)
+            checked += 1
+        replay.step(action)
+    assert checked >= 2
+    # With every chunk given to the expert the episode is the expert's own, whatever the policy says.
+    assert expert_run["driver"] == "policy"
+    np.testing.assert_array_equal(open_dataset(tmp_path / "mixed").episode(0).actions,
+                                  expert_actions.astype(np.float32))
+    with (pytest.raises(FileNotFoundError, match="neither a server address nor a checkpoint"),
+          served_policy(str(tmp_path / "no_such_checkpoint"))):
+        pass
+    with pytest.raises(SystemExit):
+        make_task_data([str(tmp_path / "cli"), "--episodes", "1", "--expert-chunks", "0.5"])

@@ -185,6 +185,49 @@ def test_chunk_weight_refuses_episodes_recorded_without_their_chunks(env, tmp_pa
         TrainingData(ds, env.pre, ROBOT, chunk_weight=3)
 
 
+def test_recorded_target_trains_on_the_recorded_chunks(env, tmp_path):
+    from client.dataset import DatasetError
+    from kinematics.relative import to_absolute
+
+    root = write_synthetic_dataset(tmp_path / "labelled", episodes=2, length=24, baseline_s=0.2,
+                                   chunk_horizon=H, chunk_every=3)
+    ds = open_dataset(root)
+    recorded = [(e, t, ds.episode(e).column("action.chunk")[t], ds.episode(e).state[t])
+                for e in ds.episodes for t in np.flatnonzero(ds.episode(e).column("action.chunk_valid"))]
+    assert len(recorded) == 2 * 8  # frames 0, 3, ... 21 of each episode
+    for convention in ("world_delta", "body"):
+        stats = compute_norm_stats(ds, H, convention, target="recorded")
+        targets = np.stack([c if convention == "world_delta" else
+                            to_relative(to_absolute(c, s, "world_delta"), s, "body")
+                            for _, _, c, s in recorded])
+        np.testing.assert_allclose(stats["actions"].mean, targets.reshape(-1, 32)[:, :10].mean(0), atol=1e-6)
+        pre = Preprocessor(env.cfg, env.pre.deploy, env.pre.tokenizer, {ROBOT: stats})
+        data = TrainingData(ds, pre, ROBOT, convention=convention, target="recorded")
+        assert len(data) == len(recorded)  # only the frames that carry a chunk
+        for i in (0, 5, len(data) - 1):
+            sample = data[i]
+            e, t, _, _ = recorded[i]
+            assert (int(sample["episode"]), int(sample["frame"])) == (e, t)
+            assert not sample["action_is_pad"].any()  # a recorded chunk is whole, even near the end
+            np.testing.assert_allclose(stats["actions"].unnormalize(sample["actions"])[:, :10],
+                                       targets[i][:, :10], atol=1e-5)
+    # The executed target differs there: it is the motion after the frame, not the recorded plan.
+    executed = TrainingData(ds, pre, ROBOT, convention="body")
+    e, t, _, _ = recorded[5]
+    assert not np.allclose(executed[24 * e + t]["actions"], data[5]["actions"])
+    with pytest.raises(ValueError, match="chunk_weight > 1"):
+        TrainingData(ds, pre, ROBOT, target="recorded", chunk_weight=2)
+    with pytest.raises(ValueError, match="target"):
+        TrainingData(ds, pre, ROBOT, target="planned")
+    # Chunks of another horizon, or of no stated convention, are not a target.
+    with pytest.raises(DatasetError, match=r"shape \(32, 10, 32\).*horizon 8"):
+        TrainingData(env.ds, env.pre, ROBOT, target="recorded")
+    v21 = open_dataset(write_v21_dataset(tmp_path / "v21", episodes=1, config=SyntheticConfig(length=24),
+                                         camera_codec="h264"))
+    with pytest.raises(DatasetError, match="chunk_convention"):
+        compute_norm_stats(v21, H, target="recorded")
+
+
 def test_info_nce_matches_hand_computation():
     g = torch.Generator().manual_seed(0)
     z, zs = torch.randn(4, 3, 6, generator=g), torch.randn(4, 10, 6, generator=g)
@@ -350,6 +393,33 @@ def test_cli_stages_chain_and_checkpoint_serves(env, tmp_path):
     a, b = n0.load(s1).state_dict(), n0.load(s2).state_dict()
     moved = {k for k in b if not torch.equal(a[k], b[k])}
     assert moved and all(is_trainable(k, "2") for k in moved)
+
+
+def test_cli_trains_on_several_datasets_together(env, tmp_path):
+    from client.dataset import DatasetError
+
+    roots = [write_synthetic_dataset(tmp_path / name, episodes=2, length=24, baseline_s=0.2, seed=seed,
+                                     chunk_horizon=H, chunk_every=3) for name, seed in (("a", 0), ("b", 5))]
+    init = tmp_path / "init"
+    n0.save(build_model(env.cfg, seed=4), init)
+    out = tmp_path / "both"
+    main(["--data", str(roots[0]), "--data", str(roots[1]), "--out", str(out), "--init", str(init),
+          "--steps", "2", "--batch-size", "4", "--warmup", "1", "--target", "recorded", "--log-every", "1"])
+    config = json.loads((out / "config.json").read_text())
+    assert config["robots"][ROBOT]["dataset"] == "a+b"
+    saved = read_norm_stats_file(out / "assets" / ROBOT / "norm_stats.json")
+    union = compute_norm_stats(roots, H, target="recorded")
+    single = compute_norm_stats(roots[0], H, target="recorded")
+    np.testing.assert_allclose(saved["actions"].q99, union["actions"].q99, rtol=1e-6)
+    assert not np.allclose(union["actions"].mean, single["actions"].mean)  # both datasets counted
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(math.isfinite(r["loss"]) for r in log)
+    with pytest.raises(ValueError, match="one list per dataset"):
+        compute_norm_stats(roots, H, episodes=[[0]])
+    other = write_synthetic_dataset(tmp_path / "fast", episodes=1, length=24, baseline_s=0.2, fps=15)
+    with pytest.raises(DatasetError, match=r"fps 15(\.0)? differs"):
+        main(["--data", str(roots[0]), "--data", str(other), "--out", str(tmp_path / "bad"),
+              "--init", str(init), "--steps", "1"])
 
 
 def test_retrieval_top1_logic(env):
