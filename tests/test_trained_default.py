@@ -11,7 +11,7 @@ from tasks.make_dataset import write_dataset
 from tests.conftest import call, start_server
 
 HELD_OUT_SEED = 5000  # the checkpoint was trained on seeds 0..239 (docs/training.md)
-# Median position error of the replayed chunks: 2.3 mm when the checkpoint was made (seed 0
+# Median position error of the replayed chunks: 3.3 mm when the checkpoint was made (seed 0
 # noise; docs/training.md), 2206 mm for the untrained preset.
 BOUND_MM = 15.0
 
