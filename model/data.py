@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from client.dataset import DatasetError, LeRobotDataset, open_dataset
+from client.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
 from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
@@ -152,16 +152,16 @@ def recorded_chunk_convention(ds: LeRobotDataset) -> str:
     return check_convention(str(n0["chunk_convention"]))
 
 
-def recorded_chunks(ds: LeRobotDataset, index: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+def recorded_chunks(ep: Episode, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """An episode's recorded chunks (T, H, D) and the frames that carry one."""
-    ep = ds.episode(index)
+    where = f"{ep.dataset.root}: episode {ep.index}"
     missing = [k for k in (CHUNK_KEY, CHUNK_VALID_KEY) if k not in ep.columns]
     if missing:
-        raise DatasetError(f"{ds.root}: episode {index} has no {missing} column(s); training on "
-                           "recorded chunks needs episodes recorded with them")
+        raise DatasetError(f"{where} has no {missing} column(s); training on recorded chunks needs "
+                           "episodes recorded with them")
     chunks = np.asarray(ep.column(CHUNK_KEY), np.float32)
     if chunks.ndim != 3 or chunks.shape[:2] != (ep.length, horizon):
-        raise DatasetError(f"{ds.root}: episode {index} {CHUNK_KEY!r} has shape {chunks.shape}; expected "
+        raise DatasetError(f"{where} {CHUNK_KEY!r} has shape {chunks.shape}; expected "
                            f"({ep.length}, {horizon}, D) for the model's action horizon {horizon}")
     frames = np.flatnonzero(np.asarray(ep.column(CHUNK_VALID_KEY), bool).reshape(ep.length))
     return chunks, frames
@@ -205,7 +205,7 @@ def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDa
     for ds, eps in zip(datasets, chosen, strict=True):
         if target == "recorded":
             sources += [recorded_chunk_convention(ds)] * len(eps)
-            recorded += [recorded_chunks(ds, e, horizon) for e in eps]
+            recorded += [recorded_chunks(ds.episode(e), horizon) for e in eps]
         numeric += [_episode_numeric(ds, e) for e in eps]
     if target == "recorded":
         starts = [(k, int(t)) for k, (_, frames) in enumerate(recorded) for t in frames]
@@ -316,6 +316,8 @@ class TrainingData(torch.utils.data.Dataset):
             raise ValueError("chunk_weight > 1 repeats the frames carrying a recorded chunk; with target "
                              "'recorded' those are every sample already")
         self.target = target
+        # The convention the recorded chunks are stored in (checked once, before any episode is read).
+        self.recorded_convention = recorded_chunk_convention(self.ds) if target == "recorded" else None
         self.cache = FrameCache(self.ds, cache_dir)
         self.episodes = [self._load_episode(e, planned=chunk_weight > 1)
                          for e in (self.ds.episodes if episodes is None else episodes)]
@@ -339,11 +341,10 @@ class TrainingData(torch.utils.data.Dataset):
         ep = self.ds.episode(index)
         tasks = [self.ds.tasks.get(int(i), ep.task) for i in ep.task_indices]
         if self.target == "recorded":
-            chunks, frames = recorded_chunks(self.ds, index, self.horizon)
-            source = recorded_chunk_convention(self.ds)
+            chunks, frames = recorded_chunks(ep, self.horizon)
             converted = np.zeros((ep.length, self.horizon, chunks.shape[-1]), np.float32)
             for t in frames:
-                converted[t] = convert_chunk(chunks[t], state[t], source, self.convention)
+                converted[t] = convert_chunk(chunks[t], state[t], self.recorded_convention, self.convention)
             return _Episode(index, ep.length, state.astype(np.float32), actions.astype(np.float32), tasks,
                             frames, converted)
         frames = None

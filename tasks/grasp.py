@@ -767,8 +767,8 @@ class ScriptedExpert:
     first_look_above_m = 0.11
     # N per finger: the middle of the slip..crush window (hold_force 1.05 N .. crush_force 5 N). A
     # gripper command maps to force linearly on each ball, so the middle leaves the most room for a
-    # learned squeeze's error either way (at 2 N a policy 0.02 of the gripper range short of the
-    # expert's squeeze let soft-ish balls slip at lift).
+    # learned squeeze's error either way (2 N left 0.95 N above the slip limit, 0.02 of the gripper
+    # range on a ball of medium stiffness).
     target_force = 3.0
     vision_compression_m = 0.004  # best single compression for the stiffness prior (see docs)
 
