@@ -1,11 +1,14 @@
 """Per-request cost of `n0-serve`: round trip, server total, inference, and the overhead around it.
 
     python benchmarks/bench_server.py                     # starts n0-serve --preset tiny itself
+    python benchmarks/bench_server.py --checkpoint model/assets/grasp-tiny   # the bundled default
     python benchmarks/bench_server.py --address tcp://127.0.0.1:5556 --requests 200
 
-Each request is a predict with 3 camera frames and 2 tactile frames (224x224 RGB, raw arrays)
-and a 10-d state, sent from one DEALER and answered before the next is sent (no batching).
-Printed per quantity: median, p99, mean, in milliseconds.
+Each request is a predict with a frame for every camera the model takes and for its first two
+tactile views (224x224 RGB, raw arrays; the tiny preset: 3 cameras + 2 views) and a 10-d state,
+sent from one DEALER and answered before the next is sent (no batching).
+Printed per quantity: median, p99, mean, in milliseconds; first, the round trip of the very first
+predict a freshly started server answers (its lazy initialization included).
   round_trip      client send -> reply decoded
   total           server: message received -> reply ready (timing.total_ms)
   infer           server: the forward pass (timing.infer_ms)
@@ -41,7 +44,9 @@ def stats(values: list[float]) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--address", help="an already running server; default: start n0-serve here")
-    p.add_argument("--preset", default="tiny", help="preset of the server started here (default: tiny)")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--preset", default="tiny", help="preset of the server started here (default: tiny)")
+    source.add_argument("--checkpoint", help="checkpoint directory of the server started here")
     p.add_argument("--requests", type=int, default=100)
     p.add_argument("--warmup", type=int, default=5)
     args = p.parse_args()
@@ -49,27 +54,31 @@ def main() -> None:
     server = None
     address = args.address
     if address is None:
-        server = start_server("--preset", args.preset, "--batch-wait-ms", "0", "--log-level", "WARNING")
+        what = ("--checkpoint", args.checkpoint) if args.checkpoint else ("--preset", args.preset)
+        server = start_server(*what, "--batch-wait-ms", "0", "--log-level", "WARNING")
         address = server.address
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
     sock.connect(address)
     try:
         request(sock, {"cmd": "ping"})
+        info = request(sock, {"cmd": "info"})
         rng = np.random.default_rng(0)
-        images = {cam: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
-                  for cam in ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")}
-        tactile = {v: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
-                   for v in ("left_wrist_left", "left_wrist_right")}
+        # Every camera the model takes and its first two tactile views (one gripper's pads).
+        images = {cam: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for cam in info["cameras"]}
+        views = info["tactile_views"][:2] if info["tactile"] else []
+        tactile = {v: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for v in views}
         state = rng.uniform(-1, 1, 10).astype(np.float32)
         request(sock, reset_request("bench"))
         rows: dict[str, list[float]] = {k: [] for k in ("round_trip", "total", "infer", "server_overhead",
                                                         "outside_infer")}
+        first_ms = None
         for i in range(args.warmup + args.requests):
             msg = predict_request("bench", images=images, tactile=tactile, state=state)
             started = time.perf_counter()
             reply = request(sock, msg)
             round_trip = (time.perf_counter() - started) * 1000.0
+            first_ms = round_trip if first_ms is None else first_ms
             if i < args.warmup:
                 continue
             t = reply["timing"]
@@ -78,9 +87,10 @@ def main() -> None:
             rows["infer"].append(t["infer_ms"])
             rows["server_overhead"].append(t["total_ms"] - t["infer_ms"])
             rows["outside_infer"].append(round_trip - t["infer_ms"])
-        info = request(sock, {"cmd": "info"})
         print(f"n0-serve {info['model']} on {info['device']} ({info['dtype']}), {args.requests} sequential "
-              "predicts, 3 cameras + 2 tactile views at 224x224 (ms):")
+              f"predicts, {len(images)} cameras + {len(tactile)} tactile views at 224x224 (ms):")
+        if server is not None:
+            print(f"  {'first_predict':16s} {first_ms:8.2f}  (round trip, cold server)")
         for name, values in rows.items():
             print(f"  {name:16s} {stats(values)}")
     finally:

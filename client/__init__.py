@@ -9,7 +9,7 @@ replay) and Rerun inspection are imported from their modules.
 
 from client.codec import DecodeError, Limits, MessageTooLarge, decode_image, encode_image, packb, unpackb
 from client.executor import ChunkExecutor
-from client.n0_client import N0Client, PredictResult, ServerError, Timeout
+from client.n0_client import N0Client, PredictResult, ServerError, Timeout, Unreachable
 from client.platforms import PlatformConfig, get_platform
 from client.protocol import (
     ERROR_CODES,
@@ -42,6 +42,7 @@ __all__ = [
     "SafetyViolation",
     "ServerError",
     "Timeout",
+    "Unreachable",
     "check_reply",
     "close_request",
     "decode_image",

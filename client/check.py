@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from client.cli import HelpFormatter
 from client.dataset import (
     INFO_PATH,
     STATS_PATH,
@@ -672,7 +673,9 @@ def check_dataset(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="n0-check", description="Check a LeRobot dataset against the N0-VTLA data-quality invariants."
+        prog="n0-check", description="Check a LeRobot dataset against the N0-VTLA data-quality invariants.",
+        epilog="exit status: 0 the dataset passes, 1 it has violations (listed; no dataset there is one)",
+        formatter_class=HelpFormatter,
     )
     parser.add_argument("dataset", type=Path, help="dataset root (the directory holding meta/info.json)")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")

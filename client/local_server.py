@@ -67,6 +67,17 @@ class ServerProcess:
         self.kill()
 
 
+class ServerStartError(RuntimeError):
+    """`n0-serve` exited or did not come up; the message ends with the last line it logged (for a
+    checkpoint that does not load, its one-line reason), `log` holds all of it."""
+
+    def __init__(self, what: str, log_path: Path) -> None:
+        self.log = log_path.read_text(errors="replace")
+        lines = [line for line in self.log.splitlines() if line.strip()]
+        last = lines[-1] if lines else "(nothing logged)"
+        super().__init__(f"n0-serve {what}: {last} (full log: {log_path})")
+
+
 def start_server(*args: str, timeout_s: float = 180.0, ping: bool = True) -> ServerProcess:
     """Start `n0-serve *args` on a free loopback port and wait for it to answer `ping`.
 
@@ -89,7 +100,7 @@ def start_server(*args: str, timeout_s: float = 180.0, ping: bool = True) -> Ser
             except TimeoutError:
                 pass
             if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError(f"n0-serve did not answer ping; log:\n{log_path.read_text()}")
+                raise ServerStartError("did not answer ping", log_path)
         return server
     except BaseException:
         if proc.poll() is None:
@@ -113,12 +124,12 @@ def _read_address(proc: subprocess.Popen, deadline: float, log_path: Path) -> st
     try:
         while time.monotonic() < deadline:
             if proc.poll() is not None:
-                raise RuntimeError(f"n0-serve exited with {proc.returncode}; log:\n{log_path.read_text()}")
+                raise ServerStartError(f"exited with status {proc.returncode}", log_path)
             if selector.select(timeout=0.5):
                 line = proc.stdout.readline()
                 if line.startswith(LISTENING):
                     return line[len(LISTENING):].strip()
-        raise RuntimeError(f"n0-serve did not start in time; log:\n{log_path.read_text()}")
+        raise ServerStartError("did not start in time", log_path)
     finally:
         selector.close()
 

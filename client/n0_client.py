@@ -8,6 +8,9 @@ One DEALER socket, one request in flight at a time, every wait bounded:
   sent again, up to `retries` more times. Then `Timeout` is raised. A request therefore returns
   or raises within about `(retries + 1) * timeout_s`; restoring a lost session (see below) adds
   a reset and one more predict, each with the same bound.
+* The first request first pings the server and waits at most `connect_timeout_s` for the answer:
+  an address where nothing listens is reported (`Unreachable`) within seconds, while a server that
+  answered once and went away gets the whole reconnect budget above.
 * Every request carries an `id` that the server echoes; a reply with a different id (a stale
   answer to an earlier request) is discarded and the wait continues.
 * Sessions are named by a client-chosen string, so a new socket keeps its session. But after a
@@ -74,6 +77,16 @@ class Timeout(N0ClientError):
         self.attempts = attempts
         self.timeout_s = timeout_s
         self.address = address
+
+
+class Unreachable(Timeout):
+    """The first contact with a server got no answer within `connect_timeout_s`: most likely nothing
+    listens at the address (or, under CURVE, the keys do not match)."""
+
+    def __init__(self, cmd: str, address: str, timeout_s: float) -> None:
+        super().__init__(cmd, 1, timeout_s, address)
+        Exception.__init__(self, f"{cmd}: nothing answers at {address} within {timeout_s:.3g} s; is n0-serve "
+                           f"running there (and, with CURVE, are the keys right)?")
 
 
 class MalformedReply(N0ClientError):
@@ -152,12 +165,14 @@ class N0Client:
         has shown that the server accepts frames (its `wire_modes`), frames from then on.
     curve: optional (client_keys, server_public_key) for an encrypted, authenticated transport
         (see client.security).
+    connect_timeout_s: how long the first contact (a ping before the first request) waits before
+        `Unreachable` is raised; None skips that check.
     """
 
     def __init__(self, address: str, session: str | None = None, timeout_s: float = 5.0,
                  retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
                  curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None,
-                 wire: str = "auto") -> None:
+                 wire: str = "auto", connect_timeout_s: float | None = 3.0) -> None:
         if not isinstance(address, str) or "://" not in address:
             raise ValueError(f"address: expected a ZeroMQ endpoint like 'tcp://host:port', got {address!r}")
         if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
@@ -166,6 +181,10 @@ class N0Client:
             raise ValueError(f"retries: expected an int >= 0, got {retries!r}")
         if session is not None and (not isinstance(session, str) or not session):
             raise ValueError(f"session: expected a non-empty string or None, got {session!r}")
+        if connect_timeout_s is not None and not (isinstance(connect_timeout_s, (int, float))
+                                                  and connect_timeout_s > 0):
+            raise ValueError(f"connect_timeout_s: expected a positive number of seconds or None, got "
+                             f"{connect_timeout_s!r}")
         if envelope not in ENVELOPES:
             raise ValueError(f"envelope: expected one of {ENVELOPES}, got {envelope!r}")
         if wire not in ("auto", *protocol.WIRE_MODES):
@@ -183,6 +202,8 @@ class N0Client:
         self._socket: zmq.Socket | None = None
         self._ids = itertools.count(1)
         self._closed = False
+        self.connect_timeout_s = None if connect_timeout_s is None else float(connect_timeout_s)
+        self._answered = False  # the server has answered this client at least once
         self.server_info: dict[str, Any] | None = None
         # Episode bookkeeping, to recognise and repair a session the server lost.
         self._episode_reset: dict[str, Any] | None = None  # the arguments of the last reset
@@ -193,6 +214,13 @@ class N0Client:
         self.reconnects = 0
         self.discarded_replies = 0
         self.session_resets = 0  # times the client re-issued the episode's reset by itself
+
+    def companion(self, session: str | None = None) -> N0Client:
+        """A new client of the same server with the same settings and its own session (default: a
+        random one), e.g. for warm-up or probe requests that must not touch this client's session."""
+        return N0Client(self.address, session, self.timeout_s, self.retries, self.robot,
+                        envelope=self.envelope, curve=self._curve, wire=self.wire_preference,
+                        connect_timeout_s=self.connect_timeout_s)
 
     # -- socket management ----------------------------------------------------------------------
 
@@ -238,6 +266,8 @@ class N0Client:
         cmd = message["cmd"]
         if self._closed:
             raise N0ClientError(f"{cmd}: the client is closed")
+        if not self._answered and self.connect_timeout_s is not None:
+            self._first_contact(cmd)
         request_id = next(self._ids)
         body = protocol.encode_body({**message, "id": request_id}, self.wire)
         reconnected = False
@@ -253,6 +283,7 @@ class N0Client:
             if reply is not None:
                 roundtrip_ms = (time.perf_counter() - sent_at) * 1e3
                 decoded, decode_ms = reply
+                self._answered = True
                 return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt, reconnected)
             # No reply in time: the socket may hold a half-delivered request or a late answer.
             # Throw it away and start clean; the session lives on because it is named by string.
@@ -266,6 +297,22 @@ class N0Client:
                 logger.warning("%s: no reply from %s within %.3g s, reconnecting (retry %d of %d)",
                                cmd, self.address, self.timeout_s, attempt, self.retries)
         raise Timeout(cmd, self.retries + 1, self.timeout_s, self.address)
+
+    def _first_contact(self, cmd: str) -> None:
+        """Ping once with the short connect timeout; raise `Unreachable` when nothing answers."""
+        if self._socket is None:
+            self._socket = self._open_socket()
+        request_id = next(self._ids)
+        body = protocol.encode_body({**protocol.ping_request(), "id": request_id}, "msgpack")
+        # Never slower than the whole reconnect budget would have been.
+        wait_s = min(self.connect_timeout_s, (self.retries + 1) * self.timeout_s)
+        deadline = time.monotonic() + wait_s
+        if self._send_frames(self._socket, body, deadline) and \
+                self._await_reply(cmd, self._socket, request_id, deadline) is not None:
+            self._answered = True
+            return
+        self._drop_socket()
+        raise Unreachable(cmd, self.address, wait_s)
 
     def _await_reply(self, cmd: str, sock: zmq.Socket, request_id: int,
                      deadline: float) -> tuple[dict[str, Any], float] | None:

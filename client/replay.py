@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from client.cli import HelpFormatter, fail
 from client.n0_client import N0Client, N0ClientError
 from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
 from kinematics.relative import to_absolute
@@ -171,12 +172,12 @@ def _inspection_record(session: str, result: Any, frame: dict, diffs: dict[str, 
 def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | None = None,
            robot: str | None = None, prompt: str | None = None, timeout_s: float = 30.0,
            probe: bool = False, seed: int | None = None, rerun: str | None = None,
-           progress: bool = True, curve: tuple[Any, bytes] | None = None) -> dict[str, Any]:
+           progress: bool | None = None, curve: tuple[Any, bytes] | None = None) -> dict[str, Any]:
     """Replay episodes of a dataset against `server`; returns the JSON-ready report.
 
+    progress: a bar on stderr (None: on a terminal only).
     curve: (client keys, server public key) for a CURVE server, as N0Client takes them."""
-    from tqdm import tqdm
-
+    from client.cli import progress as bar
     from client.dataset import open_dataset
 
     dataset = open_dataset(dataset_root)
@@ -200,7 +201,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
         if not_sent:
             log.info("not sent (the served model does not take them): %s", ", ".join(not_sent))
-        for index in tqdm(chosen, desc="episodes", unit="ep", disable=not progress):
+        for index in bar(chosen, "episodes", progress, unit="ep"):
             reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
                                           robot=robot, prompt=prompt, probe=probe, seed=seed,
                                           inspector=inspector, accepted=accepted))
@@ -236,7 +237,11 @@ def _episode_list(text: str) -> list[int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="n0-replay", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="n0-replay", description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
+        epilog="exit status: 0 every episode replayed; 1 some request got a protocol error (listed); 2 the "
+               "arguments, the dataset or the server are unusable (e.g. nothing answers at --server: "
+               "reported within a few seconds), one line on stderr")
     parser.add_argument("dataset", help="LeRobot dataset root (v3.0 or v2.1)")
     parser.add_argument("--server", default="tcp://127.0.0.1:5556", help="n0-serve address")
     parser.add_argument("--episodes", type=_episode_list, default=None, help="e.g. '0,2,5-7' (default: all)")
@@ -251,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="this client's NAME.key_secret (from n0-keys) for a CURVE server")
     parser.add_argument("--server-key", type=Path, default=None, help="the server's public NAME.key")
     parser.add_argument("--report", type=Path, default=None, help="write the JSON report here")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (it is shown when stderr is a terminal)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if bool(args.curve_secret_key) != bool(args.server_key):
@@ -264,10 +270,9 @@ def main(argv: list[str] | None = None) -> int:
             curve = (load_keys(args.curve_secret_key, need_secret=True), load_keys(args.server_key).public)
         report = replay(args.dataset, args.server, episodes=args.episodes, robot=args.robot,
                         prompt=args.prompt, timeout_s=args.timeout_s, probe=args.probe, seed=args.seed,
-                        rerun=args.rerun, progress=not args.no_progress, curve=curve)
+                        rerun=args.rerun, progress=False if args.no_progress else None, curve=curve)
     except (ValueError, FileNotFoundError, N0ClientError) as exc:
-        print(f"n0-replay: {exc}", file=sys.stderr)
-        return 2
+        fail(parser.prog, str(exc))
     text = json.dumps(report, indent=2)
     if args.report:
         args.report.write_text(text + "\n")

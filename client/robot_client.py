@@ -287,11 +287,31 @@ class PlatformClient:
                             ik_pos_err=tuple(pos_errs), ik_rot_err=tuple(rot_errs),
                             plan_ms=(time.perf_counter() - started) * 1e3)
 
-    def request_chunk(self, observation: Observation, prompt: str | None = None) -> PlannedChunk:
-        """Ask for, check and load the next chunk. Refused while the current chunk has steps left."""
-        self.executor.check_request_allowed()
+    def measure_latency(self, observation: Observation, predicts: int = 3) -> float:
+        """The slowest of `predicts` predict calls (seconds, request to checked reply) for this
+        observation, on a throwaway session of the same server: this client's session, its tactile
+        baselines and the executor are untouched. The first calls of a fresh server are its slowest
+        (lazy initialization), so this also warms the server up before an episode."""
+        if predicts < 1:
+            raise ValueError(f"predicts: expected at least 1, got {predicts}")
         self._check_observation(observation)
-        check_observation_age(observation.captured_at, self.clock(), self.limits.max_observation_age_s)
+        images, tactile, state = self._request_views(observation)
+        slowest = 0.0
+        with self._require_client().companion() as probe:
+            probe.reset(robot=self.platform.robot_schema,
+                        tactile_views=list(self.platform.tactile_views) if self.send_tactile else None)
+            for _ in range(predicts):
+                started = time.perf_counter()
+                probe.predict(images, tactile, state.astype(np.float32))
+                slowest = max(slowest, time.perf_counter() - started)
+        return slowest
+
+    def set_max_observation_age(self, seconds: float) -> None:
+        """Change the observation-age limit (e.g. to fit a slow model's measured latency)."""
+        self.limits = dataclasses.replace(self.limits, max_observation_age_s=float(seconds))
+
+    def _request_views(self, observation: Observation) -> tuple[dict, dict, np.ndarray]:
+        """The cameras, tactile views and state sent for this observation, checked against the platform."""
         state = self.state(observation)
         missing = [c for c in self.platform.cameras if c not in observation.images]
         if missing:
@@ -305,6 +325,14 @@ class PlatformClient:
         # (no contact), the deployment rule for a sensor that drops out.
         tactile = dict(observation.tactile) if self.send_tactile else {}
         images = {c: observation.images[c] for c in self.platform.cameras}
+        return images, tactile, state
+
+    def request_chunk(self, observation: Observation, prompt: str | None = None) -> PlannedChunk:
+        """Ask for, check and load the next chunk. Refused while the current chunk has steps left."""
+        self.executor.check_request_allowed()
+        self._check_observation(observation)
+        check_observation_age(observation.captured_at, self.clock(), self.limits.max_observation_age_s)
+        images, tactile, state = self._request_views(observation)
         result = self._require_client().predict(images, tactile, state.astype(np.float32), prompt=prompt)
         self.last_result = result
         if result.baseline_recaptured:

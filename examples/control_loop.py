@@ -12,6 +12,13 @@ its gripper channel is unbounded, which the safety layer rightly refuses. Agains
 this example therefore shrinks the motion (`--action-scale`, default 0.002 for `tiny`) and
 widens the accepted gripper range; both are printed. Against a trained checkpoint neither is
 applied (scale 1.0).
+
+Before the episode the loop measures the served model's latency with a few warm-up predicts on a
+throwaway session. Where the platform's observation-age limit (0.5 s) is shorter than that latency
+allows (a CPU server, a loaded GPU), the limit is raised to fit it, and both are printed; a chunk
+computed from readings older than the limit is still refused, with the reason.
+
+Exit status: 0 done, 2 a safety stop (the reason is printed), 3 the server is unreachable or failed.
 """
 
 from __future__ import annotations
@@ -35,6 +42,12 @@ UNTRAINED_ACTION_SCALE = 0.002
 UNTRAINED_GRIPPER_RANGE = (-6.0, 6.0)
 
 
+def observation_age_limit(platform_limit_s: float, latency_s: float) -> float:
+    """The platform's limit, or room for twice the measured latency plus 0.1 s for IK and the
+    loop (a slower call than any warm-up one must still pass), whichever is more."""
+    return max(platform_limit_s, round(2.0 * latency_s + 0.1, 2))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="shrink chunk-relative motion (default: 1.0, or 0.002 for an untrained preset)")
     parser.add_argument("--max-observation-age", type=float, default=None,
                         help="refuse chunks computed from observations older than this, in seconds "
-                             "(default: the platform's, 0.5)")
+                             "(default: the platform's, 0.5 s, or what the served model's measured "
+                             "latency needs where that is more)")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds per request attempt")
     parser.add_argument("--retries", type=int, default=3, help="re-sends on a fresh socket after a timeout")
     parser.add_argument("--realtime", action="store_true",
@@ -87,6 +101,16 @@ def main(argv: list[str] | None = None) -> int:
         robot = SimRobot(platform)
         start = [p[:3, 3] for p in robot.ee_poses()]
         policy = PlatformClient(platform, client)
+        latency = policy.measure_latency(robot.observe())
+        if args.max_observation_age is None:
+            limit = observation_age_limit(platform.max_observation_age_s, latency)
+            if limit > platform.max_observation_age_s:
+                policy.set_max_observation_age(limit)
+                print(f"observation age limit {limit:.2f} s: the served model's measured latency is "
+                      f"{latency * 1e3:.0f} ms (slowest of 3 warm-up predicts), too slow for the platform's "
+                      f"{platform.max_observation_age_s:.2f} s")
+        print(f"predict latency {latency * 1e3:.0f} ms; observation age limit "
+              f"{policy.limits.max_observation_age_s:.2f} s")
         policy.start_episode(args.prompt)  # grippers open, no contact: the baseline is captured next
         period = platform.control_period_s
         next_tick = time.monotonic()
@@ -110,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
                     time.sleep(max(0.0, next_tick - time.monotonic()))
         except SafetyViolation as exc:
             print(f"safety stop ({exc.kind}): {exc}", file=sys.stderr)
+            if exc.kind == "stale_observation":
+                print(f"  the warm-up predicts took up to {latency * 1e3:.0f} ms; the server got slower "
+                      "since (load, other robots): --max-observation-age raises the limit", file=sys.stderr)
             return 2
         except N0ClientError as exc:
             print(f"server unavailable: {exc}", file=sys.stderr)

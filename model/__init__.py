@@ -12,16 +12,28 @@ config.py (presets, config.json), preprocess.py (images, prompts, normalization)
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-
-from model.checkpoint import CheckpointError, build_model, load_model, save_model
 from model.config import PRESETS, ModelConfig, preset
-from model.n0vtla import N0VTLA, Prefix
+
+if TYPE_CHECKING:
+    import torch
+
+    from model.checkpoint import CheckpointError
+    from model.n0vtla import N0VTLA, Prefix
 
 __all__ = ["N0VTLA", "PRESETS", "CheckpointError", "ModelConfig", "Prefix", "load", "save"]
+
+# torch is imported on first use, so that `model.config` (and a CLI's --help) loads without it.
+_LAZY = {"N0VTLA": "model.n0vtla", "Prefix": "model.n0vtla", "CheckpointError": "model.checkpoint"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'model' has no attribute {name!r}")
 
 
 def load(checkpoint_dir_or_preset: str | Path, device: str = "cpu", dtype: torch.dtype | str | None = None,
@@ -31,6 +43,8 @@ def load(checkpoint_dir_or_preset: str | Path, device: str = "cpu", dtype: torch
     dtype None means bf16 on CUDA and fp32 elsewhere. The module comes back in eval mode with
     `.config`, `.deploy` and `.checkpoint_dir` (None for presets) set.
     """
+    from model.checkpoint import build_model, load_model
+
     name = str(checkpoint_dir_or_preset)
     if isinstance(checkpoint_dir_or_preset, str) and name in PRESETS:
         return build_model(preset(name), device=device, dtype=dtype, seed=seed)
@@ -43,4 +57,6 @@ def load(checkpoint_dir_or_preset: str | Path, device: str = "cpu", dtype: torch
 def save(model: N0VTLA, directory: str | Path, tokenizer_path: str | Path | None = None,
          norm_stats: dict[str, Any] | None = None) -> None:
     """Write a checkpoint directory that `load` reads back (openpi / LeRobot key layout)."""
+    from model.checkpoint import save_model
+
     save_model(model, directory, tokenizer_path=tokenizer_path, norm_stats=norm_stats)

@@ -39,11 +39,7 @@ from client.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
 from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
-
-RECON_MODES = ("magnitude", "signed")
-# What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
-# (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
-TARGETS = ("executed", "recorded")
+from model.train_cli import RECON_MODES, TARGETS
 
 
 # ------------------------------------------------------------------------------ frame cache
@@ -360,7 +356,8 @@ class TrainingData(torch.utils.data.Dataset):
         """Decode every episode that the cache lacks (call on one process first under DDP)."""
         todo = [(ep.index, missing) for ep in self.episodes
                 if (missing := [s for s in self.streams if not self.cache.has(ep.index, [s])])]
-        for index, streams in tqdm(todo, desc="decoding episodes", disable=not progress or not todo):
+        hidden = True if not progress or not todo else None  # None: shown on a terminal only
+        for index, streams in tqdm(todo, desc="decoding episodes", disable=hidden):
             self.cache.decode(index, streams)  # only the streams this episode lacks
 
     def __len__(self) -> int:

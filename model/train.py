@@ -40,13 +40,13 @@ import model as n0
 from client.dataset import DatasetError, LeRobotDataset, open_dataset
 from model.checkpoint import SafetensorsFile, build_model
 from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
-from model.data import TARGETS, TrainingData, compute_norm_stats, split_episodes
+from model.data import TrainingData, compute_norm_stats, split_episodes
 from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA, Prefix
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
+from model.train_cli import STAGES, TrainConfig
 
-STAGES = ("1", "2", "3", "free")
 LOG_FILE = "train_log.jsonl"
 
 # Parameter-name prefixes that train in each stage; the DINOv2 backbone is never among them.
@@ -354,48 +354,6 @@ def stage1_retrieval(model: N0VTLA, data: TrainingData, pool_size: int = 32, bat
 
 
 # ===================================================================================== loop
-@dataclass
-class TrainConfig:
-    data: str | list[str]  # one dataset root, or several trained on together
-    out: str
-    stage: str = "3"
-    init: str | ModelConfig = "tiny"  # preset, checkpoint dir, or a ModelConfig (random init)
-    steps: int = 1000
-    batch_size: int = 8
-    lr: float = 2.5e-5  # openpi's fine-tuning peak; from-scratch small models want ~3e-4
-    min_lr_ratio: float = 0.1  # cosine decays to lr * min_lr_ratio
-    warmup: int = 100
-    weight_decay: float = 1e-10  # openpi
-    betas: tuple[float, float] = (0.9, 0.95)
-    grad_clip: float = 1.0
-    tactile: bool = True
-    tactile_backbone: str | None = None
-    robot: str | None = None
-    convention: str | None = None  # None: the init checkpoint's, else world_delta
-    future_offset: int | None = None  # None: the action horizon (paper H = 50)
-    temperature: float = 0.07
-    lambda_rec: float = 0.5
-    recon_mode: str = "magnitude"
-    holdout: float = 0.0
-    cache_dir: str | None = None
-    workers: int = 0
-    log_every: int = 10
-    save_every: int = 0
-    bf16: str = "auto"  # auto = on CUDA
-    device: str = "auto"
-    seed: int = 0
-    max_stats_frames: int | None = 200_000
-    eval_retrieval: bool = False
-    pool_size: int = 32
-    # Frames where the demonstrator planned a chunk (recorded `action.chunk`) appear this many times
-    # per epoch. A policy served with full-chunk execution is only ever asked at such frames; between
-    # them a chunk target also holds the next plan's start, decided on what is seen only later.
-    chunk_weight: int = 1
-    # "executed": a frame's target is the H actions executed after it; "recorded": the chunk recorded
-    # on it (action.chunk), trained on the frames that carry one. See model.data.TARGETS.
-    target: str = "executed"
-
-
 def lr_at(step: int, cfg: TrainConfig) -> float:
     """Linear warmup to cfg.lr, then cosine decay to cfg.lr * min_lr_ratio at cfg.steps."""
     if step < cfg.warmup:
@@ -556,7 +514,8 @@ def train(cfg: TrainConfig) -> Path:
         print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {frames} frames{weighting} "
               f"({sum(len(part.episodes) for part in parts)} episodes of {len(parts)} dataset(s)), robot "
               f"{robot!r}, convention {convention}, device {device}{' bf16' if bf16 else ''}, world {world}")
-    bar = tqdm(total=cfg.steps, disable=not main, desc=f"stage {cfg.stage}")
+    # Rank 0 only, and there on a terminal only (disable=None).
+    bar = tqdm(total=cfg.steps, disable=True if not main else None, desc=f"stage {cfg.stage}")
     batches = _batches(loader, sampler)
     window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
     for step in range(cfg.steps):
@@ -603,53 +562,8 @@ def train(cfg: TrainConfig) -> Path:
 
 
 # ===================================================================================== CLI
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="n0-train",
-                                description="Train N0-VTLA (three-stage recipe or free-latent).")
-    p.add_argument("--data", required=True, action="append",
-                   help="LeRobot dataset root (v3.0 or v2.1); repeat to train on several together "
-                        "(statistics of their union; --holdout applies to each)")
-    p.add_argument("--out", required=True, help="output checkpoint directory")
-    p.add_argument("--stage", choices=STAGES, default="3")
-    p.add_argument("--init", default="tiny",
-                   help=f"preset {sorted(PRESETS)}, config JSON (random init) or checkpoint directory")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=8, help="per process")
-    p.add_argument("--lr", type=float, default=2.5e-5)
-    p.add_argument("--min-lr-ratio", type=float, default=0.1)
-    p.add_argument("--warmup", type=int, default=100)
-    p.add_argument("--weight-decay", type=float, default=1e-10)
-    p.add_argument("--grad-clip", type=float, default=1.0)
-    p.add_argument("--tactile", choices=("on", "off"), default="on")
-    p.add_argument("--tactile-backbone", default=None, help="DINOv2 safetensors for a fresh tactile pathway")
-    p.add_argument("--robot", default=None, help="asset id for the stats (default: info.json robot_type)")
-    p.add_argument("--convention", choices=("world_delta", "body"), default=None)
-    p.add_argument("--future-offset", type=int, default=None, help="z* horizon (default: action horizon)")
-    p.add_argument("--temperature", type=float, default=0.07)
-    p.add_argument("--lambda-rec", type=float, default=0.5)
-    p.add_argument("--recon", choices=("magnitude", "signed"), default="magnitude")
-    p.add_argument("--holdout", type=float, default=0.0, help="fraction of episodes held out (evaluation)")
-    p.add_argument("--cache-dir", default=None, help="decoded-frame cache (default: in memory)")
-    p.add_argument("--workers", type=int, default=0)
-    p.add_argument("--log-every", type=int, default=10)
-    p.add_argument("--save-every", type=int, default=0)
-    p.add_argument("--bf16", choices=("auto", "on", "off"), default="auto")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-stats-frames", type=int, default=200_000)
-    p.add_argument("--stats-only", action="store_true", help="write assets/<robot>/norm_stats.json and exit")
-    p.add_argument("--eval-retrieval", action="store_true",
-                   help="after training, Stage-1 retrieval top-1 on the held-out episodes")
-    p.add_argument("--pool-size", type=int, default=32)
-    p.add_argument("--chunk-weight", type=int, default=1,
-                   help="repeat the frames carrying a recorded action.chunk this many times per epoch")
-    p.add_argument("--target", choices=TARGETS, default="executed",
-                   help="action target: the actions executed after each frame (default), or the chunk "
-                        "recorded on it (action.chunk; only frames carrying one are trained on)")
-    return p
-
-
-def _stats_only(args: argparse.Namespace) -> Path:
+def write_stats_cli(args: argparse.Namespace) -> Path:
+    """n0-stats and n0-train --stats-only (parsed by model.train_cli)."""
     horizon = args.horizon if getattr(args, "horizon", None) else None
     convention = args.convention
     if horizon is None or convention is None:
@@ -672,42 +586,7 @@ def _stats_only(args: argparse.Namespace) -> Path:
     return path
 
 
-def main(argv: list[str] | None = None) -> None:
-    args = _parser().parse_args(argv)
-    if args.stats_only:
-        _stats_only(args)
-        return
-    cfg = TrainConfig(
-        data=args.data[0] if len(args.data) == 1 else args.data, out=args.out, stage=args.stage,
-        init=args.init, steps=args.steps,
-        batch_size=args.batch_size, lr=args.lr, min_lr_ratio=args.min_lr_ratio, warmup=args.warmup,
-        weight_decay=args.weight_decay, grad_clip=args.grad_clip, tactile=args.tactile == "on",
-        tactile_backbone=args.tactile_backbone, robot=args.robot, convention=args.convention,
-        future_offset=args.future_offset, temperature=args.temperature, lambda_rec=args.lambda_rec,
-        recon_mode=args.recon, holdout=args.holdout, cache_dir=args.cache_dir, workers=args.workers,
-        log_every=args.log_every, save_every=args.save_every, bf16=args.bf16, device=args.device,
-        seed=args.seed, max_stats_frames=args.max_stats_frames, eval_retrieval=args.eval_retrieval,
-        pool_size=args.pool_size, chunk_weight=args.chunk_weight, target=args.target)
-    train(cfg)
+if __name__ == "__main__":  # torchrun --nproc_per_node=N -m model.train ...
+    from model.train_cli import main
 
-
-def stats_main(argv: list[str] | None = None) -> None:
-    """n0-stats: chunk-relative normalization statistics only."""
-    p = argparse.ArgumentParser(prog="n0-stats", description="Write assets/<robot>/norm_stats.json "
-                                "(chunk-relative actions and state) for a LeRobot dataset.")
-    p.add_argument("--data", required=True, action="append",
-                   help="LeRobot dataset root; repeat for the statistics of several together")
-    p.add_argument("--out", required=True, help="checkpoint directory the assets/ folder goes into")
-    p.add_argument("--init", default="tiny", help="preset or checkpoint: horizon and convention default")
-    p.add_argument("--horizon", type=int, default=None)
-    p.add_argument("--convention", choices=("world_delta", "body"), default=None)
-    p.add_argument("--robot", default=None)
-    p.add_argument("--holdout", type=float, default=0.0)
-    p.add_argument("--max-stats-frames", type=int, default=200_000)
-    p.add_argument("--target", choices=TARGETS, default="executed",
-                   help="statistics of the executed actions (default) or of the recorded chunks")
-    _stats_only(p.parse_args(argv))
-
-
-if __name__ == "__main__":
     main()

@@ -8,10 +8,12 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import zmq
 
+from client.cli import fail, require_server_extra
 from client.protocol import PROBE_MODES
 
 log = logging.getLogger("n0.serve")
@@ -19,7 +21,8 @@ log = logging.getLogger("n0.serve")
 EPILOG = """\
 protocol: docs/protocol.md (msgpack over ZeroMQ; DEALER or REQ clients).
 Binding a non-loopback interface (e.g. --bind tcp://0.0.0.0:5556) exposes the server to the
-network: there is no authentication, so do it only on a trusted network.
+network: without CURVE (--curve-secret-key with --authorized-keys, keys from n0-keys) any peer that
+reaches the port is served, so do that only on a trusted network (docs/security.md).
 SIGINT / SIGTERM: the running batch finishes, queued requests are answered not_ready, exit 0.
 """
 
@@ -120,13 +123,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--curve-secret-key and --authorized-keys go together")
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
+    require_server_extra(parser.prog)
     # Imported after parsing so that --help answers without loading torch.
     from server.policy import Policy
     from server.transport import Server, ServerConfig
 
+    if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
+        fail(parser.prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder "
+                          f"with config.json and model.safetensors; see docs/model.md)")
     source = args.checkpoint or args.preset or default_source()
-    log.info("loading %s on %s (%s)", source, args.device, args.dtype)
-    policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed)
+    log.info("loading %s (device %s, dtype %s)", source, args.device, args.dtype)
+    try:
+        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed)
+    except (ValueError, OSError) as exc:  # CheckpointError is a ValueError; both carry the reason
+        fail(parser.prog, f"cannot load {source}: {exc}")
+    log.info("serving %s on %s in %s", policy.name, policy.device, str(policy.dtype).removeprefix("torch."))
     config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
                           session_ttl_s=args.session_ttl_s, max_sessions=args.max_sessions,
                           max_message_mb=args.max_message_mb, max_queue=args.max_queue, seed=args.seed,
@@ -154,8 +165,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         on_close=inspector.close_session if inspector is not None else None,
                         before_bind=before_bind)
     except zmq.ZMQError as exc:
-        log.error("cannot bind %s: %s", args.bind, exc)
-        return 2
+        fail(parser.prog, f"cannot bind {args.bind}: {exc}")
+    except (OSError, ValueError) as exc:  # e.g. a CURVE key file that is missing or malformed
+        fail(parser.prog, str(exc))
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("received %s", signal.Signals(signum).name)

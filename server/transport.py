@@ -111,9 +111,13 @@ class ServerStats:
         with self._lock:
             elapsed = max(time.monotonic() - self.window_start, 1e-9)
             lat = np.asarray(self.window_latency, dtype=np.float64)
-            p50, p99 = (np.percentile(lat, [50, 99]) if lat.size else (float("nan"),) * 2)
-            text = (f"{self.window_requests / elapsed:.1f} requests/s, predict latency p50 {p50:.1f} ms "
-                    f"p99 {p99:.1f} ms over {lat.size}, errors {dict(self.window_errors)}, "
+            if lat.size:
+                p50, p99 = np.percentile(lat, [50, 99])
+                latency = f"predict latency p50 {p50:.1f} ms p99 {p99:.1f} ms over {lat.size}"
+            else:
+                latency = "no predicts"
+            text = (f"{self.window_requests / elapsed:.1f} requests/s, {latency}, "
+                    f"errors {dict(self.window_errors)}, "
                     f"sessions {sessions}, queued {queued}, "
                     f"batch sizes {dict(sorted(self.batch_sizes.items()))}")
             self._reset_window()

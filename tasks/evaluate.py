@@ -19,27 +19,32 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from client.local_server import start_server
+from client.cli import HelpFormatter, fail
+from client.local_server import ServerStartError, start_server
+from client.n0_client import N0ClientError
 from tasks.grasp import closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
 def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
-             squeeze: int = 0) -> dict[str, Any]:
+             squeeze: int = 0, progress: bool | None = None) -> dict[str, Any]:
+    """The report of `main`; `progress`: bars on stderr (None: on a terminal only)."""
     report: dict[str, Any] = {"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}}
     for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
-        report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch)
+        report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch, progress=progress)
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
-            result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s)
+            result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s, progress=progress)
             if squeeze:
-                result["squeeze"] = squeeze_eval(server.address, squeeze, seed, timeout_s=timeout_s)
+                result["squeeze"] = squeeze_eval(server.address, squeeze, seed, timeout_s=timeout_s,
+                                                 progress=progress)
             report["policies"][checkpoint] = result
             server.stop()
     return report
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tasks.evaluate", description=__doc__.split("\n\n")[0],
+                                     formatter_class=HelpFormatter)
     parser.add_argument("--checkpoint", action="append", default=[], help="checkpoint directory (repeatable)")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=1000, help="first scene seed")
@@ -47,8 +52,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--squeeze", type=int, default=0, metavar="N",
                         help="also the squeeze each checkpoint picks at the expert's probe, on the "
                              "first N scenes (squeeze_eval)")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bars (they are shown when stderr is a terminal)")
     args = parser.parse_args(argv)
-    report = evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze)
+    for checkpoint in args.checkpoint:
+        if not Path(checkpoint).is_dir():
+            fail(parser.prog, f"--checkpoint {checkpoint}: no such directory")
+    try:
+        report = evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze,
+                          progress=False if args.no_progress else None)
+    except (ServerStartError, N0ClientError) as exc:  # e.g. a checkpoint that does not load
+        fail(parser.prog, str(exc))
     for name, result in report["policies"].items():
         print(f"{name}: success {result['success_rate']:.1%} over {args.episodes} episodes "
               f"(seeds {args.seed}..{args.seed + args.episodes - 1})")

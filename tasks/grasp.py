@@ -886,10 +886,14 @@ def run_scripted_episode(seed: int, config: GraspConfig | None = None, use_touch
 
 
 def evaluate_scripted(episodes: int, seed: int, config: GraspConfig | None = None,
-                      use_touch: bool = True) -> dict[str, Any]:
+                      use_touch: bool = True, progress: bool | None = None) -> dict[str, Any]:
     """Success rate of the scripted expert (``use_touch``) or the vision-only baseline over seeds
-    ``seed .. seed + episodes - 1``."""
-    outcomes = [run_scripted_episode(seed + i, config, use_touch) for i in range(episodes)]
+    ``seed .. seed + episodes - 1``. ``progress``: a bar on stderr (None: on a terminal only)."""
+    from client.cli import progress as bar
+
+    name = "scripted expert" if use_touch else "vision-only baseline"
+    outcomes = [run_scripted_episode(seed + i, config, use_touch)
+                for i in bar(range(episodes), name, progress, unit="ep")]
     successes = sum(o["success"] for o in outcomes)
     return {
         "controller": "scripted_expert" if use_touch else "vision_only",
@@ -945,7 +949,8 @@ class ServedPolicy:
 
 def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
                      prompt: str = DEFAULT_PROMPT, robot: str | None = None,
-                     timeout_s: float = 30.0, probe: bool = True) -> dict[str, Any]:
+                     timeout_s: float = 30.0, probe: bool = True,
+                     progress: bool | None = None) -> dict[str, Any]:
     """Drive ``episodes`` episodes (seeds ``seed ..``) through the policy served at ``server_address``.
 
     Per episode: reset the env and the server session; at every chunk boundary send the observation,
@@ -957,7 +962,10 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
     ``probe`` (for a model with a tactile pathway): every predict also asks for the touch-removed
     counterfactual, and the report splits its latent and action divergences by whether the pads
     were in contact when the observation was taken (``probe`` in the result).
+
+    ``progress``: a bar on stderr (None: on a terminal only).
     """
+    from client.cli import progress as bar
     from client.executor import ChunkExecutor
     from client.n0_client import N0Client
 
@@ -972,7 +980,7 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
         probing = probe and policy.has_touch
         divergences: dict[str, dict[str, list[float]]] = {
             where: {"latent": [], "action": []} for where in ("contact", "free")}
-        for episode in range(episodes):
+        for episode in bar(range(episodes), f"closed loop ({policy.info.get('model')})", progress, unit="ep"):
             env = GraspTask(seed + episode, cfg)
             obs = env.reset()
             policy.reset()
@@ -1016,14 +1024,16 @@ def closed_loop_eval(server_address: str, episodes: int, seed: int, *, config: G
 
 
 def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: GraspConfig | None = None,
-                 prompt: str = DEFAULT_PROMPT, timeout_s: float = 30.0) -> dict[str, Any]:
+                 prompt: str = DEFAULT_PROMPT, timeout_s: float = 30.0,
+                 progress: bool | None = None) -> dict[str, Any]:
     """The squeeze a served policy picks where the expert's probe leaves the gripper, without the
     errors of its own approach: the scripted expert drives each scene (seeds ``seed ..``), whole
     chunks at a time, to the first chunk boundary with the pads holding the ball; the policy, whose
     session saw the episode's first frame (its tactile baseline), then plans one chunk from there
     (fixed noise per seed). Per scene: the force the chunk's firmest gripper command would give on
     this ball (``GraspTask.squeeze_force``), the same for the expert's own next plan, and whether the
-    policy's lies in the slip..crush window."""
+    policy's lies in the slip..crush window. ``progress``: a bar on stderr (None: on a terminal only)."""
+    from client.cli import progress as bar
     from client.n0_client import N0Client
 
     if episodes < 1:
@@ -1034,7 +1044,7 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
     with N0Client(server_address, timeout_s=timeout_s) as client:
         policy = ServedPolicy(client, prompt)
         shape = (policy.horizon, int(policy.info["action_dim"]))
-        for episode in range(episodes):
+        for episode in bar(range(episodes), "squeeze at the probe", progress, unit="ep"):
             env, expert = GraspTask(seed + episode, cfg), ScriptedExpert(seed + episode, cfg)
             obs = env.reset()
             policy.reset()

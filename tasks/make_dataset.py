@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
@@ -31,6 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from client.cli import fail
+from client.local_server import ServerStartError
+from client.n0_client import N0ClientError
 from kinematics.relative import to_relative
 from tasks.grasp import (
     CAMERAS,
@@ -136,11 +138,14 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
 
 
 def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | None = None,
-                  prompt: str = DEFAULT_PROMPT, progress: bool = False,
+                  prompt: str = DEFAULT_PROMPT, progress: bool | None = None,
                   chunks: str = "every-frame", policy: ServedPolicy | None = None,
                   expert_chunks: float = 0.0) -> dict[str, Any]:
     """Record one episode per seed (the expert's, or with ``policy`` the policy's, relabelled) into a
-    new dataset at ``root``; returns a summary."""
+    new dataset at ``root``; returns a summary. ``progress``: a bar on stderr (None: on a terminal
+    only)."""
+    from client.cli import progress as bar
+
     root = Path(root)
     if (root / "meta" / "info.json").exists():
         raise FileExistsError(f"{root}: a dataset is already there; choose a new output directory")
@@ -148,11 +153,11 @@ def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | 
     started = time.perf_counter()
     outcomes = []
     with open_recorder(root, config) as recorder:
-        for i, seed in enumerate(seeds):
+        episodes = bar(seeds, root.name, progress, unit="ep")
+        for seed in episodes:
             outcomes.append(record_episode(recorder, seed, config, prompt, chunks, policy, expert_chunks))
-            if progress:
-                print(f"  {root.name}: episode {i + 1}/{len(seeds)} (seed {seed}) "
-                      f"{'success' if outcomes[-1]['success'] else 'failure'}", file=sys.stderr, flush=True)
+            if hasattr(episodes, "set_postfix"):
+                episodes.set_postfix(success=f"{sum(o['success'] for o in outcomes)}/{len(outcomes)}")
     successes = sum(o["success"] for o in outcomes)
     return {
         "root": str(root),
@@ -212,7 +217,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--expert-chunks", type=float, default=0.0, metavar="P",
                         help="with --policy: the probability that a chunk boundary runs the expert's "
                              "plan instead of the policy's (default 0)")
-    parser.add_argument("--progress", action="store_true", help="print one line per episode to stderr")
+    shown = parser.add_mutually_exclusive_group()
+    shown.add_argument("--progress", dest="progress", action="store_const", const=True, default=None,
+                       help="a progress bar per split on stderr even when it is not a terminal "
+                            "(default: only on a terminal)")
+    shown.add_argument("--no-progress", dest="progress", action="store_const", const=False,
+                       help="no progress bars")
     args = parser.parse_args(argv)
     if args.policy is None and args.expert_chunks:
         parser.error("--expert-chunks: only with --policy")
@@ -238,6 +248,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         if (args.out / name / "meta" / "info.json").exists():
             parser.error(f"{args.out / name}: a dataset is already there; choose a new OUT")
     args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        summary = record_splits(args, splits, config)
+    except (FileNotFoundError, FileExistsError, N0ClientError, ServerStartError) as exc:
+        fail(parser.prog, str(exc))
+    description = dict(task_description(config))
+    description["prompt"] = args.prompt
+    description["chunk_convention"] = CHUNK_CONVENTION
+    description["chunks"] = args.chunks
+    (args.out / "task.json").write_text(json.dumps({**description, **summary}, indent=2))
+    print(f"total: {summary['wall_s']:.1f} s; task description in {args.out / 'task.json'}")
+    return 0
+
+
+def record_splits(args: argparse.Namespace, splits: dict[str, list[int]],
+                  config: GraspConfig) -> dict[str, Any]:
+    """Record every split (the expert's episodes, or the served policy's); returns the summary."""
     summary: dict[str, Any] = {"splits": {}}
     started = time.perf_counter()
     with contextlib.ExitStack() as stack:
@@ -250,13 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"success {result['successes']}/{result['episodes']} ({result['success_rate']:.0%}), "
                   f"seeds {seeds[0]}..{seeds[-1]}, {result['wall_s']:.1f} s -> {result['root']}")
     summary["wall_s"] = round(time.perf_counter() - started, 2)
-    description = dict(task_description(config))
-    description["prompt"] = args.prompt
-    description["chunk_convention"] = CHUNK_CONVENTION
-    description["chunks"] = args.chunks
-    (args.out / "task.json").write_text(json.dumps({**description, **summary}, indent=2))
-    print(f"total: {summary['wall_s']:.1f} s; task description in {args.out / 'task.json'}")
-    return 0
+    return summary
 
 
 if __name__ == "__main__":

@@ -71,7 +71,8 @@ def _ok(request, **fields):
 def test_timeout_against_a_bound_but_silent_socket():
     silent = Router(lambda request, n: [])
     try:
-        client = N0Client(silent.address, timeout_s=0.2, retries=2)
+        # connect_timeout_s=None: the retry mechanics alone (first contact: tests/test_cli.py)
+        client = N0Client(silent.address, timeout_s=0.2, retries=2, connect_timeout_s=None)
         started = time.monotonic()
         with pytest.raises(Timeout, match=r"ping: no reply from tcp://127\.0\.0\.1:\d+ after 3 attempt"):
             client.ping()
@@ -96,7 +97,7 @@ def test_stale_and_mismatched_replies_are_discarded():
 
     router = Router(respond)
     try:
-        with N0Client(router.address, timeout_s=2.0, retries=0) as client:
+        with N0Client(router.address, timeout_s=2.0, retries=0, connect_timeout_s=None) as client:
             assert client.ping()["time"] == 123.0
             assert client.discarded_replies == 2
     finally:
@@ -141,7 +142,7 @@ def test_malformed_replies_raise_protocol_error_naming_the_field():
 
     router = Router(respond)
     try:
-        with N0Client(router.address, timeout_s=2.0, retries=0) as client:
+        with N0Client(router.address, timeout_s=2.0, retries=0, connect_timeout_s=None) as client:
             with pytest.raises(MalformedReply, match="not a valid message"):
                 client.ping()
             image = np.zeros((8, 8, 3), np.uint8)
@@ -257,6 +258,7 @@ def _loop_platform():
     return base.replace(arms=(arm,), action_scale=0.002, max_observation_age_s=2.0)
 
 
+@pytest.mark.slow
 def test_server_killed_and_restarted_mid_episode():
     first = start_server("--preset", "tiny")
     restarted = []

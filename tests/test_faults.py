@@ -17,6 +17,8 @@ import zmq
 from client.codec import packb, unpackb
 from tests.conftest import call, start_server
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 H, D = 50, 32
 
 

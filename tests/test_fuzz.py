@@ -23,6 +23,8 @@ from client.protocol import ERROR_CODES, ModelSpec, ProtocolError, decode_messag
 from tests.conftest import start_server
 from tests.fuzzing import hostile_messages, hostile_values, mutate, valid_predict
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 SPEC = ModelSpec(cameras=("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"),
                  tactile_views=("left_wrist_left", "left_wrist_right", "right_wrist_left",
                                 "right_wrist_right"))

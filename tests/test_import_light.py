@@ -16,6 +16,7 @@ CLIENT_MODULES = [
     "client.platforms",
     "client.robot_client",
     "client.sim",
+    "client.cli",
     "kinematics",
     "kinematics.se3",
     "kinematics.layout",
@@ -48,3 +49,12 @@ def test_client_and_kinematics_import_without_torch():
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert report["loaded"] == CLIENT_MODULES  # the check ran with everything imported
     assert report["heavy"] == [], f"robot-side import pulled in {report['heavy']}"
+
+
+def test_command_lines_parse_without_torch():
+    """The n0-train / n0-stats parsers and the model config load without torch (instant --help)."""
+    probe = ("import sys; import model.train_cli, model.config; "
+             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torch'))")
+    out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.strip() == "[]"

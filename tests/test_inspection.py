@@ -13,6 +13,8 @@ from kinematics.se3 import exp_so3, pose_matrix
 from tests.conftest import call, start_server
 from tests.rrd import read_rrd, recording_ids
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 H = 50
 
 

@@ -8,6 +8,8 @@ import pytest
 
 from tests.conftest import call, start_server
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 H, D = 50, 32
 NOISE = np.random.default_rng(3).standard_normal((H, D)).astype(np.float32)
 

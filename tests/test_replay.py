@@ -17,6 +17,8 @@ from tests.conftest import REPO, start_server
 from tests.rrd import read_rrd
 from tests.synthetic import write_synthetic_dataset
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 H = 50  # the tiny preset's action horizon
 LENGTH = 120  # -> chunks asked at frames 0, 50, 100
 

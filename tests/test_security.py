@@ -15,6 +15,8 @@ from client.security import generate_keypair, load_keys
 from tests.conftest import REPO, start_server
 from tests.synthetic import write_synthetic_dataset
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 
 def test_n0_keys_writes_a_pair_and_refuses_to_overwrite(tmp_path):
     run = [sys.executable, "-m", "client.security", "robot-1", "--dir", str(tmp_path)]

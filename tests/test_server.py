@@ -471,6 +471,7 @@ def test_sigterm_answers_in_flight_requests_and_exits_zero(server, dealer):
     assert server.proc.wait(30) == 0
 
 
+@pytest.mark.slow
 def test_curve_server_serves_only_authorized_clients(tmp_path):
     allowed = tmp_path / "allowed"
     server_pub, server_secret = generate_keypair(tmp_path, "server")

@@ -224,12 +224,22 @@ def test_batch_rows_are_independent(predictor):
         for i in range(4):
             single = predictor(g[i:i + 1], g_mask[i:i + 1], ctx[i:i + 1], ctx_mask[i:i + 1])
             torch.testing.assert_close(batched[i:i + 1], single, atol=1e-6, rtol=1e-5)
-        # changing row 0 leaves the others alone
+        # Other tactile tokens in row 0 change row 0 and leave the others alone. (A uniform
+        # shift of g would not do: norm_kv's LayerNorm removes it, by design.)
         g2 = g.clone()
-        g2[0] += 1.0
+        g2[0] = torch.randn(g.shape[1:], generator=torch.Generator().manual_seed(7))
         other = predictor(g2, g_mask, ctx, ctx_mask)
     torch.testing.assert_close(other[1:], batched[1:])
-    assert not torch.allclose(other[0], batched[0])
+    assert (other[0] - batched[0]).abs().max() > 1e-2
+
+
+def test_predictor_ignores_a_uniform_shift_of_g(predictor):
+    """norm_kv normalizes each tactile token, so adding a constant to all of its features is a no-op."""
+    g, g_mask, ctx, ctx_mask = predictor_inputs(b=2)
+    with torch.no_grad():
+        base = predictor(g, g_mask, ctx, ctx_mask)
+        shifted = predictor(g + 1.0, g_mask, ctx, ctx_mask)
+    torch.testing.assert_close(shifted, base, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("n_latent, layers", [(10, 2), (3, 1)])

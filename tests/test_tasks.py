@@ -33,6 +33,8 @@ from tasks.make_dataset import main as make_task_data
 from tasks.make_dataset import served_policy, write_dataset
 from tests.conftest import REPO, start_server
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 CONFIG = GraspConfig()
 
 

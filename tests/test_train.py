@@ -26,15 +26,15 @@ from model.train import (
     info_nce,
     is_trainable,
     latent_of,
-    main,
     prefix_of,
     recon_l1,
     retrieval_top1,
     stage1_loss,
     stage1_retrieval,
-    stats_main,
     to_device,
+    train,
 )
+from model.train_cli import TrainConfig, main, stats_main
 from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
 
 H = 8  # action horizon of the test model
@@ -353,6 +353,7 @@ def test_loss_decreases(env, stage, steps, lr, bs):
 
 
 # ------------------------------------------------------------------------------ loop, CLI, checkpoints
+@pytest.mark.slow
 def test_cli_stages_chain_and_checkpoint_serves(env, tmp_path):
     init = tmp_path / "init"
     n0.save(build_model(env.cfg, seed=4), init)
@@ -395,7 +396,8 @@ def test_cli_stages_chain_and_checkpoint_serves(env, tmp_path):
     assert moved and all(is_trainable(k, "2") for k in moved)
 
 
-def test_cli_trains_on_several_datasets_together(env, tmp_path):
+@pytest.mark.slow
+def test_cli_trains_on_several_datasets_together(env, tmp_path, capsys):
     from client.dataset import DatasetError
 
     roots = [write_synthetic_dataset(tmp_path / name, episodes=2, length=24, baseline_s=0.2, seed=seed,
@@ -418,8 +420,14 @@ def test_cli_trains_on_several_datasets_together(env, tmp_path):
         compute_norm_stats(roots, H, episodes=[[0]])
     other = write_synthetic_dataset(tmp_path / "fast", episodes=1, length=24, baseline_s=0.2, fps=15)
     with pytest.raises(DatasetError, match=r"fps 15(\.0)? differs"):
+        train(TrainConfig(data=[str(roots[0]), str(other)], out=str(tmp_path / "bad"), init=str(init),
+                          steps=1))
+    with pytest.raises(SystemExit) as stop:  # the CLI: the same refusal on one line, exit status 2
         main(["--data", str(roots[0]), "--data", str(other), "--out", str(tmp_path / "bad"),
               "--init", str(init), "--steps", "1"])
+    assert stop.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("n0-train: error:") and "fps 15" in last
 
 
 def test_retrieval_top1_logic(env):

@@ -10,6 +10,8 @@ from model.assets import GRASP_CHECKPOINT
 from tasks.make_dataset import write_dataset
 from tests.conftest import call, start_server
 
+pytestmark = pytest.mark.slow  # real server processes or long episodes: not in the quick subset
+
 HELD_OUT_SEED = 5000  # the checkpoint was trained on seeds 0..239 (docs/training.md)
 # Median position error of the replayed chunks: 3.3 mm when the checkpoint was made (seed 0
 # noise; docs/training.md), 2206 mm for the untrained preset.
