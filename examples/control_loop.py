@@ -43,9 +43,10 @@ UNTRAINED_GRIPPER_RANGE = (-6.0, 6.0)
 
 
 def observation_age_limit(platform_limit_s: float, latency_s: float) -> float:
-    """The platform's limit, or room for twice the measured latency plus 0.1 s for IK and the
-    loop (a slower call than any warm-up one must still pass), whichever is more."""
-    return max(platform_limit_s, round(2.0 * latency_s + 0.1, 2))
+    """The platform's limit, or room for three times the measured latency plus 0.25 s for IK and
+    the loop, whichever is more: a call slower than every warm-up one (a CPU shared with other
+    work) must still pass."""
+    return max(platform_limit_s, round(3.0 * latency_s + 0.25, 2))
 
 
 def main(argv: list[str] | None = None) -> int:
