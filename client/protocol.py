@@ -357,7 +357,8 @@ REFERENCE_CAMERA_KEYS = ("observation/image", "observation/wrist_image", "observ
 # name (in this order) to model view i. Canonical model views also travel by their own name.
 REFERENCE_TACTILE_NAMES = ("left", "right", "left_wrist_left", "left_wrist_right", "right_wrist_left",
                            "right_wrist_right")
-_REFERENCE_FIELDS = ("cmd", "id", "session", "state", "prompt")
+# `noise` is this server's addition (reproducible chunks); the reference's own clients never send it.
+_REFERENCE_FIELDS = ("cmd", "id", "session", "state", "prompt", "noise")
 
 
 def is_reference(msg: Mapping[str, Any]) -> bool:
@@ -440,11 +441,21 @@ def _reference_frame(value: Any, key: str) -> Any:
     return value
 
 
-def to_reference_reply(reply: dict[str, Any]) -> dict[str, Any]:
-    """A v1 reply -> what reference clients read: nested-list actions and `infer_time_ms`."""
+def to_reference_reply(reply: dict[str, Any], state: np.ndarray | None = None,
+                       convention: str | None = None) -> dict[str, Any]:
+    """A v1 reply -> what reference clients read: `infer_time_ms` and the actions as nested lists,
+    **absolute** (the reference server runs its output transforms before replying): the
+    checkpoint's `convention` applied to the request's `state` (zero-padded to the container)."""
+    from kinematics.relative import to_absolute
+
     out = dict(reply)
-    if isinstance(out.get("actions"), np.ndarray):
-        out["actions"] = out["actions"].tolist()
+    actions = out.get("actions")
+    if isinstance(actions, np.ndarray):
+        if convention is not None and state is not None:
+            padded = np.zeros(actions.shape[-1], np.float64)
+            padded[: len(state)] = state
+            actions = to_absolute(actions, padded, convention).astype(np.float32)
+        out["actions"] = actions.tolist()
     if "timing" in out:
         out["infer_time_ms"] = out["timing"]["total_ms"]
     return out

@@ -24,7 +24,7 @@ import numpy as np
 from client.cli import HelpFormatter, fail
 from client.n0_client import N0Client, N0ClientError
 from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
-from kinematics.relative import to_absolute
+from kinematics.relative import parse_convention, to_absolute
 from kinematics.se3 import rotation_error
 
 log = logging.getLogger("n0.replay")
@@ -36,9 +36,10 @@ class ChunkErrors:
 
     frame: int
     steps: int  # logged frames the chunk covers (H, fewer at the episode end)
-    pos_err_mm: np.ndarray  # (steps, arms)
-    rot_err_deg: np.ndarray  # (steps, arms)
-    gripper_err: np.ndarray  # (steps, arms)
+    pos_err_mm: np.ndarray  # (steps, arms); empty for a joint-space checkpoint
+    rot_err_deg: np.ndarray  # (steps, arms); empty for a joint-space checkpoint
+    gripper_err: np.ndarray  # (steps, arms), or (steps, gripper dims) in joint space
+    joint_err_deg: np.ndarray | None = None  # joint space: (steps, joint dims)
 
 
 def compare_chunk(predicted_abs: np.ndarray, logged_abs: np.ndarray, num_arms: int,
@@ -55,12 +56,27 @@ def compare_chunk(predicted_abs: np.ndarray, logged_abs: np.ndarray, num_arms: i
     return ChunkErrors(frame, steps, np.stack(pos, 1), np.stack(rot, 1), np.stack(grip, 1))
 
 
+def compare_joint_chunk(predicted_abs: np.ndarray, logged_abs: np.ndarray, action_dims: int,
+                        gripper_dims: Sequence[int], frame: int) -> ChunkErrors:
+    """Joint-space chunk against the logged joint targets: per joint dim (degrees) and per gripper
+    dim (container units), over the dataset's `action_dims` leading dims."""
+    steps = len(logged_abs)
+    err = np.abs(predicted_abs[:steps, :action_dims] - logged_abs[:, :action_dims])
+    grippers = [d for d in gripper_dims if d < action_dims]
+    joints = [d for d in range(action_dims) if d not in grippers]
+    empty = np.zeros((steps, 0))
+    return ChunkErrors(frame, steps, empty, empty, err[:, grippers], np.degrees(err[:, joints]))
+
+
 def _summary(values: Iterable[float]) -> dict[str, float]:
     v = np.asarray(list(values), dtype=np.float64)
     if v.size == 0:
         return {"count": 0}
     return {"count": int(v.size), "mean": float(v.mean()), "median": float(np.median(v)),
             "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+ERROR_NAMES = ("pos_err_mm", "rot_err_deg", "gripper_err", "joint_err_deg")
 
 
 @dataclass
@@ -73,18 +89,16 @@ class EpisodeReport:
     error: str | None = None
 
     def errors(self, name: str) -> np.ndarray:
-        parts = [getattr(c, name).ravel() for c in self.chunks]
+        parts = [getattr(c, name).ravel() for c in self.chunks if getattr(c, name) is not None]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "episode": self.episode, "task": self.task, "frames": self.frames, "chunks": len(self.chunks),
-            "per_chunk": [{"frame": c.frame, "steps": c.steps, "pos_err_mm": float(c.pos_err_mm.mean()),
-                           "rot_err_deg": float(c.rot_err_deg.mean()),
-                           "gripper_err": float(c.gripper_err.mean())} for c in self.chunks],
-            "pos_err_mm": _summary(self.errors("pos_err_mm")),
-            "rot_err_deg": _summary(self.errors("rot_err_deg")),
-            "gripper_err": _summary(self.errors("gripper_err")),
+            "per_chunk": [{"frame": c.frame, "steps": c.steps, **{
+                name: float(getattr(c, name).mean()) for name in ERROR_NAMES
+                if getattr(c, name) is not None and getattr(c, name).size}} for c in self.chunks],
+            **{name: _summary(self.errors(name)) for name in ERROR_NAMES},
             "latency_ms": {k: _summary(v) for k, v in self.latency_ms.items()},
             "error": self.error,
         }
@@ -109,7 +123,8 @@ def chunk_noise(seed: int, episode: int, frame: int, horizon: int) -> np.ndarray
 def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, convention: str,
                    robot: str | None = None, prompt: str | None = None, probe: bool = False,
                    seed: int | None = None, inspector: Any = None,
-                   accepted: tuple[Sequence[str], Sequence[str]] | None = None) -> EpisodeReport:
+                   accepted: tuple[Sequence[str], Sequence[str]] | None = None,
+                   action_space: str = "ee_pose") -> EpisodeReport:
     """Replay one episode; protocol errors end the episode and are recorded in the report.
 
     With `seed`, each chunk's noise is `chunk_noise(seed, episode, frame)`: the replay is
@@ -122,7 +137,10 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
                          f"(feature map: {dataset.feature_map})")
     task = prompt if prompt is not None else episode.task
     report = EpisodeReport(index, task, episode.length)
-    num_arms = infer_num_arms(_reference_pose(episode.state[0], index, 0))
+    num_arms = infer_num_arms(_reference_pose(episode.state[0], index, 0)) if action_space != "joint" else 0
+    # Joint space: an element-wise mask's absolute dims are the grippers (openpi's 6,-1,6,-1).
+    conv = parse_convention(convention)
+    gripper_dims = list(np.flatnonzero(~conv.delta_dims)) if conv.kind == "elementwise" else []
     baselines: dict[str, np.ndarray] = {}  # first frame of each tactile view, for the Rerun picture
     try:
         client.reset(prompt=task, robot=robot)
@@ -142,10 +160,15 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
                 if key in result.timing:
                     report.latency_ms.setdefault(key, []).append(result.timing[key])
             reference = _reference_pose(state, index, i)
-            predicted = to_absolute(result.actions, reference, convention, num_arms=num_arms)
             logged = np.zeros((min(horizon, episode.length - i), CONTAINER_DIM))
             logged[:, : episode.actions.shape[1]] = episode.actions[i : i + horizon]
-            report.chunks.append(compare_chunk(predicted, logged, num_arms, i))
+            if action_space == "joint":
+                predicted = to_absolute(result.actions, reference, convention)
+                report.chunks.append(compare_joint_chunk(predicted, logged, episode.actions.shape[1],
+                                                         gripper_dims, i))
+            else:
+                predicted = to_absolute(result.actions, reference, convention, num_arms=num_arms)
+                report.chunks.append(compare_chunk(predicted, logged, num_arms, i))
             if inspector is not None:
                 for view, image in tactile.items():
                     baselines.setdefault(view, image.astype(np.float32))
@@ -196,6 +219,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         info = client.info()
         horizon = int(info["action_horizon"])
         convention = str(info.get("action_convention", "world_delta"))
+        action_space = str(info.get("action_space", "ee_pose"))
         accepted = (list(info.get("cameras", ())), list(info.get("tactile_views", ())))
         features = dataset.feature_map
         not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
@@ -204,7 +228,8 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         for index in bar(chosen, "episodes", progress, unit="ep"):
             reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
                                           robot=robot, prompt=prompt, probe=probe, seed=seed,
-                                          inspector=inspector, accepted=accepted))
+                                          inspector=inspector, accepted=accepted,
+                                          action_space=action_space))
     wall_s = time.perf_counter() - started
     if inspector is not None:
         inspector.close()
@@ -217,7 +242,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
     overall.pop("episode"), overall.pop("task"), overall.pop("error")
     return {
         "dataset": str(dataset_root), "server": server, "model": info.get("model"),
-        "action_convention": convention, "action_horizon": horizon,
+        "action_convention": convention, "action_space": action_space, "action_horizon": horizon,
         "episodes": [r.to_dict() for r in reports], "overall": overall,
         "wall_s": wall_s, "frames_per_s": frames / wall_s if wall_s > 0 else 0.0, "not_sent": not_sent,
         "errors": [r.error for r in reports if r.error],
@@ -277,9 +302,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.report:
         args.report.write_text(text + "\n")
     o = report["overall"]
+    if report["action_space"] == "joint":
+        errors = f"joint error median {o['joint_err_deg'].get('median', float('nan')):.2f} deg"
+    else:
+        errors = (f"position error median {o['pos_err_mm'].get('median', float('nan')):.1f} mm, "
+                  f"rotation {o['rot_err_deg'].get('median', float('nan')):.2f} deg")
     print(f"{len(report['episodes'])} episodes, {o['chunks']} chunks, {report['frames_per_s']:.1f} frames/s; "
-          f"position error median {o['pos_err_mm'].get('median', float('nan')):.1f} mm, "
-          f"rotation {o['rot_err_deg'].get('median', float('nan')):.2f} deg")
+          f"{errors}")
     if report["errors"]:
         print("protocol errors:\n  " + "\n  ".join(report["errors"]), file=sys.stderr)
         return 1

@@ -41,6 +41,8 @@ from client.safety import (
 from kinematics import layout, relative
 from kinematics.ik import IKError
 
+ACTION_SPACES = ("ee_pose", "joint")  # what a chunk can hold that this client drives
+
 logger = logging.getLogger(__name__)
 
 _IDENTITY_ROT6D = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
@@ -85,16 +87,31 @@ class PlannedChunk:
     result: PredictResult | None = None
 
 
-def scale_relative_chunk(actions: np.ndarray, scale: float, num_arms: int) -> np.ndarray:
+def scale_relative_chunk(actions: np.ndarray, scale: float, num_arms: int,
+                         convention: str = "world_delta", state: np.ndarray | None = None) -> np.ndarray:
     """Shrink chunk-relative motion toward "no motion" by `scale` (1.0: unchanged).
 
-    Positions are multiplied by `scale`; each relative rot6d is blended linearly with the
-    identity's rot6d (Gram-Schmidt later makes it a rotation), which shrinks the rotation
-    monotonically but is not an exact geodesic scaling. The gripper stays absolute. This is the
-    `PlatformConfig.action_scale` knob for exercising the pipeline with untrained models.
+    Pose conventions: positions are multiplied by `scale`; each relative rot6d is blended
+    linearly with the identity's rot6d (Gram-Schmidt later makes it a rotation), which shrinks
+    the rotation monotonically but is not an exact geodesic scaling. `elementwise`: the delta
+    dims are multiplied by `scale`. `absolute`: each slot's pose numbers are blended toward the
+    `state`'s. The gripper stays as it is. This is the `PlatformConfig.action_scale` knob for
+    exercising the pipeline with untrained models.
     """
     out = np.array(actions, dtype=np.float64)
     if scale == 1.0:
+        return out
+    conv = relative.parse_convention(convention)
+    if conv.kind == "elementwise":
+        mask = conv.delta_dims
+        out[:, : mask.size][:, mask] *= scale
+        return out
+    if conv.kind == "absolute":
+        if state is None:
+            raise ValueError("state: required to scale an absolute chunk")
+        for slot in range(num_arms):
+            dims = slice(slot * layout.SLOT_DIM, slot * layout.SLOT_DIM + layout.ROT6D.stop)
+            out[:, dims] = state[dims] + scale * (out[:, dims] - state[dims])
         return out
     for slot in range(num_arms):
         base = slot * layout.SLOT_DIM
@@ -137,6 +154,19 @@ class PlatformClient:
             logger.warning("server info has no action_convention; assuming 'world_delta' (the reference "
                            "checkpoints' convention)")
         self.action_convention = relative.check_convention(convention)
+        # What the chunk holds: end-effector poses (IK resolves joints) or joint targets (no IK).
+        self.action_space = str(info.get("action_space", "ee_pose"))
+        if self.action_space not in ACTION_SPACES:
+            hint = (" (the checkpoint does not say: restart n0-serve with --action-space ee_pose|joint)"
+                    if self.action_space == "unspecified" else "")
+            raise ValueError(f"server info action_space: expected one of {list(ACTION_SPACES)}, got "
+                             f"{self.action_space!r}{hint}")
+        if self.action_space == "joint":
+            if relative.parse_convention(self.action_convention).kind in relative.POSE_CONVENTIONS:
+                raise ValueError(f"server info: a joint-space checkpoint with the pose convention "
+                                 f"{self.action_convention!r} cannot be executed")
+            self._joint_counts = [len(self.platform.arms[i].joint_names) for i in self._slot_order()]
+            layout.joint_slices(self._joint_counts)  # the platform's joints fit the container
         self.send_tactile = bool(info.get("tactile", True)) and bool(self.platform.tactile_views)
         if ik is None:
             from kinematics.ik import ArmIK  # placo: loaded only when a platform is driven
@@ -220,15 +250,25 @@ class PlatformClient:
                     joint=arm.joint_names[j], value=float(q[j]), arm=arm.label)
 
     def measured_state(self, observation: Observation) -> np.ndarray:
-        """The container of the measured EE poses (FK of the joints) and grippers."""
+        """The container of the measured EE poses (FK of the joints) and grippers; for a joint-space
+        checkpoint, of the measured joints and grippers."""
+        if self.action_space == "joint":
+            ordered = self._slot_order()
+            return layout.pack_joints(
+                [np.asarray(observation.joints[i], dtype=np.float64) for i in ordered],
+                [float(self.platform.arms[i].gripper.to_container(observation.grippers[i])) for i in ordered])
         poses, grippers = [], []
         for i, arm in enumerate(self.platform.arms):
             poses.append(self.ik[i].forward_kinematics(np.asarray(observation.joints[i], dtype=np.float64)))
             grippers.append(float(arm.gripper.to_container(observation.grippers[i])))
         return self._pack(poses, grippers)
 
+    def _slot_order(self) -> list[int]:
+        """Platform arm indices in container order (slot 0 first)."""
+        return sorted(range(self.platform.num_arms), key=lambda i: self.platform.arms[i].slot)
+
     def _pack(self, poses: Sequence[np.ndarray], grippers: Sequence[float]) -> np.ndarray:
-        ordered = sorted(range(self.platform.num_arms), key=lambda i: self.platform.arms[i].slot)
+        ordered = self._slot_order()
         return layout.pack([poses[i] for i in ordered], [grippers[i] for i in ordered])
 
     def state(self, observation: Observation) -> np.ndarray:
@@ -248,14 +288,18 @@ class PlatformClient:
         self._check_observation(observation)
         check_actions_finite(actions)
         num_arms = self.platform.num_arms
-        scaled = scale_relative_chunk(actions, self.platform.action_scale, num_arms)
+        scaled = scale_relative_chunk(actions, self.platform.action_scale, num_arms, self.action_convention,
+                                      np.asarray(state, dtype=np.float64))
         try:
             absolute = relative.to_absolute(scaled, state, self.action_convention, num_arms=num_arms)
         except ValueError as exc:  # e.g. a degenerate rot6d in the chunk: no rotation to execute
             raise SafetyViolation("invalid_action", f"chunk cannot be made absolute: {exc}") from None
         horizon = absolute.shape[0]
         joints, grippers, targets, pos_errs, rot_errs = [], [], [], [], []
-        for i, arm in enumerate(self.platform.arms):
+        if self.action_space == "joint":
+            joints, grippers, targets = self._joint_targets(absolute, observation)
+            pos_errs = rot_errs = [np.zeros(horizon)] * num_arms  # no IK: the targets are the joints
+        for i, arm in enumerate(self.platform.arms if self.action_space == "ee_pose" else ()):
             poses = layout.slot_poses(absolute, arm.slot)
             gripper = arm.gripper.to_device(layout.slot_gripper(absolute, arm.slot))
             world = (arm.base_pose @ poses)[:, :3, 3]
@@ -326,6 +370,24 @@ class PlatformClient:
         tactile = dict(observation.tactile) if self.send_tactile else {}
         images = {c: observation.images[c] for c in self.platform.cameras}
         return images, tactile, state
+
+    def _joint_targets(self, absolute: np.ndarray, observation: Observation
+                       ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+        """A joint-space chunk's per-arm joint targets and grippers, checked like IK output: joint
+        limits, per-tick steps from the measured joints, and the workspace of their FK poses."""
+        joints_by_slot, grippers_by_slot = layout.unpack_joints(absolute, self._joint_counts)
+        joints, grippers, targets = [], [], []
+        slot_of = {arm_index: k for k, arm_index in enumerate(self._slot_order())}
+        for i, arm in enumerate(self.platform.arms):
+            q = joints_by_slot[slot_of[i]]
+            gripper = arm.gripper.to_device(grippers_by_slot[slot_of[i]])
+            poses = np.stack([self.ik[i].forward_kinematics(step) for step in q])
+            check_arm_targets(self.limits, i, (arm.base_pose @ poses)[:, :3, 3], gripper)
+            check_arm_joints(self.limits, i, q, np.asarray(observation.joints[i], dtype=np.float64))
+            joints.append(q)
+            grippers.append(gripper)
+            targets.append(poses)
+        return joints, grippers, targets
 
     def request_chunk(self, observation: Observation, prompt: str | None = None) -> PlannedChunk:
         """Ask for, check and load the next chunk. Refused while the current chunk has steps left."""

@@ -20,7 +20,16 @@ from kinematics.layout import (
     unpack,
     validate_container,
 )
-from kinematics.relative import CONVENTIONS, Convention, check_convention, to_absolute, to_relative
+from kinematics.relative import (
+    CONVENTIONS,
+    ActionConvention,
+    Convention,
+    check_convention,
+    make_bool_mask,
+    parse_convention,
+    to_absolute,
+    to_relative,
+)
 from kinematics.robots import ArmSpec, arm_names, arm_spec, urdf_path
 from kinematics.se3 import (
     compose,
@@ -42,6 +51,7 @@ __all__ = [
     "CONTAINER_DIM",
     "CONVENTIONS",
     "SLOT_DIM",
+    "ActionConvention",
     "ArmIK",
     "ArmSpec",
     "Convention",
@@ -55,8 +65,10 @@ __all__ = [
     "compose",
     "infer_num_arms",
     "invert",
+    "make_bool_mask",
     "matrix_from_rot6d",
     "pack",
+    "parse_convention",
     "pose_from_pos_rot6d",
     "pose_matrix",
     "rot6d_from_matrix",

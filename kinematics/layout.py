@@ -176,3 +176,43 @@ def validate_container(
                 f"must be orthogonal, got dot product {float(dot.flat[np.argmax(np.abs(dot))]):.6g}"
             )
     return arr
+
+
+# ---------------------------------------------------------------------------------- joint space
+# A joint-space policy's container holds, per arm in order, its joint targets then its gripper
+# (openpi's ALOHA: 6 joints + gripper, twice = 14 dims); the rest is zero.
+
+
+def joint_slices(joint_counts: Sequence[int]) -> list[tuple[slice, int]]:
+    """(joints slice, gripper dim) per arm for arms of `joint_counts` joints, packed from dim 0."""
+    out, start = [], 0
+    for n in joint_counts:
+        if not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"joint_counts: expected positive integers, got {list(joint_counts)}")
+        out.append((slice(start, start + n), start + n))
+        start += n + 1
+    if start > CONTAINER_DIM:
+        raise ValueError(f"joint_counts {list(joint_counts)}: {start} dims (joints + grippers) exceed the "
+                         f"container's {CONTAINER_DIM}")
+    return out
+
+
+def pack_joints(joints: Sequence[np.ndarray], grippers: Sequence[np.ndarray | float]) -> np.ndarray:
+    """Per-arm joint vectors (..., n_i) and grippers (...) -> (..., 32) joint-space container."""
+    if len(joints) != len(grippers) or not joints:
+        raise ValueError("pack_joints: expected one gripper per arm and at least one arm")
+    qs = [np.asarray(q, dtype=np.float64) for q in joints]
+    lead = qs[0].shape[:-1]
+    out = np.zeros((*lead, CONTAINER_DIM))
+    for (dims, grip), q, g in zip(joint_slices([q.shape[-1] for q in qs]), qs, grippers, strict=True):
+        out[..., dims] = q
+        out[..., grip] = g
+    return out
+
+
+def unpack_joints(container: np.ndarray,
+                  joint_counts: Sequence[int]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(..., 32) joint-space container -> per-arm joints (..., n_i) and grippers (...)."""
+    x = as_container(container)
+    slices = joint_slices(joint_counts)
+    return [x[..., dims] for dims, _ in slices], [x[..., grip] for _, grip in slices]

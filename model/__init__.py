@@ -37,11 +37,14 @@ def __getattr__(name: str) -> Any:
 
 
 def load(checkpoint_dir_or_preset: str | Path, device: str = "cpu", dtype: torch.dtype | str | None = None,
-         seed: int = 0, tactile_backbone: str | Path | None = None) -> N0VTLA:
-    """A preset name builds a randomly initialized model; a directory loads strictly.
+         seed: int = 0, tactile_backbone: str | Path | None = None, *, action_convention: str | None = None,
+         action_space: str | None = None) -> N0VTLA:
+    """A preset name builds a randomly initialized model; a directory (this project's, an openpi
+    conversion, a LeRobot pi05: model.formats) loads strictly.
 
-    dtype None means bf16 on CUDA and fp32 elsewhere. The module comes back in eval mode with
-    `.config`, `.deploy` and `.checkpoint_dir` (None for presets) set.
+    dtype None means bf16 on CUDA and fp32 elsewhere. `action_convention` / `action_space` supply
+    what a directory does not record. The module comes back in eval mode with `.config`,
+    `.deploy`, `.checkpoint_dir` and `.checkpoint_info` (None for presets) set.
     """
     from model.checkpoint import build_model, load_model
 
@@ -51,7 +54,8 @@ def load(checkpoint_dir_or_preset: str | Path, device: str = "cpu", dtype: torch
     path = Path(checkpoint_dir_or_preset)
     if not path.is_dir():
         raise ValueError(f"checkpoint: {name!r} is neither a preset ({sorted(PRESETS)}) nor a directory")
-    return load_model(path, device=device, dtype=dtype, tactile_backbone=tactile_backbone)
+    return load_model(path, device=device, dtype=dtype, tactile_backbone=tactile_backbone,
+                      action_convention=action_convention, action_space=action_space)
 
 
 def save(model: N0VTLA, directory: str | Path, tokenizer_path: str | Path | None = None,

@@ -33,13 +33,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.config import DeployConfig, ModelConfig, dump_config_json, load_config_json
+from model.config import DeployConfig, ModelConfig, dump_config_json
 from model.dinov2 import hub_to_hf_keys
+from model.formats import CONFIG_FILE, WEIGHTS_FILE, CheckpointFormatError, read_checkpoint
 from model.n0vtla import N0VTLA, init_state_bin_embeddings, init_weights, parameter_dtypes
 from model.preprocess import TINY_VOCAB_SIZE, NormStats, PromptTokenizer, save_norm_stats
 
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 TOKENIZER_FILE = "tokenizer.model"
 TACTILE_BACKBONE_FILE = "tactile_backbone.safetensors"
 
@@ -215,6 +214,7 @@ def _finish(model: N0VTLA, deploy: DeployConfig, checkpoint_dir: Path | None) ->
         raise CheckpointError(f"tensors left unmaterialized: {left}")
     model.deploy = deploy
     model.checkpoint_dir = checkpoint_dir
+    model.checkpoint_info = None  # set by load_model: what model.formats detected
     if model.tactile_enabled:
         model.tactile_encoder.clear_cache()
     return model.eval()
@@ -259,14 +259,21 @@ def _canonical(key: str, lerobot: bool) -> str:
 
 
 def _weights_source(f: SafetensorsFile) -> _Source:
-    keys = f.keys()
-    lerobot = bool(keys) and all(k.startswith(LEROBOT_PREFIX) for k in keys)
+    names = f.keys()
+    return weights_source({k: f.shape(k) for k in names}, f.read, str(f.path))
+
+
+def weights_source(shapes: Mapping[str, tuple[int, ...]], read: Callable[[str], Tensor],
+                   where: str) -> _Source:
+    """Stored names and shapes (and how to read a tensor by its stored name) -> the canonical
+    openpi layout `match_state` checks; e.g. from a safetensors header alone, to check a layout."""
+    lerobot = bool(shapes) and all(k.startswith(LEROBOT_PREFIX) for k in shapes)
     source = _Source()
-    for stored in keys:
+    for stored, shape in shapes.items():
         key = _canonical(stored, lerobot)
         if key in source.shapes:
-            raise CheckpointError(f"{f.path}: {stored!r} and {source.origin[key]!r} both name {key!r}")
-        source.add(key, f.shape(stored), lambda s=stored: f.read(s), stored)
+            raise CheckpointError(f"{where}: {stored!r} and {source.origin[key]!r} both name {key!r}")
+        source.add(key, tuple(shape), lambda s=stored: read(s), stored)
     return source
 
 
@@ -285,9 +292,9 @@ def _add_tactile_backbone(source: _Source, f: SafetensorsFile) -> None:
             source.add(TACTILE_BACKBONE + k, f.shape(k), lambda k=k: f.read(k), f"{f.path.name}:{k}")
 
 
-def load_state(model: N0VTLA, source: _Source, device: str | torch.device, dtype: torch.dtype,
-               where: str) -> None:
-    """Strictly match `source` to the (meta) model's parameters, then read each tensor into place."""
+def match_state(model: N0VTLA, source: _Source, dtype: torch.dtype, where: str) -> dict[str, str]:
+    """Strictly match `source`'s names and shapes to the model's parameters (nothing is read):
+    checkpoint name -> parameter name; CheckpointError naming every difference otherwise."""
     expected = {to_checkpoint_name(n): n for n in parameter_dtypes(model, dtype)}
     provided = dict(source.shapes)
     # Known, harmless differences of published checkpoints.
@@ -300,7 +307,6 @@ def load_state(model: N0VTLA, source: _Source, device: str | torch.device, dtype
         ignored |= {k for k in provided if k.startswith(RECON_HEAD)}
     missing = sorted(set(expected) - set(provided))
     unexpected = sorted(set(provided) - set(expected) - ignored)
-    dtypes = parameter_dtypes(model, dtype)
     mismatched = []
     for key in sorted(set(expected) & set(provided)):
         want = tuple(model.get_parameter(expected[key]).shape)
@@ -317,6 +323,14 @@ def load_state(model: N0VTLA, source: _Source, device: str | torch.device, dtype
         if mismatched:
             lines.append(f"  shape mismatch ({len(mismatched)}): " + "; ".join(mismatched))
         raise CheckpointError("\n".join(lines))
+    return expected
+
+
+def load_state(model: N0VTLA, source: _Source, device: str | torch.device, dtype: torch.dtype,
+               where: str) -> None:
+    """Strictly match `source` to the (meta) model's parameters, then read each tensor into place."""
+    expected = match_state(model, source, dtype, where)
+    dtypes = parameter_dtypes(model, dtype)
     for key, name in expected.items():
         t = source.readers[key]()
         _set_parameter(model, name, t.to(device=device).to(dtypes[name]))
@@ -324,14 +338,18 @@ def load_state(model: N0VTLA, source: _Source, device: str | torch.device, dtype
 
 
 def load_model(directory: str | Path, device: str | torch.device = "cpu",
-               dtype: torch.dtype | str | None = None, tactile_backbone: str | Path | None = None) -> N0VTLA:
-    """Load a checkpoint directory (config.json + model.safetensors) strictly."""
+               dtype: torch.dtype | str | None = None, tactile_backbone: str | Path | None = None, *,
+               action_convention: str | None = None, action_space: str | None = None) -> N0VTLA:
+    """Load a checkpoint directory strictly: this project's, an openpi conversion or a LeRobot pi05
+    (model.formats detects which). `action_convention` / `action_space` supply what the directory
+    does not record. The module's `checkpoint_info` says what was detected."""
     directory = Path(directory)
-    config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
-    for path in (config_path, weights_path):
-        if not path.is_file():
-            raise CheckpointError(f"checkpoint {directory}: missing {path.name}")
-    cfg, deploy = load_config_json(config_path)
+    weights_path = directory / WEIGHTS_FILE
+    try:
+        info = read_checkpoint(directory, action_convention=action_convention, action_space=action_space)
+    except CheckpointFormatError as exc:
+        raise CheckpointError(str(exc)) from None
+    cfg, deploy = info.model, info.deploy
     dtype = resolve_dtype(dtype, device)
     model = _on_meta(cfg)
     files = [SafetensorsFile(weights_path)]
@@ -353,7 +371,9 @@ def load_model(directory: str | Path, device: str | torch.device = "cpu",
     finally:
         for f in files:
             f.close()
-    return _finish(model, deploy, directory)
+    model = _finish(model, deploy, directory)
+    model.checkpoint_info = info
+    return model
 
 
 # -------------------------------------------------------------------- saving

@@ -22,7 +22,11 @@ from typing import Any
 CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 # Canonical 4-view order: two sensors per gripper, left arm first.
 TACTILE_VIEWS = ("left_wrist_left", "left_wrist_right", "right_wrist_left", "right_wrist_right")
-ACTION_CONVENTIONS = ("world_delta", "body")
+# What the action container holds: end-effector poses per arm slot (served through IK), or joint
+# targets per arm followed by its gripper (no IK).
+# "unspecified": a checkpoint that does not say (openpi, LeRobot): it serves, but a robot client
+# refuses to drive it until the server is told (`n0-serve --action-space`).
+ACTION_SPACES = ("ee_pose", "joint", "unspecified")
 
 
 @dataclass
@@ -123,15 +127,21 @@ class ModelConfig:
 class DeployConfig:
     """What a checkpoint says about how it is served (beyond the network itself)."""
 
-    action_convention: str = "world_delta"  # chunk-relative transform, see kinematics
+    # chunk-relative transform: a kinematics.relative spec ("world_delta", "elementwise:9,-1", ...),
+    # checked by the server and every client (this package does not import kinematics)
+    action_convention: str = "world_delta"
+    action_space: str = "ee_pose"  # see ACTION_SPACES
     advantage_tag: bool = False  # ALTER: append "Advantage: positive" to the task prompt
     default_robot: str | None = None
     robots: dict[str, dict[str, Any]] = field(default_factory=dict)  # robot -> schema description
 
     def validate(self) -> None:
-        if self.action_convention not in ACTION_CONVENTIONS:
-            raise ValueError(f"action_convention: expected one of {ACTION_CONVENTIONS}, "
-                             f"got {self.action_convention!r}")
+        if not isinstance(self.action_convention, str) or not self.action_convention:
+            raise ValueError(f"action_convention: expected a convention such as 'world_delta' or "
+                             f"'elementwise:9,-1', got {self.action_convention!r}")
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space: expected one of {list(ACTION_SPACES)}, "
+                             f"got {self.action_space!r}")
 
 
 def _tiny() -> ModelConfig:
@@ -223,6 +233,12 @@ def _from_dict(cls: type, data: dict[str, Any]) -> Any:
 def load_config_json(path: str | Path) -> tuple[ModelConfig, DeployConfig]:
     """Read a checkpoint's config.json into the network and deployment configs."""
     data = json.loads(Path(path).read_text())
+    deploy_keys = {f.name for f in dataclasses.fields(DeployConfig)}
+    unknown = sorted(set(data) - {"preset", "model", "overrides", "cameras", "tactile_views"} - deploy_keys)
+    if unknown:
+        raise ValueError(f"{path}: unknown field(s) {unknown}")
+    if "preset" not in data and "model" not in data:
+        raise ValueError(f"{path}: expected 'model' (the written-out network) or 'preset'")
     model_cfg = preset(data.get("preset", "n0-vtla"))
     if "model" in data:  # a fully written-out config wins over preset + overrides
         model_cfg = _from_dict(ModelConfig, data["model"])
@@ -230,7 +246,6 @@ def load_config_json(path: str | Path) -> tuple[ModelConfig, DeployConfig]:
     for key in ("cameras", "tactile_views"):
         if key in data:
             setattr(model_cfg, key, list(data[key]))
-    deploy_keys = {f.name for f in dataclasses.fields(DeployConfig)}
     deploy = _from_dict(DeployConfig, {k: v for k, v in data.items() if k in deploy_keys})
     model_cfg.validate()
     deploy.validate()

@@ -24,8 +24,6 @@ import sentencepiece as spm
 from model.config import DeployConfig, ModelConfig
 
 NORM_STATS_FILE = "norm_stats.json"
-# Looked for in this order in a checkpoint folder (openpi's file is paligemma_tokenizer.model).
-TOKENIZER_FILES = ("tokenizer.model", "paligemma_tokenizer.model")
 BUNDLED_TINY_TOKENIZER = Path(__file__).parent / "assets" / "tiny_tokenizer.model"
 TINY_VOCAB_SIZE = 1024
 # ALTER (paper Sec. "Advantage-conditioned offline policy learning"): "The tag is appended to the
@@ -305,27 +303,35 @@ class Preprocessor:
                                         | ({deploy.default_robot} if deploy.default_robot else set()))
 
     @classmethod
-    def from_checkpoint(cls, checkpoint_dir: str | Path | None, cfg: ModelConfig,
-                        deploy: DeployConfig) -> Preprocessor:
-        """tokenizer.model and assets/<robot>/norm_stats.json from the checkpoint folder.
+    def from_checkpoint(cls, checkpoint_dir: str | Path | None, cfg: ModelConfig, deploy: DeployConfig,
+                        *, tokenizer: str | Path | None = None,
+                        norm_stats: Mapping[str, Mapping[str, NormStats]] | None = None) -> Preprocessor:
+        """The tokenizer and the statistics of a checkpoint.
 
-        Without a tokenizer file (or without a folder) the bundled tiny tokenizer serves models
-        with its 1024-entry vocabulary; any other vocabulary needs the checkpoint's own file.
+        Tokenizer: `tokenizer` (a path), else the checkpoint folder's tokenizer.model (or openpi's
+        paligemma_tokenizer.model), else the local Hugging Face cache of
+        google/paligemma-3b-pt-224, else openpi's download cache (model.formats.tokenizer_candidates);
+        a model with the bundled tiny vocabulary falls back to the bundled tokenizer. Statistics:
+        `norm_stats` (e.g. read from a LeRobot normalizer), else assets/<robot>/norm_stats.json.
         """
+        from model.formats import find_tokenizer, tokenizer_candidates
+
         folder = Path(checkpoint_dir) if checkpoint_dir is not None else None
-        candidates = [folder / name for name in TOKENIZER_FILES] if folder is not None else []
-        found = [path for path in candidates if path.is_file()]
-        if found:
-            tokenizer = PromptTokenizer.from_file(found[0])
+        found = find_tokenizer(folder, tokenizer)
+        if found is not None:
+            spm_tokenizer = PromptTokenizer.from_file(found)
         elif cfg.vocab_size == TINY_VOCAB_SIZE:
-            tokenizer = PromptTokenizer.bundled_tiny()
+            spm_tokenizer = PromptTokenizer.bundled_tiny()
         else:
-            where = folder / TOKENIZER_FILES[0] if folder is not None else "no checkpoint folder"
-            raise FileNotFoundError(f"tokenizer: {where} not found: a model with vocab_size {cfg.vocab_size} "
-                                    f"needs its SentencePiece model ({' or '.join(TOKENIZER_FILES)}) in the "
-                                    f"checkpoint folder; the bundled one serves vocab_size {TINY_VOCAB_SIZE}")
-        stats = load_norm_stats(checkpoint_dir) if checkpoint_dir is not None else {}
-        return cls(cfg, deploy, tokenizer, stats)
+            looked = ", ".join(str(p) for p in tokenizer_candidates(folder))
+            raise FileNotFoundError(
+                f"tokenizer: a model with vocab_size {cfg.vocab_size} needs the PaliGemma SentencePiece "
+                f"model (paligemma_tokenizer.model from gs://big_vision, or tokenizer.model of the Hugging "
+                f"Face repo google/paligemma-3b-pt-224); none found (looked at {looked}); put it in the "
+                f"checkpoint folder or pass --tokenizer PATH")
+        if norm_stats is None:
+            norm_stats = load_norm_stats(checkpoint_dir) if checkpoint_dir is not None else {}
+        return cls(cfg, deploy, spm_tokenizer, dict(norm_stats))
 
     # ---- robots and their statistics
     def resolve_robot(self, robot: str | None) -> str | None:

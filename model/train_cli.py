@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
-from kinematics.relative import CONVENTIONS
+from kinematics.relative import check_convention
 from model.config import PRESETS
 
 if TYPE_CHECKING:
@@ -22,6 +22,13 @@ RECON_MODES = ("magnitude", "signed")
 # What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
 # (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
 TARGETS = ("executed", "recorded")
+
+
+def _convention(text: str) -> str:
+    try:
+        return check_convention(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _on_off(value: str) -> bool:
@@ -60,8 +67,10 @@ class TrainConfig:
     robot: str | None = option(None, "asset id the statistics are stored under (default: the dataset's "
                                "info.json robot_type)")
     # None: the init checkpoint's, else world_delta
-    convention: str | None = option(None, "chunk-relative convention of the targets (default: the init "
-                                    "checkpoint's, world_delta for a preset)", choices=CONVENTIONS)
+    convention: str | None = option(None, "chunk-relative convention of the targets: world_delta, body, "
+                                    "absolute or elementwise:MASK (openpi's delta mask, e.g. "
+                                    "elementwise:9,-1; default: the init checkpoint's, world_delta for "
+                                    "a preset)", type=_convention)
     # None: the action horizon (paper H = 50)
     future_offset: int | None = option(None, "frames ahead of the future tactile target z* (Stage 1; "
                                        "default: the action horizon)", type=int)

@@ -69,7 +69,8 @@ class Batcher:
                  reply_address: str, max_batch: int = 8, batch_wait_s: float = 0.002, max_queue: int = 256,
                  on_batch: Callable[[int], None] | None = None,
                  on_reply: Callable[[str, float, str | None], None] | None = None,
-                 on_result: Callable[[Job, Outcome, dict[str, float]], None] | None = None) -> None:
+                 on_result: Callable[[Job, Outcome, dict[str, float]], None] | None = None,
+                 action_convention: str = "world_delta") -> None:
         if max_batch < 1:
             raise ValueError("max_batch must be at least 1")
         self._infer = infer
@@ -81,6 +82,7 @@ class Batcher:
         self._on_batch = on_batch or (lambda rows: None)
         self._on_reply = on_reply or (lambda cmd, ms, code: None)
         self._on_result = on_result
+        self.action_convention = action_convention  # applied to reference-format replies
         self._queue: list[Job] = []
         self._pending_by_session: dict[str, int] = {}
         self._cond = threading.Condition()
@@ -223,7 +225,7 @@ class Batcher:
                 fields["probe"] = outcome.probe
             reply = ok_reply(job.request.id, **fields)
             if job.request.reference:
-                reply = to_reference_reply(reply)
+                reply = to_reference_reply(reply, job.request.state, self.action_convention)
             if self._on_result is not None:  # before the reply: a `close` that follows it comes later
                 self._on_result(job, outcome, timing)
             self._send(sock, job, reply, None)

@@ -37,6 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
                         help="serve a built-in preset with seeded random weights (tiny, tiny-train, mid, "
                              "n0-vtla, pi05); without --checkpoint or --preset the bundled checkpoint "
                              "trained on the synthetic grasp task is served")
+    p.add_argument("--tokenizer", metavar="FILE",
+                   help="PaliGemma SentencePiece model (default: the checkpoint folder's, else the Hugging "
+                        "Face cache of google/paligemma-3b-pt-224, else openpi's cache)")
+    p.add_argument("--action-convention", metavar="SPEC",
+                   help="the checkpoint's chunk convention where its files do not record it: world_delta, "
+                        "body, absolute or elementwise:MASK (openpi's delta mask, e.g. "
+                        "elementwise:6,-1,6,-1)")
+    p.add_argument("--action-space", choices=("ee_pose", "joint"),
+                   help="what the checkpoint's actions are where its files do not say: end-effector poses "
+                        "(clients run IK) or joint targets")
     p.add_argument("--bind", default="tcp://127.0.0.1:5556",
                    help="ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one "
                         "(default: %(default)s)")
@@ -134,9 +144,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     source = args.checkpoint or args.preset or default_source()
     log.info("loading %s (device %s, dtype %s)", source, args.device, args.dtype)
     try:
-        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed)
+        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed,
+                             tokenizer=args.tokenizer, action_convention=args.action_convention,
+                             action_space=args.action_space)
     except (ValueError, OSError) as exc:  # CheckpointError is a ValueError; both carry the reason
         fail(parser.prog, f"cannot load {source}: {exc}")
+    if policy.module.checkpoint_info is not None:
+        log.info("detected %s", policy.module.checkpoint_info.describe())
     log.info("serving %s on %s in %s", policy.name, policy.device, str(policy.dtype).removeprefix("torch."))
     config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
                           session_ttl_s=args.session_ttl_s, max_sessions=args.max_sessions,

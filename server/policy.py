@@ -18,6 +18,7 @@ import torch
 
 import model
 from client.protocol import ModelSpec, PredictRequest, bad_request
+from kinematics.relative import check_convention
 from model.preprocess import Preprocessor
 from server.sessions import Session, TactileDifferences
 
@@ -77,6 +78,10 @@ class Policy:
         self.device = device
         self.dtype = dtype
         self.tactile_enabled = bool(self.config.tactile.enabled)
+        try:  # the convention's one definition is kinematics'; the model package only stores it
+            self.deploy.action_convention = check_convention(self.deploy.action_convention)
+        except ValueError as exc:
+            raise ValueError(f"config.json action_convention: {exc}") from None
         self.spec = ModelSpec(
             cameras=tuple(self.config.cameras),
             tactile_views=tuple(self.config.tactile_views) if self.tactile_enabled else (),
@@ -89,13 +94,27 @@ class Policy:
         self._tactile_size = self.config.tactile.encoder.image_size
 
     @classmethod
-    def load(cls, source: str, device: str = "auto", dtype: str = "auto", seed: int = 0) -> Policy:
-        """`source`: a checkpoint folder or a preset name."""
+    def load(cls, source: str, device: str = "auto", dtype: str = "auto", seed: int = 0, *,
+             tokenizer: str | None = None, action_convention: str | None = None,
+             action_space: str | None = None) -> Policy:
+        """`source`: a checkpoint folder (any family model.formats reads) or a preset name;
+        `tokenizer`, `action_convention`, `action_space`: what the folder does not hold or say."""
         device = resolve_device(device)
         torch_dtype = resolve_dtype(dtype, device)
-        module = model.load(source, device=device, dtype=torch_dtype, seed=seed)
+        if action_convention is not None:
+            action_convention = check_convention(action_convention)
+        module = model.load(source, device=device, dtype=torch_dtype, seed=seed,
+                            action_convention=action_convention, action_space=action_space)
         module.eval()
-        pre = Preprocessor.from_checkpoint(module.checkpoint_dir, module.config, module.deploy)
+        info = module.checkpoint_info
+        if info is None:  # a preset records nothing: what is given is what it serves
+            if action_convention is not None:
+                module.deploy.action_convention = action_convention
+            if action_space is not None:
+                module.deploy.action_space = action_space
+        pre = Preprocessor.from_checkpoint(module.checkpoint_dir, module.config, module.deploy,
+                                           tokenizer=tokenizer,
+                                           norm_stats=info.norm_stats if info is not None else None)
         name = Path(source).name if module.checkpoint_dir is not None else source
         return cls(module, pre, name, device, torch_dtype)
 
@@ -103,6 +122,9 @@ class Policy:
         """The model half of the `info` reply."""
         return {
             "model": self.name,
+            # which family's directory it was read from (model.formats), "preset" for a preset
+            "checkpoint_format": (self.module.checkpoint_info.family
+                                  if getattr(self.module, "checkpoint_info", None) is not None else "preset"),
             "action_horizon": self.spec.action_horizon,
             "action_dim": self.spec.action_dim,
             "cameras": list(self.spec.cameras),
@@ -111,6 +133,7 @@ class Policy:
             "robots": list(self.spec.robots),
             "default_robot": self.deploy.default_robot,
             "action_convention": self.deploy.action_convention,
+            "action_space": self.deploy.action_space,
             "num_steps": self.config.num_steps,
             "device": self.device,
             "dtype": str(self.dtype).removeprefix("torch."),

@@ -174,7 +174,8 @@ class Server:
         self.batcher = Batcher(policy.infer, self.ctx, REPLY_ADDRESS + f"-{id(self)}",
                                max_batch=config.max_batch, batch_wait_s=config.batch_wait_ms / 1000.0,
                                max_queue=config.max_queue, on_batch=self.stats.record_batch,
-                               on_reply=self.stats.record_reply, on_result=on_result)
+                               on_reply=self.stats.record_reply, on_result=on_result,
+                               action_convention=policy.deploy.action_convention)
 
     def stop(self) -> None:
         """Ask `serve()` to finish (safe from a signal handler or another thread)."""

@@ -167,3 +167,67 @@ def test_example_control_loop_runs(server):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "done: 100 ticks, 2 chunks, every step executed" in out.stdout
     assert "untrained preset" in out.stdout  # the test knobs it applied are announced
+
+
+class NoIK:
+    """Forward kinematics of a real solver; inverse kinematics must not be asked for."""
+
+    def __init__(self, solver) -> None:
+        self.solver = solver
+        self.solves = 0
+
+    def forward_kinematics(self, q):
+        return self.solver.forward_kinematics(q)
+
+    def solve_chunk(self, poses, q_start):
+        self.solves += 1
+        raise AssertionError("a joint-space chunk went through IK")
+
+
+@pytest.fixture(scope="module")
+def joint_server():
+    # a ur5e policy in joint space: 6 joint deltas + an absolute gripper (openpi's convention)
+    proc = start_server("--preset", "tiny", "--action-space", "joint",
+                        "--action-convention", "elementwise:6,-1")
+    yield proc
+    proc.stop()
+
+
+def test_joint_space_checkpoint_drives_the_arm_without_ik(joint_server):
+    from kinematics.ik import ArmIK
+
+    platform = scaled_platform("ur5e")
+    sim = SimRobot(platform)
+    ik = [NoIK(ArmIK(arm.ik_spec, control_period=platform.control_period_s)) for arm in platform.arms]
+    with N0Client(joint_server.address, timeout_s=30.0, retries=1) as client:
+        info = client.info()
+        assert (info["action_space"], info["action_convention"]) == ("joint", "elementwise:6,-1")
+        pc = PlatformClient(platform, client, ik=ik)
+        pc.start_episode("pick up the cube")
+        start = sim.observe()
+        np.testing.assert_allclose(pc.measured_state(start)[:6], start.joints[0])  # the state is the joints
+        chunks = []
+        for _ in range(2 * H):
+            command = pc.step(sim.observe())
+            if command.new_chunk:
+                chunks.append(pc.last_chunk)
+            sim.apply(command)
+    assert ik[0].solves == 0 and pc.executor.chunks_completed == 2 and len(sim.applied) == 2 * H
+    for chunk in chunks:
+        raw = chunk.result.actions.astype(np.float64)
+        q = np.array([c.joints[0] for c in chunk.commands])
+        # joints = the chunk's start state + the (scaled) element-wise deltas; no IK in between
+        np.testing.assert_allclose(q, chunk.state[:6] + TEST_ACTION_SCALE * raw[:, :6], atol=1e-9)
+        grippers = [c.grippers[0] for c in chunk.commands]
+        np.testing.assert_allclose(grippers, platform.arms[0].gripper.to_device(raw[:, 6]), atol=1e-9)
+    np.testing.assert_allclose(sim.joints[0], sim.applied[-1].joints[0])
+
+
+def test_a_client_refuses_a_checkpoint_whose_action_space_is_unknown():
+    info = {"action_dim": 32, "action_horizon": 50, "cameras": ["base_0_rgb", "left_wrist_0_rgb"],
+            "tactile": False, "action_convention": "absolute", "action_space": "unspecified"}
+    with pytest.raises(ValueError, match="does not say: restart n0-serve with --action-space"):
+        PlatformClient("ur5e", None, info=info)
+    with pytest.raises(ValueError, match="pose convention 'world_delta' cannot be executed"):
+        PlatformClient("ur5e", None,
+                       info={**info, "action_space": "joint", "action_convention": "world_delta"})

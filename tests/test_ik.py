@@ -268,7 +268,7 @@ def test_dual_arm_chunk_through_the_container():
     grippers = [np.linspace(0, 1, 50), np.linspace(1, 0, 50)]
     chunk_abs = layout.pack(list(poses), grippers)
     state = chunk_abs[0]
-    for convention in relative.CONVENTIONS:
+    for convention in ("world_delta", "body", "elementwise:9,-1,9,-1", "absolute"):
         chunk_rel = relative.to_relative(chunk_abs, state, convention)
         recovered = relative.to_absolute(chunk_rel, state, convention)
         result = dual.solve_container_chunk(recovered, (paths[0][0], paths[1][0]))

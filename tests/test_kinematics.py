@@ -195,8 +195,12 @@ def test_container_errors_name_the_dims():
 # -- chunk-relative conventions -------------------------------------------------------------------
 
 
+# One spec per kind of convention (elementwise over both arms' pose and gripper dims).
+SPECS = ("world_delta", "body", "elementwise:9,-1,9,-1", "absolute")
+
+
 @FAST
-@given(chunks(), st.sampled_from(relative.CONVENTIONS))
+@given(chunks(), st.sampled_from(SPECS))
 def test_conventions_round_trip(data, convention):
     chunk, state, num_arms = data
     rel = relative.to_relative(chunk, state, convention)
@@ -208,7 +212,7 @@ def test_conventions_round_trip(data, convention):
 
 
 @FAST
-@given(chunks(), st.sampled_from(relative.CONVENTIONS))
+@given(chunks(), st.sampled_from(SPECS))
 def test_gripper_padding_and_inactive_slot_pass_through(data, convention):
     chunk, state, num_arms = data
     chunk = chunk.copy()
@@ -222,7 +226,7 @@ def test_gripper_padding_and_inactive_slot_pass_through(data, convention):
 
 
 @FAST
-@given(poses(), poses(), st.sampled_from(relative.CONVENTIONS))
+@given(poses(), poses(), st.sampled_from(relative.POSE_CONVENTIONS))
 def test_chunk_at_state_is_identity(ref, other, convention):
     state = layout.pack([ref, other], [0.3, 0.7])
     rel = relative.to_relative(state[None], state, convention)[0]
@@ -277,7 +281,7 @@ def test_to_absolute_orthonormalises_model_output():
 def test_relative_errors():
     state = layout.pack([np.eye(4)], [0.0])
     chunk = np.repeat(state[None], 3, axis=0)
-    known = r"convention: expected one of \['world_delta', 'body'\], got 'delta'"
+    known = r"convention: expected one of \['world_delta', 'body', 'elementwise', 'absolute'\].*got 'delta'"
     with pytest.raises(ValueError, match=known):
         relative.to_relative(chunk, state, "delta")
     with pytest.raises(ValueError, match=r"chunk_abs: expected shape \(H, 32\), got \(32,\)"):
@@ -290,6 +294,52 @@ def test_relative_errors():
     broken[1, 3:9] = 0.0
     with pytest.raises(ValueError, match=r"chunk_rel slot 0 rot6d \(dims 3–8\).*index \(1,\)"):
         relative.to_absolute(broken, state, "world_delta")
+
+
+def test_elementwise_matches_openpi_delta_actions_by_hand():
+    """openpi: DeltaActions(make_bool_mask(2, -1)) subtracts the state on dims 0-1 and keeps dim 2;
+    AbsoluteActions adds it back; dims past the mask are untouched."""
+    np.testing.assert_array_equal(relative.make_bool_mask(2, -1), [True, True, False])
+    np.testing.assert_array_equal(relative.make_bool_mask(3, -2, 1), [True] * 3 + [False] * 2 + [True])
+    state = np.zeros(32)
+    state[:4] = [1.0, 2.0, 3.0, 4.0]
+    actions = np.zeros((2, 32))
+    actions[:, :4] = [[3.0, 5.0, 7.0, 9.0], [4.0, 6.0, 8.0, 10.0]]
+    rel = relative.to_relative(actions, state, "elementwise:2,-1")
+    np.testing.assert_array_equal(rel[:, :4], [[2.0, 3.0, 7.0, 9.0], [3.0, 4.0, 8.0, 10.0]])
+    np.testing.assert_array_equal(relative.to_absolute(rel, state, "elementwise:2,-1"), actions)
+    # two 6-joint arms with grippers: joints are deltas, grippers absolute
+    joints = relative.to_relative(np.ones((1, 32)), np.full(32, 0.25), "elementwise:6,-1,6,-1")[0]
+    np.testing.assert_array_equal(joints[:14], [0.75] * 6 + [1.0] + [0.75] * 6 + [1.0])
+    np.testing.assert_array_equal(joints[14:], 1.0)
+    np.testing.assert_array_equal(relative.to_relative(actions, state, "absolute"), actions)
+
+
+def test_elementwise_rot6d_is_not_a_world_delta():
+    """A 40° yaw from a tilted state, encoded element-wise as openpi does: decoding it element-wise
+    gives the yaw back exactly; decoding the same numbers as world_delta is far off."""
+    R_s = se3.exp_so3(np.array([0.0, 0.0, np.deg2rad(-120.0)])) @ se3.exp_so3(np.array([0.6, 0.0, 0.0]))
+    yaw = se3.exp_so3(np.array([0.0, 0.0, np.deg2rad(40.0)]))
+    state = layout.pack([se3.pose_matrix(np.array([0.4, 0.0, 0.3]), R_s)], [0.0])
+    target = layout.pack([se3.pose_matrix(np.array([0.45, 0.02, 0.3]), yaw @ R_s)], [1.0])[None]
+    rel = relative.to_relative(target, state, "elementwise:9,-1")
+    np.testing.assert_allclose(rel[0, :9], target[0, :9] - state[:9], atol=1e-12)
+    back = relative.to_absolute(rel, state, "elementwise:9,-1")
+    np.testing.assert_allclose(back, target, atol=1e-12)
+    wrong = relative.to_absolute(rel, state, "world_delta")
+    err = se3.rotation_angle(layout.slot_poses(wrong, 0)[0, :3, :3].T @ (yaw @ R_s))
+    assert np.rad2deg(err) > 20.0  # 50° here
+
+
+def test_convention_specs_parse_and_refuse_with_the_expected_form():
+    assert relative.check_convention(" elementwise:9,-1,9,-1 ") == "elementwise:9,-1,9,-1"
+    assert relative.parse_convention("elementwise:6,-1").mask == (6, -1)
+    assert relative.check_convention("absolute") == "absolute"
+    for bad, message in (("elementwise", "needs a mask"), ("elementwise:0", "nonzero"),
+                         ("elementwise:x", "comma-separated integers"), ("absolute:3", "takes no mask"),
+                         ("elementwise:33", "more than the container's 32"), ("delta", "expected one of")):
+        with pytest.raises(ValueError, match=message):
+            relative.check_convention(bad)
 
 
 # -- registry and import hygiene ------------------------------------------------------------------

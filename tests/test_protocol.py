@@ -232,3 +232,21 @@ def test_reference_reply_has_lists_and_infer_time():
     actions = np.ones((4, 32), np.float32)
     reply = to_reference_reply({"status": "ok", "actions": actions, "timing": {"total_ms": 12.5}})
     assert reply["actions"] == actions.tolist() and reply["infer_time_ms"] == 12.5
+
+
+@pytest.mark.parametrize("convention",
+                         ["elementwise:9,-1", "elementwise:6,-1,6,-1", "absolute", "world_delta"])
+def test_reference_reply_actions_are_absolute_under_the_checkpoint_convention(convention):
+    from kinematics.relative import to_absolute
+
+    rng = np.random.default_rng(1)
+    actions = rng.normal(size=(4, 32)).astype(np.float32) * 0.1
+    actions[:, 3:9] += [1, 0, 0, 0, 1, 0]
+    state = np.zeros(32, np.float32)
+    state[:10] = [0.4, 0.1, 0.3, 1, 0, 0, 0, 1, 0, 0.5]
+    reply = to_reference_reply({"status": "ok", "actions": actions, "timing": {"total_ms": 1.0}}, state[:10],
+                               convention)
+    np.testing.assert_allclose(reply["actions"], to_absolute(actions, state, convention), atol=1e-6)
+    if convention.startswith("elementwise:9"):  # element-wise: the state added on dims 0-8 only
+        np.testing.assert_allclose(np.array(reply["actions"])[:, 9], actions[:, 9])
+        np.testing.assert_allclose(np.array(reply["actions"])[:, :9], actions[:, :9] + state[:9], atol=1e-6)

@@ -85,6 +85,40 @@ def test_seeded_replay_matches_an_independent_computation(server, dataset):
             np.testing.assert_allclose(chunk["pos_err_mm"], err.mean(), rtol=1e-4)
 
 
+def test_joint_space_replay_reports_joint_errors(dataset):
+    """Against a joint-space checkpoint (6 joint deltas + a gripper, element-wise) the replay compares
+    joint targets, not poses: joint errors in degrees over the mask's delta dims, gripper errors over
+    its absolute dims, each chunk re-derived here from a raw predict with the same noise."""
+    from client.n0_client import N0Client
+    from kinematics.relative import to_absolute
+
+    with start_server("--preset", "tiny", "--action-space", "joint",
+                      "--action-convention", "elementwise:6,-1") as joint_server:
+        report = replay(dataset, joint_server.address, episodes=[0], seed=3, progress=False)
+        assert report["action_space"] == "joint" and report["errors"] == []
+        episode_report = report["episodes"][0]
+        assert episode_report["pos_err_mm"]["count"] == 0
+        dims = open_dataset(dataset).episode(0).actions.shape[1]
+        assert episode_report["joint_err_deg"]["count"] == LENGTH * (dims - 1)  # all but gripper dim 6
+        assert episode_report["gripper_err"]["count"] == LENGTH
+        episode = open_dataset(dataset).episode(0)
+        with N0Client(joint_server.address, session="independent") as client:
+            client.reset(prompt=episode.task)
+            for chunk in episode_report["per_chunk"]:
+                frame = episode.frame(chunk["frame"])
+                result = client.predict(frame["cameras"], frame["tactile"], frame["state"],
+                                        prompt=episode.task, noise=chunk_noise(3, 0, chunk["frame"], H))
+                state = np.zeros(32)
+                state[: frame["state"].shape[0]] = frame["state"]
+                predicted = to_absolute(result.actions, state, "elementwise:6,-1")
+                logged = episode.actions[chunk["frame"]:chunk["frame"] + H]
+                err = np.abs(predicted[: len(logged), :dims] - logged)
+                joints = [d for d in range(dims) if d != 6]
+                expected = np.degrees(err[:, joints]).mean()
+                np.testing.assert_allclose(chunk["joint_err_deg"], expected, rtol=1e-4)
+                np.testing.assert_allclose(chunk["gripper_err"], err[:, 6].mean(), rtol=1e-4)
+
+
 def test_cli_writes_report_and_fails_on_protocol_errors(server, dataset, tmp_path):
     out = tmp_path / "report.json"
     ok = subprocess.run([sys.executable, "-m", "client.replay", str(dataset), "--server", server.address,

@@ -338,6 +338,33 @@ def test_reference_format_from_a_req_socket(server):
         sock.close()
 
 
+def test_reference_reply_is_the_native_chunk_made_absolute(server):
+    """The reference server replies with absolute actions; ours replies chunk-relative. Under the
+    same noise, the reference-format reply equals the native chunk with the checkpoint's convention
+    applied to the request's state."""
+    from kinematics.relative import to_absolute
+
+    info = call(server.address, {"cmd": "info"})
+    noise = np.random.default_rng(3).standard_normal((H, D)).astype(np.float32)
+    native = call(server.address, {
+        "cmd": "predict", "session": "native-ref", "state": STATE, "prompt": "insert", "noise": noise,
+        "images": {"base_0_rgb": IMAGE, "left_wrist_0_rgb": IMAGE},
+        "tactile": {"left_wrist_left": F0, "left_wrist_right": F1}})
+    assert native["status"] == "ok", native
+    reference = {"session": "reference-ref", "state": STATE.tolist(), "prompt": "insert", "noise": noise,
+                 "observation/image": IMAGE, "observation/wrist_image": IMAGE,
+                 "observation/left_tactile": F0, "observation/right_tactile": F1}
+    reply = call(server.address, reference)
+    assert reply["status"] == "ok" and "infer_time_ms" in reply, reply
+    state = np.zeros(D)
+    state[: STATE.size] = STATE
+    expected = to_absolute(native["actions"], state, info["action_convention"])
+    np.testing.assert_allclose(np.array(reply["actions"]), expected, atol=1e-4)
+    assert not np.allclose(np.array(reply["actions"]), native["actions"], atol=1e-2)  # not relative
+    for session in ("native-ref", "reference-ref"):  # the module's server holds few sessions
+        assert call(server.address, {"cmd": "close", "session": session})["status"] == "ok"
+
+
 # ---- hostile input -------------------------------------------------------------------------
 
 
