@@ -13,6 +13,8 @@ Entity layout (documented in docs/inspection.md; used by the server and by n0-re
     world/arm<k>/state                 Points3D  end-effector position at the request (arm base frame)
     world/arm<k>/chunk                 LineStrips3D  predicted end-effector path, absolute (H points)
     chunk/arm<k>/gripper               BarChart  gripper channel over the chunk (H values)
+    chunk/dims/<dd>                    BarChart  joint-space checkpoints instead of the two above: each
+                                                 used container dim of the absolute chunk (H values)
     timing/<field>                     Scalars   decode_ms, queue_ms, preprocess_ms, infer_ms, total_ms
     probe/latent_divergence            Scalars   cosine distance of mean-pooled z, with vs touch removed
     probe/action_divergence            BarChart  per-step L2 distance of the two chunks (H values)
@@ -27,6 +29,7 @@ import queue
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +61,7 @@ class InspectionRecord:
     timing: dict[str, float]
     prompt: str = ""
     probe: dict[str, object] | None = None
+    action_space: str = "ee_pose"  # "joint": the absolute chunk is joint targets, drawn as such
 
 
 def tactile_picture(diff: np.ndarray) -> np.ndarray:
@@ -173,6 +177,13 @@ class Inspector:
         for view, diff in r.tactile_diff.items():
             rec.log(f"tactile/{view}", rr.Image(tactile_picture(diff)))
         rec.log("state", rr.BarChart(r.state.astype(np.float64)))
+        if r.action_space != "ee_pose":  # joint targets (or unknown): no end-effector path to draw
+            targets = to_absolute(r.actions, r.state, r.action_convention)
+            for dim in range(targets.shape[1]):
+                if np.any(targets[:, dim]) or np.any(r.state[dim]):
+                    rec.log(f"chunk/dims/{dim:02d}", rr.BarChart(targets[:, dim].astype(np.float64)))
+            self._log_timing_and_probe(rec, r)
+            return
         num_arms = infer_num_arms(r.state)
         try:
             path = to_absolute(r.actions, r.state, r.action_convention, num_arms=num_arms)  # (H, 32)
@@ -184,6 +195,10 @@ class Inspector:
             rec.log(f"world/arm{arm}/state", rr.Points3D(r.state[None, base:base + 3]))
             rec.log(f"world/arm{arm}/chunk", rr.LineStrips3D([path[:, base:base + 3]]))
             rec.log(f"chunk/arm{arm}/gripper", rr.BarChart(path[:, base + GRIPPER].astype(np.float64)))
+        self._log_timing_and_probe(rec, r)
+
+    def _log_timing_and_probe(self, rec: Any, r: InspectionRecord) -> None:
+        rr = self._rr
         for key, value in r.timing.items():
             rec.log(f"timing/{key}", rr.Scalars([float(value)]))
         if r.probe is not None:

@@ -175,7 +175,7 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
                 diffs = {view: np.transpose((image - baselines[view]) / 127.5, (2, 0, 1))
                          for view, image in tactile.items()}
                 inspector.submit(_inspection_record(client.session, result, frame, diffs, reference,
-                                                    convention, task))
+                                                    convention, task, action_space))
     except N0ClientError as exc:
         report.error = f"{type(exc).__name__}: {exc}"
         log.error("episode %d: %s", index, report.error)
@@ -183,13 +183,14 @@ def replay_episode(client: N0Client, dataset: Any, index: int, *, horizon: int, 
 
 
 def _inspection_record(session: str, result: Any, frame: dict, diffs: dict[str, np.ndarray],
-                       state: np.ndarray, convention: str, task: str) -> Any:
+                       state: np.ndarray, convention: str, task: str, action_space: str = "ee_pose") -> Any:
     from client.inspection import InspectionRecord
 
     return InspectionRecord(
         session=session, step=result.step, wall_time=time.time(), cameras=frame["cameras"],
         tactile_diff=diffs, state=state.astype(np.float32), actions=result.actions,
-        action_convention=convention, timing=result.timing, prompt=task, probe=result.probe)
+        action_convention=convention, timing=result.timing, prompt=task, probe=result.probe,
+        action_space=action_space)
 
 
 def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | None = None,

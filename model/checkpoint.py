@@ -15,8 +15,9 @@ at a time, cast on the way), so loading never holds a second copy of the weights
 Loading is strict: every key must be a parameter of the model and every parameter must be in
 the checkpoint, with the same shape. The only tolerated differences are the known layouts of
 published checkpoints: LeRobot's `model.` prefix, transformers < 4.52 names, openpi's tied
-`paligemma.lm_head` standing in for `embed_tokens`, the unused `gemma_expert.lm_head`, and a
-Stage-1 `tactile_recon_head` when the config does not build one.
+`paligemma.lm_head` standing in for `embed_tokens`, the unused `gemma_expert.lm_head`, a
+Stage-1 `tactile_recon_head` when the config does not build one, and the reference N0-VTLA's
+`tactile_prior.*` (the predictor's old name) and `tactile_encoder.imagenet_mean/std` buffers.
 """
 
 from __future__ import annotations
@@ -63,6 +64,11 @@ EXPERT_LM_HEAD = "paligemma_with_expert.gemma_expert.lm_head.weight"  # never us
 LEROBOT_PREFIX = "model."
 TACTILE_BACKBONE = "tactile_encoder.backbone."
 RECON_HEAD = "tactile_recon_head."
+TACTILE_PREDICTOR = "tactile_predictor."
+LEGACY_PREDICTOR = "tactile_prior."  # the reference N0-VTLA's earlier name of the predictor
+# The reference's tactile encoder saves ImageNet mean/std buffers it uses only for uint8 input; the
+# served input is the float contact difference, never normalized (FACTS: no ImageNet normalization).
+REFERENCE_BUFFERS = ("tactile_encoder.imagenet_mean", "tactile_encoder.imagenet_std")
 
 
 class CheckpointError(ValueError):
@@ -252,6 +258,8 @@ class _Source:
 def _canonical(key: str, lerobot: bool) -> str:
     if lerobot:
         key = key[len(LEROBOT_PREFIX):]
+    if key.startswith(LEGACY_PREDICTOR):  # older reference N0-VTLA checkpoints
+        return TACTILE_PREDICTOR + key[len(LEGACY_PREDICTOR):]
     for old, new in LEGACY_RENAMES:
         if key.startswith(old):
             return new + key[len(old):]
@@ -302,7 +310,7 @@ def match_state(model: N0VTLA, source: _Source, dtype: torch.dtype, where: str) 
         source.add(EMBED_TOKENS, provided[TIED_LM_HEAD], source.readers[TIED_LM_HEAD],
                    source.origin[TIED_LM_HEAD])
         provided[EMBED_TOKENS] = provided[TIED_LM_HEAD]
-    ignored = {TIED_LM_HEAD, EXPERT_LM_HEAD}
+    ignored = {TIED_LM_HEAD, EXPERT_LM_HEAD, *REFERENCE_BUFFERS}
     if not any(n.startswith(RECON_HEAD) for n in expected):
         ignored |= {k for k in provided if k.startswith(RECON_HEAD)}
     missing = sorted(set(expected) - set(provided))

@@ -239,9 +239,8 @@ def load_config_json(path: str | Path) -> tuple[ModelConfig, DeployConfig]:
         raise ValueError(f"{path}: unknown field(s) {unknown}")
     if "preset" not in data and "model" not in data:
         raise ValueError(f"{path}: expected 'model' (the written-out network) or 'preset'")
-    model_cfg = preset(data.get("preset", "n0-vtla"))
-    if "model" in data:  # a fully written-out config wins over preset + overrides
-        model_cfg = _from_dict(ModelConfig, data["model"])
+    # a fully written-out config wins over preset + overrides (its "preset" is then only its name)
+    model_cfg = _from_dict(ModelConfig, data["model"]) if "model" in data else preset(data["preset"])
     model_cfg = apply_overrides(model_cfg, data.get("overrides", {}))
     for key in ("cameras", "tactile_views"):
         if key in data:

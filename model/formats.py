@@ -43,7 +43,7 @@ from model.preprocess import NormStats
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-FAMILIES = ("n0-vtla", "openpi", "lerobot")
+FAMILIES = ("n0-vtla", "openpi", "lerobot", "reference")
 UNSPECIFIED = "unspecified"  # an action space the checkpoint does not state
 
 # openpi `models/gemma.py` get_config (width, depth, mlp, heads, kv heads, head dim).
@@ -196,12 +196,7 @@ def read_checkpoint(
     elif "model" in data or "preset" in data:
         info = _n0(directory, config_path)
     elif any(k in data for k in REFERENCE_FIELDS):
-        found = sorted(k for k in data if k in REFERENCE_FIELDS)
-        raise CheckpointFormatError(
-            f"{config_path}: fields {found} are a reference N0-VTLA training config, "
-            "which this project does not read yet; write the checkpoint in this "
-            "project's layout (config.json with 'model', see docs/model.md)"
-        )
+        info = _reference(directory, data)
     elif "paligemma_variant" in data:
         info = _openpi(directory, data)
     else:
@@ -283,20 +278,7 @@ def _openpi(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
         data["action_dim"],
         where,
     )
-    assets = directory / "assets"
-    ids = (
-        sorted(p.parent.relative_to(assets).as_posix() for p in assets.rglob("norm_stats.json"))
-        if assets.is_dir()
-        else []
-    )
-    deploy = DeployConfig(
-        action_convention="", action_space=UNSPECIFIED, default_robot=ids[0] if len(ids) == 1 else None
-    )
-    known = [OPENPI_ASSETS[i] for i in ids if i in OPENPI_ASSETS]
-    details: dict[str, Any] = {"robots": ids or "none (assets/<asset_id>/norm_stats.json missing)"}
-    if len({k[:2] for k in known}) == 1:
-        deploy.action_convention, deploy.action_space = known[0][0], known[0][1]
-        details["actions"] = known[0][2]
+    deploy, details = _asset_actions(directory, OPENPI_ASSETS)
     return CheckpointInfo("openpi", directory, cfg, deploy, None, details)
 
 
@@ -322,8 +304,9 @@ def _lerobot(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
     cfg = pi05_config(
         "lerobot-pi05",
         gemma_variant(data.get("paligemma_variant", "gemma_2b"), f"{where} paligemma_variant", False),
-        gemma_variant(data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant",
-                      True),
+        gemma_variant(
+            data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant", True
+        ),
         data.get("chunk_size", 50),
         data.get("max_action_dim", 32),
         where,
@@ -419,6 +402,128 @@ def _apply_deploy_overrides(info: CheckpointInfo, convention: str | None, space:
             f"convention: pass --action-convention (world_delta, body, absolute or "
             f"elementwise:MASK){hint}"
         )
+
+
+# The reference N0-VTLA's N0VTLAConfig (a Pi0Config) as its config.json spells it. Read: mapped onto
+# the network; checked: only the given value is served; training: accepted as they are.
+REFERENCE_READ = (
+    "action_dim",
+    "action_horizon",
+    "max_token_len",
+    "paligemma_variant",
+    "action_expert_variant",
+    "tactile_predictor_enabled",
+    "n_latent",
+    "tactile_pool_grid",
+    "predictor_n_layers",
+    "predictor_n_heads",
+    "predictor_arch",
+    "z_gate_zero_init",
+    "tactile_image_keys",
+    "stage1_pretrain_enabled",
+    "stage1_recon_grid",
+)
+REFERENCE_CHECKED: dict[str, Any] = {
+    "pi05": True,
+    "tactile_mode": "latent",
+    "g_to_expert": False,
+    "use_tactile": False,
+    "tactile_single_token": False,
+    "discrete_state_input": True,
+    "input_res_mode": "off",
+    "expert_vision_type": None,
+    "expert_vision_path": None,
+}
+REFERENCE_TRAINING = (
+    "dtype",
+    "predictor_loss_weight",
+    "vl_dropout_prob",
+    "use_prefix_cache",
+    "stage1_lambda_rec",
+    "stage1_temperature",
+    "pytorch_compile_mode",
+    "low_cpu_mem_usage",
+    "input_res_content_box",
+    "input_res_topq",
+    "input_res_pool",
+    "input_res_tau",
+    "input_res_tau_floor",
+    "input_res_na_hist",
+    "input_res_stats",
+    "input_res_sibling",
+    "model_type",
+)
+# The reference's training configs by asset id (its n0vtla/training/config.py).
+REFERENCE_ASSETS: dict[str, tuple[str, str, str]] = {
+    "flexiv_vision_reference": ("elementwise:9,-1", "ee_pose", "Flexiv single arm, end-effector deltas"),
+    "canonical_tactile_task": ("elementwise:9,-1,9,-1", "ee_pose", "vtla_tactile_posttrain, two arms"),
+    "sim_single_arm_norm": ("elementwise:7,-1", "joint", "sim_single_arm_tactile, 7 joints + gripper"),
+    "n0_insert_hole_norm": ("elementwise:7,-1", "joint", "sim_single_arm_tactile, 7 joints + gripper"),
+    "sim_dual_arm_norm": ("elementwise:7,-1,7,-1", "joint", "sim_dual_arm_tactile, 2 x (7 joints + gripper)"),
+    "n0_dual_bowl_place_stack_norm": ("elementwise:7,-1,7,-1", "joint", "sim_dual_arm_tactile"),
+}
+
+
+def _asset_actions(directory: Path, table: dict[str, tuple[str, str, str]]) -> tuple[DeployConfig, dict]:
+    """The statistics' asset ids, and the actions a known asset id's training config defines."""
+    assets = directory / "assets"
+    ids = (
+        sorted(p.parent.relative_to(assets).as_posix() for p in assets.rglob("norm_stats.json"))
+        if assets.is_dir()
+        else []
+    )
+    deploy = DeployConfig(
+        action_convention="", action_space=UNSPECIFIED, default_robot=ids[0] if len(ids) == 1 else None
+    )
+    known = [table[i] for i in ids if i in table]
+    details: dict[str, Any] = {"robots": ids or "none (assets/<asset_id>/norm_stats.json missing)"}
+    if len({k[:2] for k in known}) == 1:
+        deploy.action_convention, deploy.action_space = known[0][0], known[0][1]
+        details["actions"] = known[0][2]
+    return deploy, details
+
+
+def _reference(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
+    where = f"{directory / CONFIG_FILE} (reference N0-VTLA)"
+    unknown = sorted(k for k in data if k not in (*REFERENCE_READ, *REFERENCE_CHECKED, *REFERENCE_TRAINING))
+    if unknown:
+        raise CheckpointFormatError(
+            f"{where}: unknown field(s) {unknown} (not an N0VTLAConfig field this project knows)"
+        )
+    for key, expected in REFERENCE_CHECKED.items():
+        if key in data and data[key] != expected:
+            raise CheckpointFormatError(f"{where} {key}: only {expected!r} is supported, got {data[key]!r}")
+    arch = data.get("predictor_arch", "joint_kv")
+    if data.get("tactile_predictor_enabled", False) and arch != "tactile_kv":
+        raise CheckpointFormatError(
+            f"{where} predictor_arch: only 'tactile_kv' (K/V = g, the released configs') "
+            f"is served, got {arch!r}"
+        )
+    cfg = pi05_config(
+        "reference-n0-vtla",
+        gemma_variant(data.get("paligemma_variant", "gemma_2b"), f"{where} paligemma_variant", False),
+        gemma_variant(
+            data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant", True
+        ),
+        data.get("action_horizon", 50),
+        data.get("action_dim", 32),
+        where,
+    )
+    cfg.max_token_len = int(data.get("max_token_len", cfg.max_token_len))
+    tac = cfg.tactile
+    tac.enabled = bool(data.get("tactile_predictor_enabled", False))
+    tac.n_latent = int(data.get("n_latent", 5))
+    tac.pool = int(data.get("tactile_pool_grid", 3))
+    tac.predictor_layers = int(data.get("predictor_n_layers", 2))
+    tac.predictor_heads = int(data.get("predictor_n_heads", 8))
+    tac.z_gate = bool(data.get("z_gate_zero_init", False))
+    tac.recon_head = bool(data.get("stage1_pretrain_enabled", False))
+    tac.recon_field = int(data.get("stage1_recon_grid", tac.recon_field))
+    if "tactile_image_keys" in data:
+        cfg.tactile_views = [str(k) for k in data["tactile_image_keys"]]
+    cfg.validate()
+    deploy, details = _asset_actions(directory, REFERENCE_ASSETS)
+    return CheckpointInfo("reference", directory, cfg, deploy, None, details)
 
 
 # ------------------------------------------------------------------------------------ tokenizer

@@ -105,6 +105,11 @@ def _graft_tactile(base: N0VTLA, device: str, seed: int) -> N0VTLA:
     if unexpected or any(not k.startswith(new) for k in missing):
         raise ValueError(f"grafting a tactile pathway: unexpected {unexpected}, missing "
                          f"{[k for k in missing if not k.startswith(new)]}")
+    if model.z_gate is not None:
+        # The reference's z_gate_zero_init: a grafted pathway starts muted, so the first step's
+        # suffix is exactly the base policy's and touch enters only as the gate learns to open.
+        with torch.no_grad():
+            model.z_gate.zero_()
     model.checkpoint_dir = base.checkpoint_dir
     return model
 

@@ -162,7 +162,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from client.inspection import Inspector
 
         inspector = Inspector(args.rerun)
-        on_result = inspection_hook(inspector, policy.deploy.action_convention, policy.spec.state_dim)
+        on_result = inspection_hook(inspector, policy.deploy.action_convention, policy.spec.state_dim,
+                                    policy.deploy.action_space)
     ctx = zmq.Context()
     authenticator = None
 
@@ -200,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def inspection_hook(inspector, action_convention: str, state_dim: int):
+def inspection_hook(inspector, action_convention: str, state_dim: int, action_space: str = "ee_pose"):
     """The worker's per-result callback that hands a record to the (non-blocking) Rerun logger."""
     from client.inspection import InspectionRecord
 
@@ -213,7 +214,7 @@ def inspection_hook(inspector, action_convention: str, state_dim: int):
             session=job.session, step=job.step, wall_time=time.time(), cameras=dict(request.images),
             tactile_diff=dict(tactile.diffs) if tactile is not None else {}, state=state,
             actions=outcome.actions, action_convention=action_convention, timing=dict(timing),
-            prompt=job.observation.prompt, probe=outcome.probe))
+            prompt=job.observation.prompt, probe=outcome.probe, action_space=action_space))
 
     return on_result
 

@@ -146,8 +146,7 @@ def test_own_config_refuses_unknown_fields_and_a_missing_model(tmp_path):
     with pytest.raises(CheckpointFormatError, match="not a checkpoint config this project knows"):
         read_checkpoint(directory)
     (directory / "config.json").write_text(json.dumps({"n_latent": 5, "predictor_arch": "tactile_kv"}))
-    with pytest.raises(CheckpointFormatError, match="reference N0-VTLA training config"):
-        read_checkpoint(directory)
+    assert read_checkpoint(directory, action_convention="absolute").family == "reference"
     assert isinstance(ModelConfig(), ModelConfig)
 
 
@@ -233,13 +232,12 @@ def _serve_and_compare(directory: Path, convention: str, cameras: list[str], ext
     return info, log
 
 
-@pytest.mark.slow
-def test_openpi_conversion_is_served(tmp_path, pi05_dummy_state):
+@pytest.fixture(scope="module")
+def openpi_dir(tmp_path_factory, pi05_dummy_state):
+    """The dummy pi0.5 as openpi's converter lays it out, with trossen (ALOHA) statistics."""
     from safetensors.torch import save_file
 
-    from model.preprocess import BUNDLED_TINY_TOKENIZER
-
-    directory = tmp_path / "pi05_aloha_dummy"
+    directory = tmp_path_factory.mktemp("openpi") / "pi05_aloha_dummy"
     (directory / "assets" / "trossen").mkdir(parents=True)
     save_file(pi05_dummy_state, str(directory / "model.safetensors"), metadata={"format": "pt"})
     (directory / "config.json").write_text(json.dumps({
@@ -247,6 +245,14 @@ def test_openpi_conversion_is_served(tmp_path, pi05_dummy_state):
         "action_expert_variant": "dummy", "precision": "bfloat16"}))
     (directory / "assets" / "trossen" / "norm_stats.json").write_text(json.dumps(
         {"norm_stats": {"state": _stats_json(32, 1), "actions": _stats_json(32, 2)}}))
+    return directory
+
+
+@pytest.mark.slow
+def test_openpi_conversion_is_served(openpi_dir):
+    from model.preprocess import BUNDLED_TINY_TOKENIZER
+
+    directory = openpi_dir
     # openpi does not ship the tokenizer with a checkpoint: here it is given by path (any SentencePiece
     # model serves the test; the real one is PaliGemma's)
     info, log = _serve_and_compare(directory, "elementwise:6,-1,6,-1", list(CAMERAS),
@@ -287,3 +293,113 @@ def test_lerobot_pi05_directory_is_served(tmp_path, pi05_dummy_state, monkeypatc
     assert info["action_space"] == "unspecified" and info["robots"] == ["lerobot"]
     assert info["checkpoint_format"] == "lerobot"
     assert "detected lerobot checkpoint" in log
+
+
+@pytest.mark.slow
+def test_convert_writes_the_own_layout_which_loads_back_identically(openpi_dir, tmp_path):
+    import model as n0
+    from model.convert import main as convert_main
+    from model.preprocess import BUNDLED_TINY_TOKENIZER, load_norm_stats
+
+    out = tmp_path / "converted"
+    assert convert_main([str(openpi_dir), str(out), "--tokenizer", str(BUNDLED_TINY_TOKENIZER)]) == 0
+    converted = read_checkpoint(out)
+    assert converted.family == "n0-vtla"
+    deploy = converted.deploy
+    assert (deploy.action_convention, deploy.action_space) == ("elementwise:6,-1,6,-1", "joint")
+    assert (out / "tokenizer.model").read_bytes() == BUNDLED_TINY_TOKENIZER.read_bytes()
+    original, again = load_norm_stats(openpi_dir)["trossen"], load_norm_stats(out)["trossen"]
+    np.testing.assert_array_equal(original["actions"].q99, again["actions"].q99)
+    a = n0.load(openpi_dir, dtype=torch.bfloat16)
+    b = n0.load(out, dtype=torch.bfloat16)
+    assert a.config == b.config
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    with pytest.raises(SystemExit):  # a second conversion into the same place is refused
+        convert_main([str(openpi_dir), str(out), "--tokenizer", str(BUNDLED_TINY_TOKENIZER)])
+
+
+# ------------------------------------------------------------------ the reference N0-VTLA release
+REFERENCE_CONFIG = {
+    # N0VTLAConfig fields as the reference's sim_single_arm_tactile config sets them (dummy Gemma here)
+    "action_dim": 32, "action_horizon": 50, "max_token_len": 200, "paligemma_variant": "dummy",
+    "action_expert_variant": "dummy", "pi05": True, "dtype": "bfloat16", "tactile_predictor_enabled": True,
+    "tactile_mode": "latent", "n_latent": 5, "tactile_pool_grid": 3, "predictor_n_layers": 2,
+    "predictor_n_heads": 8, "predictor_arch": "tactile_kv", "z_gate_zero_init": False,
+    "tactile_image_keys": ["tactile_a", "tactile_b"], "vl_dropout_prob": 0.0, "predictor_loss_weight": 0.0,
+}
+
+
+def reference_dir(root: Path, config: dict | None = None) -> Path:
+    directory = root / "n0_VTLA_insert_hole"
+    (directory / "assets" / "n0_insert_hole_norm").mkdir(parents=True)
+    (directory / "config.json").write_text(json.dumps(config or REFERENCE_CONFIG))
+    (directory / "model.safetensors").write_bytes(b"")
+    (directory / "assets" / "n0_insert_hole_norm" / "norm_stats.json").write_text(json.dumps(
+        {"norm_stats": {"state": _stats_json(32, 5), "actions": _stats_json(32, 6)}}))
+    return directory
+
+
+def reference_names(cfg) -> dict[str, tuple[int, ...]]:
+    """The stored names of a reference checkpoint of `cfg`: the predictor under its older name
+    `tactile_prior.`, the encoder's ImageNet buffers, the tied embedding as openpi stores it."""
+    from model.checkpoint import EMBED_TOKENS, TIED_LM_HEAD, checkpoint_specs
+
+    names = {k: shape for k, (shape, _) in checkpoint_specs(cfg, torch.float32).items()}
+    names[TIED_LM_HEAD] = names.pop(EMBED_TOKENS)
+    names = {k.replace("tactile_predictor.", "tactile_prior.", 1): v for k, v in names.items()}
+    names.update({f"tactile_encoder.imagenet_{k}": (1, 3, 1, 1) for k in ("mean", "std")})
+    return names
+
+
+def test_reference_release_is_read_as_reference(tmp_path):
+    from model.checkpoint import match_state, weights_source
+    from model.n0vtla import N0VTLA
+
+    info = read_checkpoint(reference_dir(tmp_path))
+    assert info.family == "reference"
+    tac = info.model.tactile
+    assert tac.enabled and (tac.n_latent, tac.pool, tac.predictor_layers, tac.predictor_heads) == (5, 3, 2, 8)
+    assert not tac.z_gate and tac.encoder.width == 768  # DINOv2-base
+    assert info.model.tactile_views == ["tactile_a", "tactile_b"]
+    assert (info.deploy.action_convention, info.deploy.action_space) == ("elementwise:7,-1", "joint")
+    with torch.device("meta"):
+        model = N0VTLA(info.model)
+    source = weights_source(reference_names(info.model), lambda name: None, "reference")
+    assert len(match_state(model, source, torch.float32, "reference")) == sum(1 for _ in model.parameters())
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("predictor_arch", "joint_kv", "only 'tactile_kv'"),
+    ("tactile_mode", "vlm_concat", "tactile_mode: only 'latent'"),
+    ("g_to_expert", True, "g_to_expert"),
+    ("input_res_mode", "uniform10", "input_res_mode"),
+    ("n_latnet", 5, r"unknown field\(s\) \['n_latnet'\]"),
+])
+def test_reference_fields_are_mapped_or_refused_by_name(tmp_path, field, value, message):
+    with pytest.raises(CheckpointFormatError, match=message):
+        read_checkpoint(reference_dir(tmp_path, {**REFERENCE_CONFIG, field: value}))
+
+
+@pytest.mark.slow
+def test_reference_release_is_served(tmp_path):
+    from safetensors.torch import save_file
+
+    from model.checkpoint import EMBED_TOKENS, TIED_LM_HEAD, build_model, to_checkpoint_name
+    from model.preprocess import BUNDLED_TINY_TOKENIZER
+
+    directory = reference_dir(tmp_path)
+    info = read_checkpoint(directory)
+    model = build_model(info.model, dtype=torch.bfloat16, seed=5)
+    state = {to_checkpoint_name(n): t.detach().contiguous() for n, t in model.state_dict().items()}
+    del model
+    state[TIED_LM_HEAD] = state.pop(EMBED_TOKENS)
+    state = {k.replace("tactile_predictor.", "tactile_prior.", 1): v for k, v in state.items()}
+    state["tactile_encoder.imagenet_mean"] = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    state["tactile_encoder.imagenet_std"] = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    save_file(state, str(directory / "model.safetensors"))
+    info, log = _serve_and_compare(directory, "elementwise:7,-1", list(CAMERAS),
+                                   ("--tokenizer", str(BUNDLED_TINY_TOKENIZER)))
+    assert info["tactile"] and info["tactile_views"] == ["tactile_a", "tactile_b"]
+    assert info["checkpoint_format"] == "reference" and info["action_space"] == "joint"
+    assert "detected reference checkpoint" in log and "5 latents" in log

@@ -77,6 +77,33 @@ def test_saved_recording_has_documented_entities(tmp_path):
     assert "/probe/action_divergence" not in dual
 
 
+def test_joint_space_chunk_is_drawn_as_joint_targets(tmp_path):
+    """A joint-space checkpoint's chunk is joints, not poses: each used dim of the absolute chunk
+    (the element-wise deltas added to the joint state) is logged; no end-effector path is drawn."""
+    import dataclasses
+
+    state = np.zeros(32, np.float32)
+    state[:7] = [0.1, -0.5, 0.4, 0.0, 0.2, 0.3, 0.8]  # six joints + a gripper
+    actions = np.zeros((H, 32), np.float32)
+    actions[:, 0] = np.linspace(0.0, 0.2, H)  # joint 0 moves by up to 0.2 rad
+    actions[:, 6] = 0.25  # the gripper, absolute
+    record = dataclasses.replace(_record("joint-c", 0, 1, False), state=state, actions=actions,
+                                 action_convention="elementwise:6,-1", action_space="joint")
+    inspector = Inspector(f"save:{tmp_path}")
+    inspector.submit(record)
+    inspector.close()
+    entities = read_rrd(tmp_path / "joint-c.rrd")
+    assert "/world/arm0/chunk" not in entities and "/timing/infer_ms" in entities
+
+    def bars(entity: str) -> list[float]:
+        value = next(v for k, v in entities[entity][0].items() if k.startswith("BarChart:values"))
+        return value[0]["buffer"]
+
+    np.testing.assert_allclose(bars("/chunk/dims/00"), 0.1 + np.linspace(0.0, 0.2, H), atol=1e-6)
+    np.testing.assert_allclose(bars("/chunk/dims/06"), 0.25, atol=1e-7)
+    assert "/chunk/dims/07" not in entities  # unused dims are not logged
+
+
 def test_tactile_picture_is_mid_grey_without_contact():
     diff = np.zeros((3, 8, 8), np.float32)
     diff[0, 0, 0] = 2.0

@@ -195,10 +195,10 @@ def test_recorded_target_trains_on_the_recorded_chunks(env, tmp_path):
     recorded = [(e, t, ds.episode(e).column("action.chunk")[t], ds.episode(e).state[t])
                 for e in ds.episodes for t in np.flatnonzero(ds.episode(e).column("action.chunk_valid"))]
     assert len(recorded) == 2 * 8  # frames 0, 3, ... 21 of each episode
-    for convention in ("world_delta", "body"):
+    for convention in ("world_delta", "body", "elementwise:9,-1"):
         stats = compute_norm_stats(ds, H, convention, target="recorded")
         targets = np.stack([c if convention == "world_delta" else
-                            to_relative(to_absolute(c, s, "world_delta"), s, "body")
+                            to_relative(to_absolute(c, s, "world_delta"), s, convention)
                             for _, _, c, s in recorded])
         np.testing.assert_allclose(stats["actions"].mean, targets.reshape(-1, 32)[:, :10].mean(0), atol=1e-6)
         pre = Preprocessor(env.cfg, env.pre.deploy, env.pre.tokenizer, {ROBOT: stats})
@@ -443,3 +443,18 @@ def test_retrieval_top1_logic(env):
     assert result["samples"] == n_valid and result["chance"] == 0.25
     for key in ("top1_predictor", "top1_current_encoding"):
         assert 0.0 <= result[key] <= 1.0
+
+
+def test_a_grafted_pathway_with_a_gate_starts_muted(tmp_path):
+    """The reference's z_gate_zero_init: a tactile pathway grafted onto a base checkpoint starts
+    with z_gate = 0, so z reaches the expert only as the gate learns to open."""
+    cfg = small_config()
+    cfg.tactile.enabled = False
+    cfg.tactile.z_gate = True
+    n0.save(build_model(cfg, seed=2), tmp_path / "base")
+    model = build_for_stage(tmp_path / "base", "1", seed=3)
+    assert model.tactile_enabled and model.z_gate.item() == 0.0 and model.z_gate.requires_grad is False
+    z = torch.randn(2, cfg.tactile.n_latent, cfg.llm.width)
+    assert torch.count_nonzero(model.latent_tokens(z)) == 0
+    trained = build_for_stage(tmp_path / "base", "3", seed=3)  # Stage 3 trains the gate
+    assert trained.z_gate.item() == 0.0 and trained.z_gate.requires_grad
