@@ -3,9 +3,9 @@
     n0-make-task-data OUT --episodes 100 --seed 0 --holdout 20
 
 writes ``OUT/train`` (seeds ``S .. S+N-1``) and ``OUT/holdout`` (seeds ``S+N .. S+N+K-1``), each a
-dataset root that ``n0-check`` and ``client.dataset.open_dataset`` take directly, plus ``OUT/task.json``
+dataset root that ``n0-check`` and ``episodes.dataset.open_dataset`` take directly, plus ``OUT/task.json``
 (the task's constants, the seeds and the expert's success rates). Episodes go through
-``client.recorder.EpisodeRecorder``: state = measured pose + gripper, action = the commanded absolute
+``episodes.recorder.EpisodeRecorder``: state = measured pose + gripper, action = the commanded absolute
 container, cameras at 224x224, tactile at the sensors' native 240x320 (lossless), ``action.chunk``
 (chunk-relative, ``world_delta``) on every frame: the expert's plan where it planned, elsewhere the
 plan it would make from there (``--chunks plans``: only the former), outcome success/failure, and the
@@ -52,7 +52,7 @@ CHUNK_LABELS = ("every-frame", "plans")
 
 def open_recorder(root: Path | str, config: GraspConfig):
     """An ``EpisodeRecorder`` laid out for the grasp task."""
-    from client.recorder import EpisodeRecorder
+    from episodes.recorder import EpisodeRecorder
 
     return EpisodeRecorder(
         root,

@@ -2,7 +2,7 @@
 canonical container, camera frames that follow the pose, tactile frames with a static baseline period
 followed by contact blobs.
 
-``write_synthetic_dataset`` records v3.0 datasets through :class:`client.recorder.EpisodeRecorder`;
+``write_synthetic_dataset`` records v3.0 datasets through :class:`episodes.recorder.EpisodeRecorder`;
 ``write_v21_dataset`` writes the older v2.1 layout directly (one parquet and one mp4 per episode).
 Fault switches (millimetre units, delta actions, padded tactile, no baseline) produce datasets that
 ``n0-check`` must reject.
@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from client.recorder import DEFAULT_COLUMNS, EpisodeRecorder, feature_stats
+from episodes.recorder import DEFAULT_COLUMNS, EpisodeRecorder, feature_stats
 from kinematics.relative import to_relative
 from kinematics.se3 import rot6d_from_matrix
 

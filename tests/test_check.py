@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from client.check import SYMPTOMS, check_dataset, main
+from episodes.check import SYMPTOMS, check_dataset, main
 from tests.synthetic import reencode_video, write_synthetic_dataset
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ def codes(root: Path) -> set[str]:
 
 def test_clean_dataset_passes_cli_subprocess(clean):
     result = subprocess.run(
-        [sys.executable, "-m", "client.check", str(clean), "--json"],
+        [sys.executable, "-m", "episodes.check", str(clean), "--json"],
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,
@@ -50,7 +50,7 @@ def test_truncated_video_is_caught_by_cli(copy_of_clean):
     data = video.read_bytes()
     video.write_bytes(data[: len(data) // 2])
     result = subprocess.run(
-        [sys.executable, "-m", "client.check", str(copy_of_clean), "--json"],
+        [sys.executable, "-m", "episodes.check", str(copy_of_clean), "--json"],
         cwd=REPO_ROOT,
         capture_output=True,
         text=True,

@@ -83,8 +83,8 @@ def test_serve_unknown_preset_is_one_line():
 
 @pytest.mark.parametrize("module, func, prog, args", [
     ("server.cli", "main", "n0-serve", ["--preset", "tiny"]),
-    ("model.train_cli", "main", "n0-train", ["--data", "d", "--out", "o"]),
-    ("model.train_cli", "stats_main", "n0-stats", ["--data", "d", "--out", "o"]),
+    ("training.cli", "main", "n0-train", ["--data", "d", "--out", "o"]),
+    ("training.cli", "stats_main", "n0-stats", ["--data", "d", "--out", "o"]),
 ])
 def test_server_side_commands_without_torch_say_what_to_install(module, func, prog, args):
     proc = run(entry(module, func, NO_TORCH), *args)
@@ -93,8 +93,8 @@ def test_server_side_commands_without_torch_say_what_to_install(module, func, pr
 
 
 # ------------------------------------------------------------------ help
-@pytest.mark.parametrize("module, func", [("model.train_cli", "main"), ("model.train_cli", "stats_main"),
-                                          ("server.cli", "main"), ("client.check", "main")])
+@pytest.mark.parametrize("module, func", [("training.cli", "main"), ("training.cli", "stats_main"),
+                                          ("server.cli", "main"), ("episodes.check", "main")])
 def test_help_answers_without_torch(module, func):
     proc = run(entry(module, func, NO_TORCH), "--help")
     assert proc.returncode == 0, proc.stderr
@@ -102,7 +102,7 @@ def test_help_answers_without_torch(module, func):
 
 
 def test_every_train_option_has_help_and_shows_its_default():
-    from model.train_cli import stats_parser, train_parser
+    from training.cli import stats_parser, train_parser
 
     for parser in (train_parser(), stats_parser()):
         for action in parser._actions:
@@ -119,9 +119,9 @@ def test_every_train_option_has_help_and_shows_its_default():
 
 
 def test_check_help_shows_defaults():
-    from client.check import MAX_GOP
+    from episodes.check import MAX_GOP
 
-    proc = run(entry("client.check"), "--help")
+    proc = run(entry("episodes.check"), "--help")
     assert f"(default: {MAX_GOP})" in " ".join(proc.stdout.split())
 
 
@@ -206,7 +206,7 @@ def test_replay_against_a_dead_address_fails_fast_with_one_line(tmp_path):
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=1, length=20, baseline_s=0.2)
     address = free_address()
     started = time.monotonic()
-    proc = run(entry("client.replay"), str(dataset), "--server", address)
+    proc = run(entry("episodes.replay"), str(dataset), "--server", address)
     assert time.monotonic() - started < 20.0  # interpreter start-up included; the wait itself is 3 s
     assert_one_line_error(proc, "n0-replay", "nothing answers at " + address)
 

@@ -15,9 +15,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from client.check import check_dataset
-from client.dataset import DatasetError, FeatureMap, open_dataset, require_decoder
-from client.recorder import EpisodeRecorder, RecorderError
+from episodes.check import check_dataset
+from episodes.dataset import DatasetError, FeatureMap, open_dataset, require_decoder
+from episodes.recorder import EpisodeRecorder, RecorderError
 from tests.synthetic import (
     SyntheticConfig,
     make_recorder,
@@ -235,7 +235,8 @@ def test_sigkill_mid_episode_leaves_readable_dataset_and_resumes(tmp_path, caplo
     assert check_dataset(root) == []
 
     config = SyntheticConfig(length=30)
-    with caplog.at_level(logging.WARNING, logger="client.recorder"), make_recorder(root, config) as recorder:
+    with caplog.at_level(logging.WARNING, logger="episodes.recorder"), \
+            make_recorder(root, config) as recorder:
         assert recorder.num_episodes == 2
         written = record_synthetic_episode(recorder, config, seed=5, task="resumed episode")
     assert "discarding unfinished episode staging" in caplog.text

@@ -298,8 +298,8 @@ def test_lerobot_pi05_directory_is_served(tmp_path, pi05_dummy_state, monkeypatc
 @pytest.mark.slow
 def test_convert_writes_the_own_layout_which_loads_back_identically(openpi_dir, tmp_path):
     import model as n0
-    from model.convert import main as convert_main
     from model.preprocess import BUNDLED_TINY_TOKENIZER, load_norm_stats
+    from server.convert import main as convert_main
 
     out = tmp_path / "converted"
     assert convert_main([str(openpi_dir), str(out), "--tokenizer", str(BUNDLED_TINY_TOKENIZER)]) == 0

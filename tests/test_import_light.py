@@ -53,8 +53,49 @@ def test_client_and_kinematics_import_without_torch():
 
 def test_command_lines_parse_without_torch():
     """The n0-train / n0-stats parsers and the model config load without torch (instant --help)."""
-    probe = ("import sys; import model.train_cli, model.config; "
+    probe = ("import sys; import training.cli, model.config; "
              "print(sorted(m for m in sys.modules if m.split('.')[0] == 'torch'))")
     out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True,
                          timeout=60)
     assert out.stdout.strip() == "[]"
+
+
+# The import rules of docs/architecture.md, each checked in a fresh interpreter.
+SERVER_MODULES = ["server", "server.transport", "server.batching", "server.sessions", "server.policy",
+                  "server.cli", "server.security", "server.convert"]
+ROBOT_RUNTIME = ("client.robot_client", "client.executor", "client.platforms", "client.sim", "client.safety",
+                 "kinematics.ik", "placo", "episodes")
+EPISODES_MODULES = ["episodes", "episodes.dataset", "episodes.recorder", "episodes.check", "episodes.replay"]
+
+
+def _loaded_after(modules: list[str], prefixes: tuple[str, ...]) -> list[str]:
+    probe = ("import importlib, json, sys\n"
+             "for name in json.loads(sys.argv[1]): importlib.import_module(name)\n"
+             "prefixes = tuple(json.loads(sys.argv[2]))\n"
+             "print(json.dumps(sorted(m for m in sys.modules if m == prefixes or m.startswith(prefixes))))")
+    out = subprocess.run([sys.executable, "-c", probe, json.dumps(modules), json.dumps(prefixes)], check=True,
+                         capture_output=True, text=True, timeout=120)
+    return [m for m in json.loads(out.stdout.strip().splitlines()[-1])
+            if m in prefixes or any(m.startswith(p + ".") or m == p for p in prefixes)]
+
+
+def test_server_never_loads_the_robot_side_runtime_or_episodes():
+    assert _loaded_after(SERVER_MODULES, ROBOT_RUNTIME) == []
+
+
+def test_episodes_and_client_never_load_torch_or_the_model():
+    assert _loaded_after([*EPISODES_MODULES, *CLIENT_MODULES], ("torch", "model", "server", "training")) == []
+
+
+def test_model_depends_on_nothing_of_ours():
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parent.parent / "model"
+    ours = ("client", "server", "episodes", "training", "kinematics", "tasks")
+    offenders = []
+    for path in sorted(root.glob("*.py")):
+        for line in path.read_text().splitlines():
+            words = line.strip().split()
+            if len(words) >= 2 and words[0] in ("import", "from") and words[1].split(".")[0] in ours:
+                offenders.append(f"{path.name}: {line.strip()}")
+    assert offenders == []

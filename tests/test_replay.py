@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from client.dataset import open_dataset
-from client.replay import chunk_noise, compare_chunk, replay
+from episodes.dataset import open_dataset
+from episodes.replay import chunk_noise, compare_chunk, replay
 from kinematics.layout import pack
 from kinematics.se3 import exp_so3, pose_matrix
 from tests.conftest import REPO, start_server
@@ -121,7 +121,7 @@ def test_joint_space_replay_reports_joint_errors(dataset):
 
 def test_cli_writes_report_and_fails_on_protocol_errors(server, dataset, tmp_path):
     out = tmp_path / "report.json"
-    ok = subprocess.run([sys.executable, "-m", "client.replay", str(dataset), "--server", server.address,
+    ok = subprocess.run([sys.executable, "-m", "episodes.replay", str(dataset), "--server", server.address,
                          "--episodes", "1", "--report", str(out), "--no-progress"],
                         cwd=REPO, capture_output=True, text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr
@@ -129,7 +129,7 @@ def test_cli_writes_report_and_fails_on_protocol_errors(server, dataset, tmp_pat
     assert [e["episode"] for e in report["episodes"]] == [1]
     assert "frames/s" in ok.stdout
 
-    bad = subprocess.run([sys.executable, "-m", "client.replay", str(dataset), "--server", server.address,
+    bad = subprocess.run([sys.executable, "-m", "episodes.replay", str(dataset), "--server", server.address,
                           "--episodes", "0", "--robot", "no_such_robot", "--no-progress"],
                          cwd=REPO, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 1

@@ -54,7 +54,7 @@ def test_only_allow_listed_clients_are_served(tmp_path):
 
         # the replay tool takes the same keys from the command line
         dataset = write_synthetic_dataset(tmp_path / "data", episodes=1, length=60)
-        argv = [sys.executable, "-m", "client.replay", str(dataset), "--server", server.address,
+        argv = [sys.executable, "-m", "episodes.replay", str(dataset), "--server", server.address,
                 "--curve-secret-key", str(robot_secret), "--server-key", str(server_pub), "--no-progress"]
         replay = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=REPO)
         assert replay.returncode == 0, replay.stderr

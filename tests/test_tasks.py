@@ -12,9 +12,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from client.check import check_dataset
-from client.dataset import open_dataset
-from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from episodes.check import check_dataset
+from episodes.dataset import open_dataset
+from episodes.recorder import CHUNK_KEY, CHUNK_VALID_KEY
 from tasks.grasp import (
     CAMERAS,
     MARKER_REACH_PX,
@@ -194,7 +194,7 @@ def test_expert_probes_spread_and_a_firm_probe_is_eased_back_to_the_target(monke
 
 def test_tasks_do_not_import_torch():
     code = ("import sys, tasks, tasks.grasp, tasks.make_dataset, client.n0_client, client.executor, "
-            "client.recorder; assert 'torch' not in sys.modules, 'torch imported'")
+            "episodes.recorder; assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
 
 

@@ -11,13 +11,15 @@ import pytest
 import torch
 
 import model as n0
-from client.dataset import open_dataset
+from episodes.dataset import open_dataset
 from kinematics.relative import to_relative
 from model.checkpoint import build_model
 from model.config import preset
-from model.data import TrainingData, compute_norm_stats, contact_change_field
 from model.preprocess import Preprocessor, PromptTokenizer, read_norm_stats_file
-from model.train import (
+from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
+from training.cli import TrainConfig, main, stats_main
+from training.data import TrainingData, compute_norm_stats, contact_change_field
+from training.train import (
     LossSettings,
     TrainStep,
     action_loss,
@@ -34,8 +36,6 @@ from model.train import (
     to_device,
     train,
 )
-from model.train_cli import TrainConfig, main, stats_main
-from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
 
 H = 8  # action horizon of the test model
 FUTURE = 4  # z* horizon in the tests
@@ -173,7 +173,7 @@ def test_chunk_weight_repeats_the_frames_that_carry_a_recorded_chunk(env):
 
 
 def test_chunk_weight_refuses_episodes_recorded_without_their_chunks(env, tmp_path):
-    from client.dataset import DatasetError
+    from episodes.dataset import DatasetError
 
     # A v2.1 dataset as LeRobot writes it: executed actions only, no action.chunk columns.
     root = write_v21_dataset(tmp_path / "v21", episodes=1, config=SyntheticConfig(length=24),
@@ -186,7 +186,7 @@ def test_chunk_weight_refuses_episodes_recorded_without_their_chunks(env, tmp_pa
 
 
 def test_recorded_target_trains_on_the_recorded_chunks(env, tmp_path):
-    from client.dataset import DatasetError
+    from episodes.dataset import DatasetError
     from kinematics.relative import to_absolute
 
     root = write_synthetic_dataset(tmp_path / "labelled", episodes=2, length=24, baseline_s=0.2,
@@ -398,7 +398,7 @@ def test_cli_stages_chain_and_checkpoint_serves(env, tmp_path):
 
 @pytest.mark.slow
 def test_cli_trains_on_several_datasets_together(env, tmp_path, capsys):
-    from client.dataset import DatasetError
+    from episodes.dataset import DatasetError
 
     roots = [write_synthetic_dataset(tmp_path / name, episodes=2, length=24, baseline_s=0.2, seed=seed,
                                      chunk_horizon=H, chunk_every=3) for name, seed in (("a", 0), ("b", 5))]

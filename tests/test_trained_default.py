@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from client.replay import replay
+from episodes.replay import replay
 from model.assets import GRASP_CHECKPOINT
 from tasks.make_dataset import write_dataset
 from tests.conftest import call, start_server

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from client.dataset import (
+from episodes.dataset import (
     EPISODES_DIR,
     INFO_PATH,
     STATS_PATH,
@@ -724,7 +724,7 @@ class EpisodeRecorder:
         if self._exact_values is None:
             import pyarrow.parquet as pq
 
-            from client.dataset import _column_to_numpy
+            from episodes.dataset import _column_to_numpy
 
             self._exact_values = {key: [] for key in EXACT_STATS_KEYS}
             for row in self._episode_rows:

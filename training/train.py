@@ -12,7 +12,7 @@ t ~ Beta(1.5, 1)·0.999 + 0.001, MSE over the (H, 32) chunk with padded steps ma
 
     n0-train --data DATASET --out DIR --stage 1|2|3|free --init PRESET_OR_DIR --steps N ...
     n0-stats --data DATASET --out DIR            (normalization statistics only)
-    torchrun --nproc_per_node=N -m model.train ...  (DDP; see docs/training.md)
+    torchrun --nproc_per_node=N -m training.train ...  (DDP; see docs/training.md)
 """
 
 from __future__ import annotations
@@ -37,15 +37,15 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import model as n0
-from client.dataset import DatasetError, LeRobotDataset, open_dataset
+from episodes.dataset import DatasetError, LeRobotDataset, open_dataset
 from model.checkpoint import SafetensorsFile, build_model
 from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
-from model.data import TrainingData, compute_norm_stats, split_episodes
 from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA, Prefix
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
-from model.train_cli import STAGES, TrainConfig
+from training.cli import STAGES, TrainConfig
+from training.data import TrainingData, compute_norm_stats, split_episodes
 
 LOG_FILE = "train_log.jsonl"
 
@@ -568,7 +568,7 @@ def train(cfg: TrainConfig) -> Path:
 
 # ===================================================================================== CLI
 def write_stats_cli(args: argparse.Namespace) -> Path:
-    """n0-stats and n0-train --stats-only (parsed by model.train_cli)."""
+    """n0-stats and n0-train --stats-only (parsed by training.cli)."""
     horizon = args.horizon if getattr(args, "horizon", None) else None
     convention = args.convention
     if horizon is None or convention is None:
@@ -591,7 +591,7 @@ def write_stats_cli(args: argparse.Namespace) -> Path:
     return path
 
 
-if __name__ == "__main__":  # torchrun --nproc_per_node=N -m model.train ...
-    from model.train_cli import main
+if __name__ == "__main__":  # torchrun --nproc_per_node=N -m training.train ...
+    from training.cli import main
 
     main()

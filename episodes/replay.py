@@ -202,7 +202,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
     progress: a bar on stderr (None: on a terminal only).
     curve: (client keys, server public key) for a CURVE server, as N0Client takes them."""
     from client.cli import progress as bar
-    from client.dataset import open_dataset
+    from episodes.dataset import open_dataset
 
     dataset = open_dataset(dataset_root)
     chosen = list(dataset.episodes if episodes is None else episodes)

@@ -1,7 +1,7 @@
 """`TrainConfig` and the `n0-train` / `n0-stats` command lines derived from it.
 
 Torch-free on purpose: `--help` and argument errors answer at once, and a robot-side install
-(no torch) gets a one-line hint instead of a traceback. The training loop is `model.train`.
+(no torch) gets a one-line hint instead of a traceback. The training loop is `training.train`.
 """
 
 from __future__ import annotations
@@ -123,8 +123,8 @@ def stats_parser() -> argparse.ArgumentParser:
 
 def _run(prog: str, action: str, args: argparse.Namespace) -> None:
     require_server_extra(prog)
-    from client.dataset import DatasetError
-    from model import train
+    from episodes.dataset import DatasetError
+    from training import train
 
     try:
         if action == "stats":

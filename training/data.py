@@ -35,11 +35,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from client.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
-from client.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
+from episodes.recorder import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
-from model.train_cli import RECON_MODES, TARGETS
+from training.cli import RECON_MODES, TARGETS
 
 
 # ------------------------------------------------------------------------------ frame cache

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from client.cli import HelpFormatter
-from client.dataset import (
+from episodes.dataset import (
     INFO_PATH,
     STATS_PATH,
     DatasetError,
@@ -542,7 +542,7 @@ class _Checker:
         path = self.root / "meta" / "episodes_stats.jsonl"
         if not path.is_file():
             return None
-        from client.recorder import aggregate_stats
+        from episodes.recorder import aggregate_stats
 
         rows = _load_jsonl(path)
         per_key: dict[str, list] = {}
