@@ -36,7 +36,7 @@ import numpy as np
 from kinematics.layout import GRIPPER, SLOT_DIM, infer_num_arms
 from kinematics.relative import to_absolute
 
-log = logging.getLogger("n0.inspection")
+log = logging.getLogger(__name__)
 
 # Contact differences live in [-2, 2]; most contact signal is a small fraction of that range,
 # so the picture is amplified before mapping to [0, 255] around mid-grey.

@@ -41,30 +41,16 @@ import numpy as np
 import zmq
 
 from client import codec, protocol
+from kinematics.layout import CONTAINER_DIM
 
 logger = logging.getLogger(__name__)
 
-CONTAINER_DIM = 32
 ENVELOPES = ("delimited", "bare")
 
 
-class N0ClientError(Exception):
-    """Base class of the errors `N0Client` raises."""
-
-
-class ServerError(N0ClientError, protocol.ServerError):
-    """The server answered with `status: error`; carries its `code`, `message` and `field`.
-
-    Also a `client.protocol.ServerError`, so code written against the protocol module catches it.
-    """
-
-    def __init__(self, cmd: str, code: str, message: str, field: str | None) -> None:
-        where = f" (field {field!r})" if field else ""
-        Exception.__init__(self, f"{cmd}: server error {code}{where}: {message}")
-        self.cmd = cmd
-        self.code = code
-        self.message = message
-        self.field = field
+N0ClientError = protocol.ClientError  # base class of everything `N0Client` raises
+# The server answered with `status: error`: its `code`, `message`, `field` and the `cmd` it answered.
+ServerError = protocol.ServerError
 
 
 class Timeout(N0ClientError):
@@ -346,8 +332,8 @@ class N0Client:
         body = reply.body
         status = body.get("status")
         if status == "error":
-            raise ServerError(cmd, str(body.get("code", "unknown")), str(body.get("message", "")),
-                              body.get("field") or None)
+            raise ServerError(str(body.get("code", "unknown")), str(body.get("message", "")),
+                              str(body.get("field") or ""), cmd=cmd)
         if status != "ok":
             raise MalformedReply(cmd, f"status: expected 'ok' or 'error', got {status!r}", "status")
         return reply

@@ -25,12 +25,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from client.protocol import CAMERAS
 from client.safety import ArmLimits, SafetyLimits
 from kinematics import robots
 
 STATE_SOURCES = ("commanded", "measured")
-SINGLE_ARM_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb")
-DUAL_ARM_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+SINGLE_ARM_CAMERAS = CAMERAS[:2]  # base and the left (only) wrist
+DUAL_ARM_CAMERAS = CAMERAS
 LEFT_TACTILE = ("left_wrist_left", "left_wrist_right")
 RIGHT_TACTILE = ("right_wrist_left", "right_wrist_right")
 

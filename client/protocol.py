@@ -78,14 +78,21 @@ class ProtocolError(Exception):
         return error_reply(self.code, self.message, self.field, request_id)
 
 
-class ServerError(RuntimeError):
-    """An error reply received by a client."""
+class ClientError(Exception):
+    """Base of every error a client of this protocol raises (N0Client's are all of this kind)."""
 
-    def __init__(self, code: str, message: str, field: str = "") -> None:
-        super().__init__(f"{code}: {message}" + (f" (field {field!r})" if field else ""))
+
+class ServerError(ClientError, RuntimeError):
+    """An error reply received by a client: its `code`, `message`, `field` and the `cmd` it answered."""
+
+    def __init__(self, code: str, message: str, field: str = "", cmd: str | None = None) -> None:
+        where = f" (field {field!r})" if field else ""
+        text = f"{cmd}: server error {code}{where}: {message}" if cmd else f"{code}: {message}{where}"
+        super().__init__(text)
         self.code = code
         self.message = message
         self.field = field
+        self.cmd = cmd
 
 
 def bad_request(message: str, field: str = "") -> ProtocolError:
@@ -94,6 +101,13 @@ def bad_request(message: str, field: str = "") -> ProtocolError:
 
 # ---------------------------------------------------------------------------------------------
 # What the served model accepts
+
+# The names on the wire (openpi's cameras; two tactile sensors per gripper, left arm first), shared
+# by the server's model, the platforms, the dataset reader and the tasks. model.config states the
+# same names for the network (it imports nothing of ours; a test holds them equal).
+CAMERAS: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+TACTILE_VIEWS: tuple[str, ...] = ("left_wrist_left", "left_wrist_right", "right_wrist_left",
+                                  "right_wrist_right")
 
 
 @dataclass(frozen=True)

@@ -88,7 +88,8 @@ class PlannedChunk:
 
 
 def scale_relative_chunk(actions: np.ndarray, scale: float, num_arms: int,
-                         convention: str = "world_delta", state: np.ndarray | None = None) -> np.ndarray:
+                         convention: str = relative.DEFAULT_CONVENTION,
+                         state: np.ndarray | None = None) -> np.ndarray:
     """Shrink chunk-relative motion toward "no motion" by `scale` (1.0: unchanged).
 
     Pose conventions: positions are multiplied by `scale`; each relative rot6d is blended
@@ -150,7 +151,7 @@ class PlatformClient:
         self.info = info
         convention = action_convention or info.get("action_convention")
         if convention is None:
-            convention = "world_delta"
+            convention = relative.DEFAULT_CONVENTION
             logger.warning("server info has no action_convention; assuming 'world_delta' (the reference "
                            "checkpoints' convention)")
         self.action_convention = relative.check_convention(convention)

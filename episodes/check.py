@@ -38,7 +38,7 @@ from episodes.dataset import (
     _load_jsonl,
     find_nested_dataset_roots,
 )
-from kinematics.relative import check_convention, to_relative
+from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_relative
 
 MAX_GOP = 30
 BASELINE_S = 0.5
@@ -126,7 +126,7 @@ def _is_canonical_pose(values: np.ndarray | None) -> bool:
 
 
 def chunk_relative_actions(
-    actions: np.ndarray, reference: np.ndarray, horizon: int, convention: str = "world_delta"
+    actions: np.ndarray, reference: np.ndarray, horizon: int, convention: str = DEFAULT_CONVENTION
 ) -> np.ndarray:
     """Every chunk of ``horizon`` actions rewritten relative to the pose at its first frame.
 
@@ -566,7 +566,7 @@ class _Checker:
         n0 = ds.info.get("n0") or {}
         relative = n0.get("action_stats") == "chunk_relative"
         horizon = int(n0.get("chunk_horizon", 50))
-        convention = str(n0.get("chunk_convention", "world_delta"))
+        convention = str(n0.get("chunk_convention", DEFAULT_CONVENTION))
         for key in (fmap.state, fmap.action):
             if key is None:
                 continue

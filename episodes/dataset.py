@@ -21,15 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from client.protocol import CAMERAS, TACTILE_VIEWS
+
 log = logging.getLogger(__name__)
 
-PROTOCOL_CAMERAS: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
-TACTILE_VIEWS: tuple[str, ...] = (
-    "left_wrist_left",
-    "left_wrist_right",
-    "right_wrist_left",
-    "right_wrist_right",
-)
+PROTOCOL_CAMERAS = CAMERAS
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"

@@ -24,10 +24,10 @@ import numpy as np
 from client.cli import HelpFormatter, fail
 from client.n0_client import N0Client, N0ClientError
 from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
-from kinematics.relative import parse_convention, to_absolute
+from kinematics.relative import DEFAULT_CONVENTION, parse_convention, to_absolute
 from kinematics.se3 import rotation_error
 
-log = logging.getLogger("n0.replay")
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -219,7 +219,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
     with N0Client(server, timeout_s=timeout_s, robot=robot, curve=curve) as client:
         info = client.info()
         horizon = int(info["action_horizon"])
-        convention = str(info.get("action_convention", "world_delta"))
+        convention = str(info.get("action_convention", DEFAULT_CONVENTION))
         action_space = str(info.get("action_space", "ee_pose"))
         accepted = (list(info.get("cameras", ())), list(info.get("tactile_views", ())))
         features = dataset.feature_map

@@ -50,6 +50,9 @@ Convention = Literal["world_delta", "body", "elementwise", "absolute"]
 # The kinds of convention; "elementwise" takes a mask ("elementwise:9,-1").
 CONVENTIONS: tuple[str, ...] = ("world_delta", "body", "elementwise", "absolute")
 POSE_CONVENTIONS: tuple[str, ...] = ("world_delta", "body")  # compose SE(3) poses per arm slot
+# What this project trains with when nothing else is said, and what a consumer assumes of a
+# server or dataset that names no convention (model.config's default is the same string).
+DEFAULT_CONVENTION = "world_delta"
 
 
 def make_bool_mask(*dims: int) -> np.ndarray:

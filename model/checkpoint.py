@@ -189,8 +189,8 @@ def write_safetensors(path: str | Path, specs: Mapping[str, tuple[tuple[int, ...
 
 # -------------------------------------------------------------------- building in place
 def resolve_dtype(dtype: torch.dtype | str | None, device: str | torch.device) -> torch.dtype:
-    """None -> bf16 on CUDA, fp32 elsewhere; strings 'float32'/'fp32'/'bfloat16'/'bf16'."""
-    if dtype is None:
+    """None or 'auto' -> bf16 on CUDA, fp32 elsewhere; strings 'float32'/'fp32'/'bfloat16'/'bf16'."""
+    if dtype is None or dtype == "auto":
         return torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
     names = {"float32": torch.float32, "fp32": torch.float32,
              "bfloat16": torch.bfloat16, "bf16": torch.bfloat16}

@@ -33,11 +33,12 @@ from client.protocol import (
     ok_reply,
     to_reference_reply,
 )
+from kinematics.relative import DEFAULT_CONVENTION
 
 if TYPE_CHECKING:  # the worker only passes these through; the model stays out of this module
-    from server.policy import Observation, Outcome
+    from server.policy import ModelInputs, Outcome
 
-log = logging.getLogger("n0.batching")
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -47,7 +48,7 @@ class Job:
     received: float  # perf_counter() when the message arrived
     cmd: str = "predict"
     request: PredictRequest | None = None  # None: a ready-made reply queued for ordering only
-    observation: Observation | None = None
+    observation: ModelInputs | None = None
     reply: dict[str, Any] | None = None  # the ready-made reply
     step: int = 0
     captured: list[str] = field(default_factory=list)
@@ -65,12 +66,12 @@ class Job:
 class Batcher:
     """Queue + inference worker thread; replies leave through `reply_address` (inproc PAIR)."""
 
-    def __init__(self, infer: Callable[[list[Observation]], list[Outcome]], ctx: zmq.Context,
+    def __init__(self, infer: Callable[[list[ModelInputs]], list[Outcome]], ctx: zmq.Context,
                  reply_address: str, max_batch: int = 8, batch_wait_s: float = 0.002, max_queue: int = 256,
                  on_batch: Callable[[int], None] | None = None,
                  on_reply: Callable[[str, float, str | None], None] | None = None,
                  on_result: Callable[[Job, Outcome, dict[str, float]], None] | None = None,
-                 action_convention: str = "world_delta") -> None:
+                 action_convention: str = DEFAULT_CONVENTION) -> None:
         if max_batch < 1:
             raise ValueError("max_batch must be at least 1")
         self._infer = infer

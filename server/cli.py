@@ -8,15 +8,16 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zmq
 
-from client.cli import fail, require_server_extra
+from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
 from client.protocol import PROBE_MODES
 
-log = logging.getLogger("n0.serve")
+log = logging.getLogger(__name__)
 
 EPILOG = """\
 protocol: docs/protocol.md (msgpack over ZeroMQ; DEALER or REQ clients).
@@ -27,12 +28,18 @@ SIGINT / SIGTERM: the running batch finishes, queued requests are answered not_r
 """
 
 
+class _Formatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown, the epilog's lines kept."""
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """`n0-serve`'s options: what to serve and how to load it, then every ServerConfig field."""
     p = argparse.ArgumentParser(prog="n0-serve", description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=_Formatter)
     source = p.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", metavar="DIR",
-                        help="checkpoint folder (config.json, model.safetensors, tokenizer, assets/)")
+                        help="checkpoint folder: this project's, an openpi conversion, a LeRobot pi05 or a "
+                             "reference N0-VTLA directory (docs/model.md)")
     source.add_argument("--preset", metavar="NAME",
                         help="serve a built-in preset with seeded random weights (tiny, tiny-train, mid, "
                              "n0-vtla, pi05); without --checkpoint or --preset the bundled checkpoint "
@@ -47,71 +54,74 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--action-space", choices=("ee_pose", "joint"),
                    help="what the checkpoint's actions are where its files do not say: end-effector poses "
                         "(clients run IK) or joint targets")
-    p.add_argument("--bind", default="tcp://127.0.0.1:5556",
-                   help="ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one "
-                        "(default: %(default)s)")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: %(default)s)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
-                   help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU "
-                        "(default: %(default)s)")
-    p.add_argument("--max-batch", type=_positive_int, default=8,
-                   help="most rows in one forward pass (predicts of different sessions; a probe takes two) "
-                        "(default: %(default)s)")
-    p.add_argument("--batch-wait-ms", type=_non_negative_float, default=2.0,
-                   help="how long the oldest queued predict waits for others to join its batch "
-                        "(default: %(default)s)")
-    p.add_argument("--session-ttl-s", type=_positive_float, default=600.0,
-                   help="forget a session idle for this long (default: %(default)s)")
-    p.add_argument("--max-sessions", type=_positive_int, default=64,
-                   help="most sessions held; a new one beyond it is refused 'overloaded' "
-                        "(default: %(default)s)")
-    p.add_argument("--max-queue", type=_positive_int, default=256,
-                   help="most predicts queued for inference; beyond it 'overloaded' (default: %(default)s)")
-    p.add_argument("--max-message-mb", type=_positive_float, default=64.0,
-                   help="largest request accepted, in MiB; larger ones get 'too_large' (up to twice this; "
-                        "beyond that ZeroMQ drops them and disconnects the peer) (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of preset weights and of the server's noise stream (default: %(default)s)")
+                   help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU")
+    add_options(p, ServerConfig)
     p.add_argument("--rerun", metavar="SPEC",
                    help="log what the policy saw and planned to Rerun: spawn, save:DIR (one .rrd per "
                         "session) or connect:URL (default: off)")
-    p.add_argument("--probe", nargs="?", const="zero_contact", choices=PROBE_MODES, default=None,
-                   help="run the touch-removed counterfactual beside every predict (same noise, same "
-                        "batch): zero_contact (every view at its baseline; the default when the flag has "
-                        "no value) or null (no tactile: the learned null token). Requests may also ask "
-                        "with their own `probe` field (default: off)")
     p.add_argument("--curve-secret-key", metavar="FILE",
                    help="turn on CURVE encryption with this server key pair (NAME.key_secret, made by "
                         "n0-keys); needs --authorized-keys")
     p.add_argument("--authorized-keys", metavar="DIR",
                    help="directory of client public keys (*.key) allowed to connect under CURVE")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-                   help="(default: %(default)s)")
-    p.add_argument("--log-interval-s", type=_positive_float, default=60.0,
-                   help="period of the summary log line (requests/s, latency, sessions, batch sizes) "
-                        "(default: %(default)s)")
+                   help="logging threshold")
     return p
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
     return value
 
 
-def _positive_float(text: str) -> float:
+def positive_float(text: str) -> float:
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return value
 
 
-def _non_negative_float(text: str) -> float:
+def non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
     return value
+
+
+@dataclass
+class ServerConfig:
+    """The transport's settings; `n0-serve` derives its options from these fields."""
+
+    bind: str = option("tcp://127.0.0.1:5556",
+                       "ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one")
+    max_batch: int = option(8, "most rows in one forward pass (predicts of different sessions; a "
+                            "probe takes two)", type=positive_int)
+    batch_wait_ms: float = option(2.0, "how long the oldest queued predict waits for others to join "
+                                  "its batch", type=non_negative_float)
+    session_ttl_s: float = option(600.0, "forget a session idle for this long", type=positive_float)
+    max_sessions: int = option(64, "most sessions held; a new one beyond it is refused 'overloaded'",
+                               type=positive_int)
+    max_message_mb: float = option(64.0, "largest request accepted, in MiB; larger ones get 'too_large' "
+                                   "(up to twice this; beyond that ZeroMQ drops them and disconnects the "
+                                   "peer)", type=positive_float)
+    max_queue: int = option(256, "most predicts queued for inference; beyond it 'overloaded'",
+                            type=positive_int)
+    seed: int = option(0, "seed of preset weights and of the server's noise stream")
+    log_interval_s: float = option(60.0, "period of the summary log line (requests/s, latency, "
+                                   "sessions, batch sizes)", type=positive_float)
+    probe: str | None = option(None, "run the touch-removed counterfactual beside every predict (same "
+                               "noise, same batch): zero_contact (every view at its baseline; the default "
+                               "when the flag has no value) or null (no tactile: the learned null token). "
+                               "Requests may also ask with their own `probe` field (default: off)",
+                               nargs="?", const="zero_contact", choices=PROBE_MODES)
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * (1 << 20))
 
 
 def default_source() -> str:
@@ -136,7 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     require_server_extra(parser.prog)
     # Imported after parsing so that --help answers without loading torch.
     from server.policy import Policy
-    from server.transport import Server, ServerConfig
+    from server.transport import Server
 
     if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
         fail(parser.prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder "
@@ -152,10 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if policy.module.checkpoint_info is not None:
         log.info("detected %s", policy.module.checkpoint_info.describe())
     log.info("serving %s on %s in %s", policy.name, policy.device, str(policy.dtype).removeprefix("torch."))
-    config = ServerConfig(bind=args.bind, max_batch=args.max_batch, batch_wait_ms=args.batch_wait_ms,
-                          session_ttl_s=args.session_ttl_s, max_sessions=args.max_sessions,
-                          max_message_mb=args.max_message_mb, max_queue=args.max_queue, seed=args.seed,
-                          log_interval_s=args.log_interval_s, probe=args.probe)
+    config = ServerConfig(**options_from(args, ServerConfig))
     inspector = None
     on_result = None
     if args.rerun:

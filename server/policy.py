@@ -1,7 +1,7 @@
 """The one place the server touches the model: raw observations -> tensors -> actions.
 
 `Policy.prepare()` (transport thread, in arrival order) turns a validated predict request and
-its session into an `Observation` of preprocessed arrays, differencing the tactile frames
+its session into the `ModelInputs` of preprocessed arrays, differencing the tactile frames
 against the session's baselines. `Policy.infer()` (inference worker) stacks observations into
 one batch, calls `sample_actions` once and unnormalizes each row's chunk.
 """
@@ -19,17 +19,18 @@ import torch
 import model
 from client.protocol import ModelSpec, PredictRequest, bad_request
 from kinematics.relative import check_convention
+from model.checkpoint import resolve_dtype
 from model.preprocess import Preprocessor
 from server.sessions import Session, TactileDifferences
 
-log = logging.getLogger("n0.policy")
+log = logging.getLogger(__name__)
 
 # Fields a preprocessing ValueError may name at the start of its message ("state: ...").
 _PREPROCESS_FIELDS = ("state", "prompt", "robot")
 
 
 @dataclass
-class Observation:
+class ModelInputs:
     """One request, preprocessed: a row of the batch."""
 
     images: list[np.ndarray | None]  # per camera in config order: (3, S, S) float32, None = absent
@@ -59,12 +60,6 @@ def resolve_device(device: str) -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"--device {device}: CUDA is not available on this machine")
     return device
-
-
-def resolve_dtype(dtype: str, device: str) -> torch.dtype:
-    if dtype == "auto":
-        return torch.bfloat16 if device.startswith("cuda") else torch.float32
-    return {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
 
 
 class Policy:
@@ -141,7 +136,7 @@ class Policy:
         }
 
     # ---- transport thread --------------------------------------------------------------------
-    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray) -> Observation:
+    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray) -> ModelInputs:
         """Preprocess one request. Everything that can refuse it runs before the session's
         tactile baselines change, so a refused request leaves the session as it was."""
         robot = request.robot if request.robot is not None else session.robot
@@ -159,15 +154,15 @@ class Policy:
         elif request.tactile:
             raise bad_request("this model has no tactile pathway; send no tactile views", "tactile")
         noise = request.noise if request.noise is not None else noise
-        return Observation(images=images, tokens=tokens, token_mask=token_mask, tactile=tactile, noise=noise,
+        return ModelInputs(images=images, tokens=tokens, token_mask=token_mask, tactile=tactile, noise=noise,
                            robot=robot, prompt=prompt, probe=request.probe)
 
     # ---- inference worker --------------------------------------------------------------------
-    def infer(self, batch: list[Observation]) -> list[Outcome]:
+    def infer(self, batch: list[ModelInputs]) -> list[Outcome]:
         """One `sample_actions` call for the whole batch (probe twins included)."""
         # A probe's touch-removed twin is a second row with the same observation: it shares the
         # prefix encoding (prefix_rows) and differs only in its tactile input.
-        rows: list[tuple[Observation, str | None]] = []  # (observation, counterfactual or None)
+        rows: list[tuple[ModelInputs, str | None]] = []  # (observation, counterfactual or None)
         prefix_rows: list[int] = []
         for k, obs in enumerate(batch):
             rows.append((obs, None))

@@ -11,7 +11,7 @@ from zmq.auth.thread import ThreadAuthenticator
 
 from client.security import load_keys
 
-log = logging.getLogger("n0.security")
+log = logging.getLogger(__name__)
 
 
 class AllowList:
@@ -47,7 +47,7 @@ def secure_server_socket(context: zmq.Context, socket: zmq.Socket, secret_key_fi
     """Turn on CURVE on `socket` (before bind) with ZAP checking clients against the allow-list."""
     server = load_keys(secret_key_file, need_secret=True)
     allow = AllowList(authorized_keys_dir)
-    auth = ThreadAuthenticator(context, log=logging.getLogger("n0.zap"))
+    auth = ThreadAuthenticator(context, log=logging.getLogger(__name__ + ".zap"))
     auth.start()
     auth.configure_curve_callback(domain="*", credentials_provider=allow)
     socket.curve_secretkey = server.secret

@@ -23,7 +23,6 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -51,31 +50,14 @@ from client.protocol import (
     wire_of,
 )
 from server.batching import Batcher, Job
+from server.cli import ServerConfig
 from server.policy import Policy
 from server.sessions import SessionStore
 
-log = logging.getLogger("n0.server")
+log = logging.getLogger(__name__)
 
 REPLY_ADDRESS = "inproc://n0-replies"
 POLL_MS = 50
-
-
-@dataclass
-class ServerConfig:
-    bind: str = "tcp://127.0.0.1:5556"
-    max_batch: int = 8
-    batch_wait_ms: float = 2.0
-    session_ttl_s: float = 600.0
-    max_sessions: int = 64
-    max_message_mb: float = 64.0
-    max_queue: int = 256
-    seed: int = 0
-    log_interval_s: float = 60.0
-    probe: str | None = None  # probe every predict with this counterfactual (PROBE_MODES)
-
-    @property
-    def max_message_bytes(self) -> int:
-        return int(self.max_message_mb * (1 << 20))
 
 
 class ServerStats:

@@ -44,11 +44,13 @@ from typing import Any
 import cv2
 import numpy as np
 
+from client.protocol import CAMERAS as WIRE_CAMERAS
+from client.protocol import TACTILE_VIEWS as WIRE_TACTILE_VIEWS
 from kinematics.layout import CONTAINER_DIM
-from kinematics.relative import check_convention, to_absolute
+from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute
 
-CAMERAS = ("base_0_rgb", "left_wrist_0_rgb")
-TACTILE_VIEWS = ("left_wrist_left", "left_wrist_right")  # +y finger ("left" seen from the robot), -y finger
+CAMERAS = WIRE_CAMERAS[:2]  # base and the wrist of the one arm
+TACTILE_VIEWS = WIRE_TACTILE_VIEWS[:2]  # +y finger ("left" seen from the robot), -y finger
 DEFAULT_PROMPT = "pick up the object"
 ROBOT_NAME = "grasp_sim_arm"
 GRAVITY = 9.81
@@ -923,7 +925,7 @@ class ServedPolicy:
         self.client = client
         self.prompt = prompt
         self.info = client.info()
-        self.convention = check_convention(str(self.info.get("action_convention", "world_delta")))
+        self.convention = check_convention(str(self.info.get("action_convention", DEFAULT_CONVENTION)))
         self.cameras = [c for c in CAMERAS if c in self.info.get("cameras", CAMERAS)]
         if not self.cameras:
             raise ValueError(f"server cameras {self.info.get('cameras')}: none of the task's cameras "

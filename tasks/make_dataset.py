@@ -33,7 +33,7 @@ import numpy as np
 from client.cli import fail
 from client.local_server import ServerStartError
 from client.n0_client import N0ClientError
-from kinematics.relative import to_relative
+from kinematics.relative import DEFAULT_CONVENTION, to_relative
 from tasks.grasp import (
     CAMERAS,
     DEFAULT_PROMPT,
@@ -46,7 +46,7 @@ from tasks.grasp import (
     task_description,
 )
 
-CHUNK_CONVENTION = "world_delta"
+CHUNK_CONVENTION = DEFAULT_CONVENTION
 CHUNK_LABELS = ("every-frame", "plans")
 
 

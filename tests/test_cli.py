@@ -385,3 +385,23 @@ def test_serve_reports_a_missing_curve_key_in_one_line(tmp_path):
                "--curve-secret-key", str(tmp_path / "none.key_secret"),
                "--authorized-keys", str(tmp_path / "keys"))
     assert_one_line_error(proc, "n0-serve", "none.key_secret")
+
+
+def test_serve_options_are_the_server_config_fields():
+    """ServerConfig is the one source of n0-serve's transport options, their defaults and help."""
+    import dataclasses
+
+    from server.cli import ServerConfig, build_parser
+
+    parser = build_parser()
+    by_dest = {a.dest: a for a in parser._actions}
+    for f in dataclasses.fields(ServerConfig):
+        action = by_dest[f.name]
+        assert action.default == f.default and action.help == f.metadata["help"], f.name
+    args = parser.parse_args(["--max-batch", "3", "--probe"])
+    from client.cli import options_from
+
+    config = ServerConfig(**options_from(args, ServerConfig))
+    assert (config.max_batch, config.probe, config.bind) == (3, "zero_contact", "tcp://127.0.0.1:5556")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--max-batch", "0"])  # a positive integer is expected

@@ -99,3 +99,17 @@ def test_model_depends_on_nothing_of_ours():
             if len(words) >= 2 and words[0] in ("import", "from") and words[1].split(".")[0] in ours:
                 offenders.append(f"{path.name}: {line.strip()}")
     assert offenders == []
+
+
+def test_the_wire_names_have_one_home():
+    """model.config states the wire's camera and tactile-view names for the network (it imports
+    nothing of ours); they are the protocol's."""
+    from client import platforms, protocol
+    from episodes import dataset
+    from model import config
+    from tasks import grasp
+
+    assert config.CAMERAS == protocol.CAMERAS and config.TACTILE_VIEWS == protocol.TACTILE_VIEWS
+    assert platforms.DUAL_ARM_CAMERAS == protocol.CAMERAS and dataset.PROTOCOL_CAMERAS is protocol.CAMERAS
+    assert set(grasp.CAMERAS) <= set(protocol.CAMERAS)
+    assert set(grasp.TACTILE_VIEWS) <= set(protocol.TACTILE_VIEWS)

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
 from episodes.recorder import CHUNK_KEY, CHUNK_VALID_KEY
-from kinematics.relative import check_convention, to_absolute, to_relative
+from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
 from training.cli import RECON_MODES, TARGETS
 
@@ -144,7 +144,8 @@ def recorded_chunk_convention(ds: LeRobotDataset) -> str:
         raise DatasetError(f"{ds.root}: info.json n0 does not give the recorded chunks' convention "
                            f"(chunk_representation {n0.get('chunk_representation')!r}, chunk_convention "
                            f"{n0.get('chunk_convention')!r}); target 'recorded' needs chunk-relative chunks "
-                           "in world_delta or body")
+                           "in a kinematics.relative convention (world_delta, body, absolute, "
+                           "elementwise:MASK)")
     return check_convention(str(n0["chunk_convention"]))
 
 
@@ -171,7 +172,7 @@ def convert_chunk(chunk: np.ndarray, state: np.ndarray, source: str, target: str
 
 
 def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDataset | str | Path],
-                       horizon: int, convention: str = "world_delta",
+                       horizon: int, convention: str = DEFAULT_CONVENTION,
                        episodes: Sequence[int] | Sequence[Sequence[int]] | None = None,
                        max_frames: int | None = None, seed: int = 0,
                        target: str = "executed") -> dict[str, NormStats]:
@@ -276,7 +277,7 @@ class TrainingData(torch.utils.data.Dataset):
     """
 
     def __init__(self, dataset: LeRobotDataset | str | Path, pre: Preprocessor, robot: str, *,
-                 convention: str = "world_delta", episodes: Sequence[int] | None = None,
+                 convention: str = DEFAULT_CONVENTION, episodes: Sequence[int] | None = None,
                  tactile: bool = True, future: bool = False, future_offset: int | None = None,
                  recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
                  progress: bool = False, chunk_weight: int = 1, target: str = "executed"):

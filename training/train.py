@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 import model as n0
 from episodes.dataset import DatasetError, LeRobotDataset, open_dataset
+from kinematics.relative import DEFAULT_CONVENTION
 from model.checkpoint import SafetensorsFile, build_model
 from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
 from model.dinov2 import hub_to_hf_keys
@@ -574,7 +575,7 @@ def write_stats_cli(args: argparse.Namespace) -> Path:
     if horizon is None or convention is None:
         if args.init in PRESETS:
             horizon = horizon or preset(args.init).action_horizon
-            convention = convention or "world_delta"
+            convention = convention or DEFAULT_CONVENTION
         else:
             path = Path(args.init)
             m_cfg, deploy = load_config_json(path if path.suffix == ".json" else path / "config.json")
