@@ -50,6 +50,10 @@ class Limits:
     max_elements: int = 1 << 28  # elements in one numpy array
     max_image_pixels: int = 4096 * 4096  # decoded PNG/JPEG width * height
     max_frames: int = 256  # array frames after the header (multipart wire mode)
+    # Decoding work bounded before it starts: each JPEG scan is a pass over the whole image (a
+    # progressive encoder writes about 10), and a PNG's compressed data cannot need to be larger
+    # than its raw pixels (+ deflate's worst-case overhead): bytes beyond that are only work.
+    max_jpeg_scans: int = 64
 
 
 DEFAULT_LIMITS = Limits()
@@ -368,6 +372,32 @@ def image_header_size(data: bytes) -> tuple[int, int]:
     raise ValueError("neither PNG nor JPEG")
 
 
+def check_image_work(data: bytes, width: int, height: int, limits: Limits = DEFAULT_LIMITS) -> None:
+    """Refuse an image whose decoding would cost more than its size can need (ValueError)."""
+    if data.startswith(_PNG_MAGIC):
+        # IHDR bit depth / colour type -> bytes per pixel; 8 (RGBA, 16 bit) bounds every PNG.
+        raw = height * (1 + width * 8)
+        allowed = raw + raw // 1000 + 5 * (raw // 16384 + 1) + 1024  # deflate stored-block overhead
+        compressed, i = 0, 8
+        while i + 8 <= len(data):
+            (length,) = struct.unpack(">I", data[i:i + 4])
+            kind = data[i + 4:i + 8]
+            if kind == b"IDAT":
+                compressed += length
+            elif kind == b"IEND":
+                break
+            i += 12 + length
+        if compressed > allowed:
+            raise ValueError(f"PNG holds {compressed} compressed bytes, more than a {width}x{height} image "
+                             f"can need ({allowed})")
+    elif data.startswith(b"\xff\xd8"):
+        # Inside entropy-coded data a 0xFF byte is always followed by 0x00 (stuffing) or a restart
+        # marker, so every FF DA is a start-of-scan marker.
+        scans = data.count(b"\xff\xda")
+        if scans > limits.max_jpeg_scans:
+            raise ValueError(f"JPEG has {scans} scans, at most {limits.max_jpeg_scans} accepted")
+
+
 def decode_image(data: bytes, field: str, limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
     """PNG/JPEG bytes -> HxWx3 uint8 RGB; the header size is checked before any pixel is decoded."""
     try:
@@ -377,7 +407,14 @@ def decode_image(data: bytes, field: str, limits: Limits = DEFAULT_LIMITS) -> np
     if width == 0 or height == 0 or width * height > limits.max_image_pixels:
         raise DecodeError(f"image is {width}x{height} pixels, at most {limits.max_image_pixels} "
                           "accepted", field)
-    frame = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    try:
+        check_image_work(data, width, height, limits)
+    except ValueError as exc:
+        raise DecodeError(f"image bytes: {exc}", field) from None
+    # EXIF orientation is ignored for every image (a tag would otherwise rotate some images and
+    # make others fail the declared-size check): pixels are taken as stored, as from a camera.
+    flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    frame = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if frame is None:
         raise DecodeError("image bytes could not be decoded as PNG/JPEG", field)
     if frame.shape[:2] != (height, width):

@@ -24,6 +24,7 @@ Entity layout (documented in docs/inspection.md; used by the server and by n0-re
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import queue
 import threading
@@ -148,8 +149,13 @@ class Inspector:
             self._opened[session] = n + 1
             rec = rr.RecordingStream(self.app_id, recording_id=session if n == 0 else f"{session}.{n}")
             if self.kind == "save":
-                suffix = "" if n == 0 else f".{n}"
-                rec.save(str(Path(self.arg) / f"{_safe_name(session)}{suffix}.rrd"))
+                # A name used before (in this process or by an earlier one writing here) gets the
+                # next free ".N": an existing recording is never written over.
+                stem = recording_file_stem(session)
+                while (path := Path(self.arg) / f"{stem}{'' if n == 0 else f'.{n}'}.rrd").exists():
+                    n += 1
+                self._opened[session] = n + 1
+                rec.save(str(path))
             elif self.kind == "connect":
                 rec.connect_grpc(self.arg)
             else:
@@ -207,7 +213,17 @@ class Inspector:
                     rr.BarChart(np.asarray(r.probe["action_divergence"], dtype=np.float64)))
 
 
-def _safe_name(session: str) -> str:
-    keep = "".join(c if c.isalnum() or c in "-_." else "_" for c in session)
-    return keep[:100] or "session"
+FILE_NAME_KEEP = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
+
+
+def recording_file_stem(session: str) -> str:
+    """An injective, file-system-safe stem for a session name: ASCII letters, digits, '-' and '_'
+    stay, every other byte of its UTF-8 becomes %XX ('.' included, so the '.N' suffix of a reused
+    name never collides with another session's name). A stem over 150 characters is cut and given
+    '~' plus a SHA-256 prefix of the whole name ('~' appears nowhere else)."""
+    stem = "".join(c if c in FILE_NAME_KEEP else "".join(f"%{b:02X}" for b in c.encode("utf-8"))
+                   for c in session) or "%00"
+    if len(stem) > 150:
+        stem = stem[:150] + "~" + hashlib.sha256(session.encode("utf-8")).hexdigest()[:32]
+    return stem
 

@@ -54,6 +54,7 @@ MAX_SESSION_LEN = 256
 MAX_ID_LEN = 256
 
 _COMMON_FIELDS = ("cmd", "id", "session")
+IMPLICIT_SESSION_PREFIX = "zmq:"  # sessions named after a connection's routing identity
 _FIELDS = {
     "info": (),
     "ping": (),
@@ -220,6 +221,11 @@ def parse_request(msg: Any, spec: ModelSpec, limits: Limits = DEFAULT_LIMITS) ->
     if session is not None and not (isinstance(session, str) and 0 < len(session) <= MAX_SESSION_LEN):
         raise bad_request(f"session: expected a non-empty string of at most {MAX_SESSION_LEN} "
                           f"characters, got {_kind(session)}", "session")
+    if session is not None and session.startswith(IMPLICIT_SESSION_PREFIX):
+        # Implicit sessions are named by the server from a connection's routing identity; a peer that
+        # could name one could reset another connection's session and capture its baselines.
+        raise bad_request(f"session: names starting with {IMPLICIT_SESSION_PREFIX!r} are the server's own "
+                          f"(a connection's implicit session); choose another name", "session")
     common = {"cmd": cmd, "id": request_id, "session": session, "reference": reference}
     if cmd == "reset":
         return ResetRequest(**common, robot=_robot(msg, spec), prompt=_optional_str(msg, "prompt"),

@@ -31,6 +31,7 @@ import zmq
 from client.codec import Limits
 from client.protocol import (
     BAD_REQUEST,
+    IMPLICIT_SESSION_PREFIX,
     INTERNAL,
     NOT_READY,
     OVERLOADED,
@@ -119,7 +120,7 @@ def _bytes(frame: Any) -> bytes:
 
 def identity_session(identity: bytes) -> str:
     """The session a request without `session` belongs to: its connection's routing identity."""
-    return "zmq:" + identity.hex()
+    return IMPLICIT_SESSION_PREFIX + identity.hex()
 
 
 class Server:

@@ -290,3 +290,40 @@ def test_unpack_body_reads_either_wire_mode():
         out = unpack_body(frames)
         assert out["s"] == "x"
         np.testing.assert_array_equal(out["a"], msg["a"])
+
+
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """A JPEG with an APP1 Exif segment whose Orientation tag (0x0112) is `orientation`."""
+    tiff = b"MM\x00*" + struct.pack(">I", 8) + struct.pack(">H", 1)
+    tiff += struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack(">I", 0)
+    payload = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
+
+
+@pytest.mark.parametrize("shape", [(48, 64, 3), (32, 32, 3)])
+def test_exif_orientation_is_ignored_for_every_image(shape):
+    frame = np.random.default_rng(1).integers(0, 256, shape, dtype=np.uint8)
+    jpeg = bytes(cv2.imencode(".jpg", frame[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1])
+    plain = decode_image(jpeg, "img")
+    rotated_tag = decode_image(_with_exif_orientation(jpeg, 6), "img")  # "rotate 90°" in EXIF
+    assert rotated_tag.shape == shape  # neither refused (non-square) nor rotated (square)
+    np.testing.assert_array_equal(rotated_tag, plain)
+
+
+def test_decoding_work_is_bounded_before_it_starts():
+    import zlib
+
+    frame = np.random.default_rng(2).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    png = bytes(cv2.imencode(".png", frame)[1])
+    payload = bytes(1 << 20)  # 1 MiB more IDAT than a 16x16 image can need
+    crc = struct.pack(">I", zlib.crc32(b"IDAT" + payload))
+    idat = struct.pack(">I", len(payload)) + b"IDAT" + payload + crc
+    end = png.rfind(b"IEND") - 4
+    with pytest.raises(DecodeError, match="compressed bytes, more than a 16x16 image can need") as err:
+        decode_image(png[:end] + idat + png[end:], "images.cam")
+    assert err.value.field == "images.cam"
+    jpeg = bytes(cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1])
+    assert decode_image(jpeg, "img").shape == (16, 16, 3)  # a progressive encoder's ~10 scans pass
+    empty_scans = b"\xff\xda\x00\x08\x01\x01\x00\x00\x3f\x00" * 20_000
+    with pytest.raises(DecodeError, match=r"JPEG has 200\d\d scans, at most 64"):
+        decode_image(jpeg[:-2] + empty_scans + jpeg[-2:], "img")

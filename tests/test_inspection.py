@@ -174,3 +174,29 @@ def test_reused_session_name_gets_a_new_file(tmp_path):
     assert sorted(read_rrd(tmp_path / "robot.rrd")["/state"]) == [0]
     assert sorted(read_rrd(tmp_path / "robot.1.rrd")["/state"]) == [0, 1]
     assert recording_ids(tmp_path / "robot.1.rrd") == ["robot.1"]
+
+
+def test_recording_files_are_an_injective_function_of_session_names(tmp_path):
+    """No two sessions ever share a file: separators, dots, a reused name and names equal in their
+    first 150 characters all get files of their own, and an existing file is never written over."""
+    from client.inspection import recording_file_stem
+
+    long_a, long_b = "x" * 200 + "a", "x" * 200 + "b"
+    names = ["cell/1", "cell_1", "arm.1", "arm", "über", "%C3%BCber", long_a, long_b]
+    stems = [recording_file_stem(n) for n in names]
+    assert len(set(stems)) == len(names) and all("/" not in s and len(s) < 200 for s in stems)
+    (tmp_path / f"{recording_file_stem('old')}.rrd").write_bytes(b"an earlier recording")
+    inspector = Inspector(f"save:{tmp_path}")
+    for step, name in enumerate([*names, "old"]):
+        inspector.submit(_record(name, step, num_arms=1, probe=False))
+    inspector.close_session("arm")
+    inspector.submit(_record("arm", 50, num_arms=1, probe=False))  # the name reused: a new file
+    inspector.close()
+    assert (tmp_path / "old.rrd").read_bytes() == b"an earlier recording"
+    files = sorted(p.name for p in tmp_path.glob("*.rrd"))
+    assert len(files) == len(names) + 3  # + the old file, the new "old" and the reused "arm"
+    for name in names:
+        entities = read_rrd(tmp_path / f"{recording_file_stem(name)}.rrd")  # each readable, its own
+        assert "/state" in entities
+    assert recording_ids(tmp_path / "old.1.rrd") == ["old"]
+    assert sorted(read_rrd(tmp_path / "arm.1.rrd")["/state"]) == [50]

@@ -250,3 +250,12 @@ def test_reference_reply_actions_are_absolute_under_the_checkpoint_convention(co
     if convention.startswith("elementwise:9"):  # element-wise: the state added on dims 0-8 only
         np.testing.assert_allclose(np.array(reply["actions"])[:, 9], actions[:, 9])
         np.testing.assert_allclose(np.array(reply["actions"])[:, :9], actions[:, :9] + state[:9], atol=1e-6)
+
+
+def test_a_peer_cannot_name_another_connections_implicit_session():
+    """Implicit sessions are named from a connection's routing identity ("zmq:<hex>"); a request
+    naming one is refused, so no peer can reset another's session or capture its baselines."""
+    for cmd in ("reset", "predict", "close"):
+        with pytest.raises(ProtocolError, match="the server's own") as err:
+            parse_request({"cmd": cmd, "session": "zmq:00800041a7"}, SPEC)
+        assert err.value.field == "session"
