@@ -62,6 +62,11 @@ class Job:
     def rows(self) -> int:
         return self.observation.rows if self.observation is not None else 0
 
+    @property
+    def peer(self) -> bytes:
+        """The connection the reply goes to (its routing identity): replies to it keep arrival order."""
+        return self.envelope[0]
+
 
 class Batcher:
     """Queue + inference worker thread; replies leave through `reply_address` (inproc PAIR)."""
@@ -86,6 +91,7 @@ class Batcher:
         self.action_convention = action_convention  # applied to reference-format replies
         self._queue: list[Job] = []
         self._pending_by_session: dict[str, int] = {}
+        self._pending_by_peer: dict[bytes, int] = {}
         self._cond = threading.Condition()
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="inference-worker", daemon=True)
@@ -98,10 +104,16 @@ class Batcher:
         with self._cond:
             return len(self._queue) < self.max_queue and not self._stopping
 
-    def pending(self, session: str) -> bool:
-        """Whether the session has a job queued or running."""
+    def pending(self, session: str | None = None, peer: bytes | None = None) -> bool:
+        """Whether the session, or the connection, has a job queued or running."""
         with self._cond:
-            return self._pending_by_session.get(session, 0) > 0
+            return (session is not None and self._pending_by_session.get(session, 0) > 0) or \
+                (peer is not None and self._pending_by_peer.get(peer, 0) > 0)
+
+    def pending_for_peer(self, peer: bytes) -> int:
+        """Jobs of one connection queued or running (its replies wait for them, in order)."""
+        with self._cond:
+            return self._pending_by_peer.get(peer, 0)
 
     def queued(self) -> int:
         with self._cond:
@@ -117,6 +129,7 @@ class Batcher:
             job.enqueued = time.perf_counter()
             self._queue.append(job)
             self._pending_by_session[job.session] = self._pending_by_session.get(job.session, 0) + 1
+            self._pending_by_peer[job.peer] = self._pending_by_peer.get(job.peer, 0) + 1
             self._cond.notify()
 
     def stop(self, timeout_s: float = 30.0) -> None:
@@ -171,22 +184,26 @@ class Batcher:
     def _select(self) -> list[Job]:
         """Each session's oldest job, oldest first, within max_batch rows (always at least one).
 
-        A ready-made reply at the head of its session is taken alone, at once."""
+        A job is taken only when every earlier job of its session and of its connection is taken
+        with it, so each session's requests run in order and each connection's replies (sent in
+        batch order) leave in arrival order. A ready-made reply at the head is taken alone, at once."""
         batch: list[Job] = []
-        seen: set[str] = set()
+        taken: set[str] = set()  # sessions with a job in this batch: one each
+        blocked_sessions: set[str] = set()  # sessions / connections with an earlier job left behind
+        blocked_peers: set[bytes] = set()
         rows = 0
         for job in self._queue:
-            if job.session in seen:
+            free = job.session not in taken and job.session not in blocked_sessions \
+                and job.peer not in blocked_peers
+            if free and job.request is None and not batch:
+                return [job]
+            if free and job.request is not None and (not batch or rows + job.rows <= self.max_batch):
+                batch.append(job)
+                taken.add(job.session)
+                rows += job.rows
                 continue
-            seen.add(job.session)
-            if job.request is None:
-                if not batch:
-                    return [job]
-                continue
-            if batch and rows + job.rows > self.max_batch:
-                continue
-            batch.append(job)
-            rows += job.rows
+            blocked_sessions.add(job.session)
+            blocked_peers.add(job.peer)
         return batch or [self._queue[0]]
 
     def _process(self, sock: zmq.Socket, batch: list[Job]) -> None:
@@ -242,11 +259,12 @@ class Batcher:
         sock.send_multipart([*job.envelope, *body], copy=False)
         self._on_reply(job.cmd, (time.perf_counter() - job.received) * 1000.0, code)
         with self._cond:
-            left = self._pending_by_session.get(job.session, 1) - 1
-            if left > 0:
-                self._pending_by_session[job.session] = left
-            else:
-                self._pending_by_session.pop(job.session, None)
+            for counts, key in ((self._pending_by_session, job.session), (self._pending_by_peer, job.peer)):
+                left = counts.get(key, 1) - 1
+                if left > 0:
+                    counts[key] = left
+                else:
+                    counts.pop(key, None)
 
 
 def _request_id(job: Job) -> Any:

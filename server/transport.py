@@ -237,6 +237,7 @@ class Server:
         wire = wire_of(body)
         msg: Any = None
         cmd = "?"
+        session: str | None = None
         try:
             if not body:
                 raise bad_request("expected a message after the envelope, got no frames")
@@ -244,6 +245,10 @@ class Server:
             request = parse_request(msg, self.policy.spec, self.limits)
             decode_ms = (time.perf_counter() - received) * 1000.0
             cmd = request.cmd
+            session = request.session or identity_session(envelope[0])
+            if cmd != "predict" and self.batcher.pending_for_peer(envelope[0]) >= self.config.max_queue:
+                raise ProtocolError(OVERLOADED, f"this connection has {self.config.max_queue} requests "
+                                    "waiting for their replies; read them before sending more")
             reply = self._dispatch(request, envelope, received, decode_ms, wire)
         except ProtocolError as exc:
             reply = exc.reply(request_id_of(msg))
@@ -252,8 +257,15 @@ class Server:
             reply = error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request_id_of(msg))
         if reply is None:  # queued for the inference worker, which replies
             return
-        self.router.send_multipart([*envelope, *encode_body(reply, wire)], copy=False)
         code = reply.get("code") if reply.get("status") == "error" else None
+        if self.batcher.pending(session, envelope[0]) and code != OVERLOADED:
+            # Behind this session's or this connection's queued predicts: the reply waits its turn,
+            # so a connection's replies leave in the order its requests arrived.
+            self.batcher.submit(Job(envelope=envelope, session=session or f"\x00reply-{id(reply)}",
+                                    received=received, cmd=cmd, reply=reply, wire=wire))
+            return
+        self._forward_replies()  # worker replies already handed over go first
+        self.router.send_multipart([*envelope, *encode_body(reply, wire)], copy=False)
         self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
         if code is not None and code != BAD_REQUEST:
             log.info("%s -> %s: %s", cmd, code, reply.get("message"))
@@ -269,25 +281,14 @@ class Server:
             assert isinstance(request, ResetRequest)
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
-            return self._after_queued(ok_reply(request.id, session=name), name, envelope, received, "reset",
-                                      wire)
+            return ok_reply(request.id, session=name)
         if request.cmd == "close":
             closed = self.sessions.close(name)
             if closed:
                 self._on_close(name)
-            return self._after_queued(ok_reply(request.id, session=name, closed=closed), name, envelope,
-                                      received, "close", wire)
+            return ok_reply(request.id, session=name, closed=closed)
         assert isinstance(request, PredictRequest)
         return self._predict(request, name, envelope, received, decode_ms, wire)
-
-    def _after_queued(self, reply: dict[str, Any], name: str, envelope: list[bytes], received: float,
-                      cmd: str, wire: str) -> dict[str, Any] | None:
-        """Answer now, or, while a predict of the session is queued, behind it (order per session)."""
-        if not self.batcher.pending(name):
-            return reply
-        self.batcher.submit(Job(envelope=envelope, session=name, received=received, cmd=cmd, reply=reply,
-                                wire=wire))
-        return None
 
     def _predict(self, request: PredictRequest, name: str, envelope: list[bytes], received: float,
                  decode_ms: float, wire: str) -> None:

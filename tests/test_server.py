@@ -239,6 +239,30 @@ def test_one_session_is_answered_in_order_and_never_batched_with_itself(server, 
     assert replies[4]["baseline_captured"] == ["left_wrist_left"]  # the reset applied in order
 
 
+def test_a_connections_replies_keep_arrival_order_across_sessions(server, dealer):
+    """One DEALER pipelines a predict of one session, then a reset of another, a ping, an info and
+    a request the server refuses: the replies come back in that order (the reset is not answered
+    ahead of the queued predict), while another connection is answered at once."""
+    sock = dealer(server.address)
+    other = dealer(server.address)
+    reset(server.address, "order-a")
+    sock.send(packb(predict_request("order-a", images={"base_0_rgb": IMAGE}, state=STATE, request_id=0)))
+    sock.send(packb(reset_request("order-b", request_id=1)))
+    sock.send(packb({"cmd": "ping", "id": 2}))
+    sock.send(packb({"cmd": "info", "id": 3}))
+    sock.send(packb({"cmd": "predict", "id": 4, "session": "order-a", "state": "not a vector"}))
+    other.send(packb({"cmd": "ping", "id": "other"}))
+    assert other.poll(30_000) and unpackb(other.recv())["id"] == "other"
+    replies = []
+    for _ in range(5):
+        assert sock.poll(30_000), "a pipelined request got no reply"
+        replies.append(unpackb(sock.recv()))
+    assert [r["id"] for r in replies] == [0, 1, 2, 3, 4]
+    assert "actions" in replies[0] and replies[4]["status"] == "error" and replies[4]["field"] == "state"
+    for name in ("order-a", "order-b"):
+        call(server.address, {"cmd": "close", "session": name})
+
+
 # ---- envelopes and the reference format --------------------------------------------------------
 
 
@@ -601,7 +625,8 @@ def test_batcher_takes_each_sessions_oldest_job_only():
             obs = _Obs()
             obs.name = f"{session}{i}"
             request = PredictRequest(cmd="predict", id=i)
-            batcher.submit(Job(envelope=[b"x"], session=session, received=time.perf_counter(),
+            # one connection per session here; a connection's own order is the next test's
+            batcher.submit(Job(envelope=[session.encode()], session=session, received=time.perf_counter(),
                                request=request, observation=obs))
         gate.set()
         ids = []
@@ -611,6 +636,39 @@ def test_batcher_takes_each_sessions_oldest_job_only():
         assert batches[0] == ["a0", "b2", "c3"]
         assert all(len({name[0] for name in batch}) == len(batch) for batch in batches)
         assert ids.index(0) < ids.index(1) and ids.index(2) < ids.index(5)
+    finally:
+        batcher.stop()
+        sink.close()
+
+
+def test_batcher_answers_one_connection_in_arrival_order():
+    """Jobs of several sessions from one connection: a later session's job never runs (or is
+    answered) before an earlier job of the same connection that had to wait."""
+    ctx = zmq.Context.instance()
+    address = f"inproc://test-batcher-peer-{id(ctx)}"
+    sink = ctx.socket(zmq.PAIR)
+    sink.bind(address)
+    gate = threading.Event()
+
+    def infer(observations):
+        gate.wait(10)
+        return [_Outcome() for _ in observations]
+
+    batcher = Batcher(infer, ctx, address, max_batch=3, batch_wait_s=0.05)
+    batcher.start()
+    try:
+        for i, session in enumerate(["a", "a", "b", "c"]):
+            obs = _Obs()
+            batcher.submit(Job(envelope=[b"one-connection"], session=session, received=time.perf_counter(),
+                               request=PredictRequest(cmd="predict", id=i), observation=obs))
+        batcher.submit(Job(envelope=[b"one-connection"], session="d", received=time.perf_counter(),
+                           cmd="ping", reply={"status": "ok", "id": 4}))
+        gate.set()
+        ids = []
+        for _ in range(5):
+            assert sink.poll(10_000)
+            ids.append(unpackb(sink.recv_multipart()[-1])["id"])
+        assert ids == [0, 1, 2, 3, 4]
     finally:
         batcher.stop()
         sink.close()
