@@ -36,6 +36,7 @@ from client.protocol import (
     NOT_READY,
     OVERLOADED,
     PROTOCOL_VERSION,
+    TOO_LARGE,
     WIRE_MODES,
     PredictRequest,
     ProtocolError,
@@ -182,10 +183,11 @@ class Server:
                 if self.router in events:
                     for _ in range(64):  # bounded, so worker replies are forwarded promptly
                         try:
-                            frames = self.router.recv_multipart(zmq.NOBLOCK, copy=False)
+                            frames = self._receive()
                         except zmq.Again:
                             break
-                        self._handle(frames)
+                        if frames is not None:
+                            self._handle(frames)
                 now = time.monotonic()
                 if now >= next_expiry:
                     for name in self.sessions.expire():
@@ -221,6 +223,31 @@ class Server:
         self.replies.close()
         self.router.close()
         log.info("stopped")
+
+    def _receive(self) -> list[zmq.Frame] | None:
+        """One message, frame by frame: frames past the most a request can hold (routing identity,
+        delimiter, header and `max_frames` array frames) are read and dropped one at a time, empty
+        ones included, so a message of a million frames never becomes a million objects here; its
+        sender gets one `too_large`. None when the message was refused. (libzmq itself holds a
+        multipart message until its last frame: docs/security.md.)"""
+        first = self.router.recv(zmq.NOBLOCK, copy=False)
+        frames, dropped, more = [first], 0, first.more
+        keep = self.limits.max_frames + 3
+        while more:  # a multipart message arrives whole: its frames are all there
+            frame = self.router.recv(copy=False)
+            more = frame.more
+            if len(frames) < keep:
+                frames.append(frame)
+            else:
+                dropped += 1
+        if not dropped:
+            return frames
+        envelope, body = split_envelope(frames)
+        reply = error_reply(TOO_LARGE, f"message has more than {self.limits.max_frames} array frames "
+                            f"({len(frames) + dropped - len(envelope) - 1} after the header)")
+        self.router.send_multipart([*envelope, *encode_body(reply, wire_of(body))], copy=False)
+        self.stats.record_reply("?", 0.0, TOO_LARGE)
+        return None
 
     def _forward_replies(self) -> None:
         while True:

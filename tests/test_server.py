@@ -263,6 +263,20 @@ def test_a_connections_replies_keep_arrival_order_across_sessions(server, dealer
         call(server.address, {"cmd": "close", "session": name})
 
 
+def test_a_message_of_many_empty_frames_is_refused_frame_by_frame(server, dealer):
+    """200,000 empty frames after a header: counted as they are received (empty ones too) and
+    dropped, one `too_large` reply, and the server answers the next request at once."""
+    sock = dealer(server.address)
+    header = packb({"cmd": "ping", "id": "many"})
+    sock.send_multipart([b"", header, *([b""] * 200_000)])
+    assert sock.poll(30_000)
+    reply = unpackb(sock.recv_multipart()[-1])
+    assert reply["status"] == "error" and reply["code"] == "too_large" and "array frames" in reply["message"]
+    started = time.monotonic()
+    assert call(server.address, {"cmd": "ping"})["status"] == "ok"
+    assert time.monotonic() - started < 5.0
+
+
 # ---- envelopes and the reference format --------------------------------------------------------
 
 
