@@ -256,13 +256,36 @@ def pi05_config(
     return cfg
 
 
+def _check_fields(
+    data: dict[str, Any], where: str, known: tuple[str, ...], checked: dict[str, Any], what: str
+) -> None:
+    """Refuse a field the family does not define (`known` + `checked`), and a checked field whose
+    value is not the one this project serves."""
+    unknown = sorted(k for k in data if k not in known and k not in checked)
+    if unknown:
+        raise CheckpointFormatError(f"{where}: unknown field(s) {unknown} (not {what})")
+    for key, expected in checked.items():
+        if key in data and data[key] != expected:
+            raise CheckpointFormatError(f"{where} {key}: only {expected!r} is supported, got {data[key]!r}")
+
+
+def _pi05_from(data: dict[str, Any], name: str, where: str, horizon_key: str, dim_key: str) -> ModelConfig:
+    """The pi0.5 network a family's config names: its two Gemma variants, horizon and action dim."""
+    return pi05_config(
+        name,
+        gemma_variant(data.get("paligemma_variant", "gemma_2b"), f"{where} paligemma_variant", False),
+        gemma_variant(
+            data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant", True
+        ),
+        data.get(horizon_key, 50),
+        data.get(dim_key, 32),
+        where,
+    )
+
+
 def _openpi(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
     where = f"{directory / CONFIG_FILE} (openpi)"
-    unknown = sorted(k for k in data if k not in OPENPI_FIELDS)
-    if unknown:
-        raise CheckpointFormatError(
-            f"{where}: unknown field(s) {unknown}; openpi's converter writes {list(OPENPI_FIELDS)}"
-        )
+    _check_fields(data, where, OPENPI_FIELDS, {}, "one of the fields openpi's converter writes")
     missing = [k for k in OPENPI_FIELDS if k not in data]
     if missing:
         raise CheckpointFormatError(f"{where}: missing field(s) {missing}")
@@ -270,14 +293,7 @@ def _openpi(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
         raise CheckpointFormatError(
             f"{where} precision: expected 'float32' or 'bfloat16', got {data['precision']!r}"
         )
-    cfg = pi05_config(
-        "openpi-pi05",
-        gemma_variant(data["paligemma_variant"], f"{where} paligemma_variant", False),
-        gemma_variant(data["action_expert_variant"], f"{where} action_expert_variant", True),
-        data["action_horizon"],
-        data["action_dim"],
-        where,
-    )
+    cfg = _pi05_from(data, "openpi-pi05", where, "action_horizon", "action_dim")
     deploy, details = _asset_actions(directory, OPENPI_ASSETS)
     return CheckpointInfo("openpi", directory, cfg, deploy, None, details)
 
@@ -288,29 +304,19 @@ def _lerobot(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
         raise CheckpointFormatError(
             f"{where} type: {data['type']!r} is not served (this project serves LeRobot's 'pi05' policies)"
         )
-    unknown = sorted(k for k in data if k not in (*LEROBOT_READ, *LEROBOT_CHECKED, *LEROBOT_TRAINING))
-    if unknown:
-        raise CheckpointFormatError(
-            f"{where}: unknown field(s) {unknown} (not a PI05Config field this project knows)"
-        )
-    for key, expected in LEROBOT_CHECKED.items():
-        if key in data and data[key] != expected:
-            raise CheckpointFormatError(f"{where} {key}: only {expected!r} is supported, got {data[key]!r}")
+    _check_fields(
+        data,
+        where,
+        (*LEROBOT_READ, *LEROBOT_TRAINING),
+        LEROBOT_CHECKED,
+        "a PI05Config field this project knows",
+    )
     if data.get("max_state_dim", 32) != 32:
         raise CheckpointFormatError(f"{where} max_state_dim: expected 32, got {data['max_state_dim']!r}")
     resolution = data.get("image_resolution", [224, 224])
     if not (isinstance(resolution, list) and len(resolution) == 2 and resolution[0] == resolution[1]):
         raise CheckpointFormatError(f"{where} image_resolution: expected a square [S, S], got {resolution!r}")
-    cfg = pi05_config(
-        "lerobot-pi05",
-        gemma_variant(data.get("paligemma_variant", "gemma_2b"), f"{where} paligemma_variant", False),
-        gemma_variant(
-            data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant", True
-        ),
-        data.get("chunk_size", 50),
-        data.get("max_action_dim", 32),
-        where,
-    )
+    cfg = _pi05_from(data, "lerobot-pi05", where, "chunk_size", "max_action_dim")
     cfg.vision.image_size = int(resolution[0])
     cfg.max_token_len = int(data.get("tokenizer_max_length", 200))
     cfg.num_steps = int(data.get("num_inference_steps", 10))
@@ -485,30 +491,20 @@ def _asset_actions(directory: Path, table: dict[str, tuple[str, str, str]]) -> t
 
 def _reference(directory: Path, data: dict[str, Any]) -> CheckpointInfo:
     where = f"{directory / CONFIG_FILE} (reference N0-VTLA)"
-    unknown = sorted(k for k in data if k not in (*REFERENCE_READ, *REFERENCE_CHECKED, *REFERENCE_TRAINING))
-    if unknown:
-        raise CheckpointFormatError(
-            f"{where}: unknown field(s) {unknown} (not an N0VTLAConfig field this project knows)"
-        )
-    for key, expected in REFERENCE_CHECKED.items():
-        if key in data and data[key] != expected:
-            raise CheckpointFormatError(f"{where} {key}: only {expected!r} is supported, got {data[key]!r}")
+    _check_fields(
+        data,
+        where,
+        (*REFERENCE_READ, *REFERENCE_TRAINING),
+        REFERENCE_CHECKED,
+        "an N0VTLAConfig field this project knows",
+    )
     arch = data.get("predictor_arch", "joint_kv")
     if data.get("tactile_predictor_enabled", False) and arch != "tactile_kv":
         raise CheckpointFormatError(
             f"{where} predictor_arch: only 'tactile_kv' (K/V = g, the released configs') "
             f"is served, got {arch!r}"
         )
-    cfg = pi05_config(
-        "reference-n0-vtla",
-        gemma_variant(data.get("paligemma_variant", "gemma_2b"), f"{where} paligemma_variant", False),
-        gemma_variant(
-            data.get("action_expert_variant", "gemma_300m"), f"{where} action_expert_variant", True
-        ),
-        data.get("action_horizon", 50),
-        data.get("action_dim", 32),
-        where,
-    )
+    cfg = _pi05_from(data, "reference-n0-vtla", where, "action_horizon", "action_dim")
     cfg.max_token_len = int(data.get("max_token_len", cfg.max_token_len))
     tac = cfg.tactile
     tac.enabled = bool(data.get("tactile_predictor_enabled", False))
