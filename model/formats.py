@@ -43,7 +43,6 @@ from model.preprocess import NormStats
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-FAMILIES = ("n0-vtla", "openpi", "lerobot", "reference")
 UNSPECIFIED = "unspecified"  # an action space the checkpoint does not state
 
 # openpi `models/gemma.py` get_config (width, depth, mlp, heads, kv heads, head dim).

@@ -119,7 +119,7 @@ class Policy:
             "model": self.name,
             # which family's directory it was read from (model.formats), "preset" for a preset
             "checkpoint_format": (self.module.checkpoint_info.family
-                                  if getattr(self.module, "checkpoint_info", None) is not None else "preset"),
+                                  if self.module.checkpoint_info is not None else "preset"),
             "action_horizon": self.spec.action_horizon,
             "action_dim": self.spec.action_dim,
             "cameras": list(self.spec.cameras),

@@ -131,7 +131,7 @@ def test_what_a_directory_does_not_record_must_be_given(tmp_path):
 
 
 def test_own_config_refuses_unknown_fields_and_a_missing_model(tmp_path):
-    from model.config import DeployConfig, ModelConfig, dump_config_json, preset
+    from model.config import DeployConfig, dump_config_json, preset
 
     directory = tmp_path / "ours"
     directory.mkdir()
@@ -147,7 +147,6 @@ def test_own_config_refuses_unknown_fields_and_a_missing_model(tmp_path):
         read_checkpoint(directory)
     (directory / "config.json").write_text(json.dumps({"n_latent": 5, "predictor_arch": "tactile_kv"}))
     assert read_checkpoint(directory, action_convention="absolute").family == "reference"
-    assert isinstance(ModelConfig(), ModelConfig)
 
 
 def test_tokenizer_lookup_order(tmp_path, monkeypatch):
