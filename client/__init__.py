@@ -34,6 +34,7 @@ if TYPE_CHECKING:
         reset_request,
     )
     from client.robot_client import PlatformClient
+    from client.runtime import Chunk, ChunkAgent, ChunkLog, Runtime, Subscriber
     from client.safety import SafetyViolation
 
 _MODULES = {
@@ -45,6 +46,7 @@ _MODULES = {
     "client.protocol": ("ERROR_CODES", "PROTOCOL_VERSION", "ModelSpec", "ProtocolError", "check_reply",
                         "close_request", "info_request", "ping_request", "predict_request", "reset_request"),
     "client.robot_client": ("PlatformClient",),
+    "client.runtime": ("Chunk", "ChunkAgent", "ChunkLog", "Runtime", "Subscriber"),
     "client.safety": ("SafetyViolation",),
 }
 _HOME = {name: module for module, names in _MODULES.items() for name in names}
@@ -52,7 +54,10 @@ _HOME = {name: module for module, names in _MODULES.items() for name in names}
 __all__ = [
     "ERROR_CODES",
     "PROTOCOL_VERSION",
+    "Chunk",
+    "ChunkAgent",
     "ChunkExecutor",
+    "ChunkLog",
     "DecodeError",
     "Limits",
     "MessageTooLarge",
@@ -62,8 +67,10 @@ __all__ = [
     "PlatformConfig",
     "PredictResult",
     "ProtocolError",
+    "Runtime",
     "SafetyViolation",
     "ServerError",
+    "Subscriber",
     "Timeout",
     "Unreachable",
     "check_reply",

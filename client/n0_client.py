@@ -191,6 +191,7 @@ class N0Client:
         self.connect_timeout_s = None if connect_timeout_s is None else float(connect_timeout_s)
         self._answered = False  # the server has answered this client at least once
         self.server_info: dict[str, Any] | None = None
+        self.spec: protocol.ModelSpec | None = None  # parsed from server_info
         # Episode bookkeeping, to recognise and repair a session the server lost.
         self._episode_reset: dict[str, Any] | None = None  # the arguments of the last reset
         self._session_known = False  # the server has (or had) this session through this client
@@ -341,13 +342,22 @@ class N0Client:
     # -- commands -------------------------------------------------------------------------------
 
     def info(self) -> dict[str, Any]:
-        """The server's model metadata (cached in `server_info`)."""
+        """The server's `info` reply (cached in `server_info`, its model half parsed into `spec`)."""
         body = dict(self._call(protocol.info_request()).body)
-        for key, kind in (("action_horizon", int), ("action_dim", int)):
-            if not isinstance(body.get(key), kind):
-                raise MalformedReply("info", f"{key}: expected {kind.__name__}, got {body.get(key)!r}", key)
-        self.server_info = body
+        try:
+            spec = protocol.ModelSpec.from_info(body)
+        except ValueError as exc:
+            field = str(exc).split(":", 1)[0].removeprefix("info.")
+            raise MalformedReply("info", str(exc), field) from None
+        self.server_info, self.spec = body, spec
         return body
+
+    def describe(self) -> protocol.ModelSpec:
+        """The served model, typed (`info` is asked once, on first use)."""
+        if self.spec is None:
+            self.info()
+        assert self.spec is not None
+        return self.spec
 
     def ping(self) -> dict[str, Any]:
         """Round trip to the server; returns its reply (with the server time) plus `roundtrip_ms`."""
@@ -470,7 +480,7 @@ class N0Client:
             got = (f"{actions.shape} {actions.dtype}" if isinstance(actions, np.ndarray)
                    else type(actions).__name__)
             raise MalformedReply("predict", f"expected an (H, {CONTAINER_DIM}) array, got {got}", "actions")
-        horizon = (self.server_info or {}).get("action_horizon")
+        horizon = self.spec.action_horizon if self.spec is not None else None
         if horizon is not None and actions.shape[0] != horizon:
             raise MalformedReply("predict", f"expected {horizon} steps (info.action_horizon), got "
                                 f"{actions.shape[0]}", "actions")

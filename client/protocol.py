@@ -31,6 +31,7 @@ from client.codec import (
     unpack_body,
     unpackb,
 )
+from kinematics.relative import DEFAULT_CONVENTION, check_convention
 
 PROTOCOL_VERSION = 1
 # Body encodings a server may accept (`info` lists them under `wire_modes`): one msgpack frame, or
@@ -113,20 +114,86 @@ TACTILE_VIEWS: tuple[str, ...] = ("left_wrist_left", "left_wrist_right", "right_
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """The names and sizes a request is validated against (the server's `info`)."""
+    """What the served model is and accepts: the model half of the server's `info` reply, typed.
+
+    The server builds one from its checkpoint, validates every request against it and sends it
+    as `info` (`to_info`); a client parses that reply once (`from_info`, which names any field
+    that is missing or malformed) and every consumer reads the fields from here."""
 
     cameras: tuple[str, ...]
-    tactile_views: tuple[str, ...]
+    tactile_views: tuple[str, ...]  # empty: no tactile pathway
     state_dim: int = 32
     action_horizon: int = 50
     action_dim: int = 32
     robots: tuple[str, ...] = ()  # empty: the model has no per-robot statistics to choose from
+    default_robot: str | None = None
+    model: str = ""
+    checkpoint_format: str = "preset"  # the directory family it was read from (model.formats)
+    action_convention: str = DEFAULT_CONVENTION  # kinematics.relative's names
+    action_space: str = "ee_pose"  # ee_pose | joint | unspecified
+    num_steps: int = 10  # flow-matching integration steps per chunk
+    device: str = "cpu"
+    dtype: str = "float32"
+
+    @property
+    def tactile(self) -> bool:
+        """Whether the model has a tactile pathway (and takes tactile views)."""
+        return bool(self.tactile_views)
+
+    def to_info(self) -> dict[str, Any]:
+        """The fields as the `info` reply carries them."""
+        return {"model": self.model, "checkpoint_format": self.checkpoint_format,
+                "action_horizon": self.action_horizon, "action_dim": self.action_dim,
+                "cameras": list(self.cameras), "tactile_views": list(self.tactile_views),
+                "state_dim": self.state_dim, "robots": list(self.robots), "default_robot": self.default_robot,
+                "action_convention": self.action_convention, "action_space": self.action_space,
+                "num_steps": self.num_steps, "device": self.device, "dtype": self.dtype,
+                "tactile": self.tactile}
 
     @classmethod
     def from_info(cls, info: Mapping[str, Any]) -> ModelSpec:
-        return cls(cameras=tuple(info["cameras"]), tactile_views=tuple(info["tactile_views"]),
-                   state_dim=int(info["state_dim"]), action_horizon=int(info["action_horizon"]),
-                   action_dim=int(info["action_dim"]), robots=tuple(info["robots"]))
+        """Parse an `info` reply. Raises `ValueError` naming the field (`info.FIELD: expected ...`).
+
+        `action_horizon` and `action_dim` are required; a field an older or smaller server does not
+        send takes its default (no cameras, no tactile views, the default convention). A server
+        without a tactile pathway (`tactile: false`) takes no views."""
+        if not isinstance(info, Mapping):
+            raise ValueError(f"info: expected a map, got {type(info).__name__}")
+        defaults = cls(cameras=(), tactile_views=())
+
+        def get(key: str, kind: type | tuple[type, ...], required: bool = False) -> Any:
+            if key not in info or info[key] is None:
+                if required:
+                    raise ValueError(f"info.{key}: missing")
+                return getattr(defaults, key)
+            value = info[key]
+            if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                names = "/".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+                raise ValueError(f"info.{key}: expected {names}, got {value!r}")
+            return value
+
+        def names(key: str, required: bool = False) -> tuple[str, ...]:
+            value = get(key, (list, tuple), required)
+            if not all(isinstance(v, str) for v in value):
+                raise ValueError(f"info.{key}: expected a list of names, got {value!r}")
+            return tuple(value)
+
+        horizon, dim = get("action_horizon", int, True), get("action_dim", int, True)
+        for key, value in (("action_horizon", horizon), ("action_dim", dim)):
+            if value < 1:
+                raise ValueError(f"info.{key}: expected a positive int, got {value}")
+        views = names("tactile_views") if info.get("tactile", True) else ()
+        convention = get("action_convention", str)
+        try:
+            convention = check_convention(convention)
+        except ValueError as exc:
+            raise ValueError(f"info.action_convention: {exc}") from None
+        return cls(cameras=names("cameras"), tactile_views=views, state_dim=get("state_dim", int),
+                   action_horizon=horizon, action_dim=dim, robots=names("robots"),
+                   default_robot=get("default_robot", str), model=get("model", str),
+                   checkpoint_format=get("checkpoint_format", str), action_convention=convention,
+                   action_space=get("action_space", str), num_steps=get("num_steps", int),
+                   device=get("device", str), dtype=get("dtype", str))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ import numpy as np
 from client.executor import ChunkExecutor
 from client.n0_client import N0Client, PredictResult
 from client.platforms import PlatformConfig, get_platform
+from client.protocol import ModelSpec
 from client.safety import (
     SafetyViolation,
     check_actions_finite,
@@ -123,40 +124,41 @@ def scale_relative_chunk(actions: np.ndarray, scale: float, num_arms: int,
 
 
 class PlatformClient:
-    """Drives one platform from an `N0Client`: `start_episode()`, then `step(observation)` per tick.
+    """Drives one platform from an `N0Client`: `start_episode()`, then `step(observation)` per tick
+    (or, as a `client.runtime` agent, `reset()` and `act(observation)` inside a `Runtime`).
 
     platform: a `PlatformConfig` or a registered platform name.
-    client: a connected `N0Client` (its `info()` is read once here); None to only `plan()`
+    client: a connected `N0Client` (its `describe()` is read once here); None to only `plan()`
         logged chunks offline, with `info` given.
-    info: the server's `info` reply to use instead of asking the server.
+    info: the served model (`ModelSpec`, or an `info` reply) to use instead of asking the server.
     ik: one solver per arm (objects with `solve_chunk(poses, q_start)` and
         `forward_kinematics(q)`, like `kinematics.ik.ArmIK`); default: `ArmIK` per arm at the
         platform's control period.
     action_convention: overrides the convention the server reports (rarely needed).
+    prompt: the task sent with each episode's reset (None: the server's default).
     clock: the monotonic clock observations are stamped with.
     """
 
     def __init__(self, platform: PlatformConfig | str, client: N0Client | None,
-                 ik: Sequence[object] | None = None, *, info: Mapping[str, object] | None = None,
-                 action_convention: str | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 ik: Sequence[object] | None = None, *, info: ModelSpec | Mapping[str, object] | None = None,
+                 action_convention: str | None = None, prompt: str | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.platform = get_platform(platform) if isinstance(platform, str) else platform
         self.client = client
+        self.prompt = prompt
         self.limits = self.platform.safety_limits()
         self.clock = clock
         if info is None:
             if client is None:
                 raise ValueError("info: required when no client is given")
-            info = client.server_info or client.info()
-        self._check_info(info)
-        self.info = info
-        convention = action_convention or info.get("action_convention")
-        if convention is None:
-            convention = relative.DEFAULT_CONVENTION
-            logger.warning("server info has no action_convention; assuming 'world_delta' (the reference "
-                           "checkpoints' convention)")
-        self.action_convention = relative.check_convention(convention)
+            spec = client.describe()
+        else:
+            spec = info if isinstance(info, ModelSpec) else ModelSpec.from_info(info)
+        self._check_spec(spec)
+        self.spec = spec
+        self.action_convention = relative.check_convention(action_convention or spec.action_convention)
         # What the chunk holds: end-effector poses (IK resolves joints) or joint targets (no IK).
-        self.action_space = str(info.get("action_space", "ee_pose"))
+        self.action_space = spec.action_space
         if self.action_space not in ACTION_SPACES:
             hint = (" (the checkpoint does not say: restart n0-serve with --action-space ee_pose|joint)"
                     if self.action_space == "unspecified" else "")
@@ -168,7 +170,14 @@ class PlatformClient:
                                  f"{self.action_convention!r} cannot be executed")
             self._joint_counts = [len(self.platform.arms[i].joint_names) for i in self._slot_order()]
             layout.joint_slices(self._joint_counts)  # the platform's joints fit the container
-        self.send_tactile = bool(info.get("tactile", True)) and bool(self.platform.tactile_views)
+        self._used_dims = np.zeros(layout.CONTAINER_DIM, dtype=bool)
+        if self.action_space == "joint":
+            for dims, grip in layout.joint_slices(self._joint_counts):
+                self._used_dims[dims] = self._used_dims[grip] = True
+        else:
+            for arm in self.platform.arms:
+                self._used_dims[layout.slot_slice(arm.slot)] = True
+        self.send_tactile = spec.tactile and bool(self.platform.tactile_views)
         if ik is None:
             from kinematics.ik import ArmIK  # placo: loaded only when a platform is driven
 
@@ -177,7 +186,7 @@ class PlatformClient:
         if len(ik) != self.platform.num_arms:
             raise ValueError(f"ik: expected one solver per arm ({self.platform.num_arms}), got {len(ik)}")
         self.ik = list(ik)
-        self.executor: ChunkExecutor[JointCommand] = ChunkExecutor(horizon=int(info["action_horizon"]))
+        self.executor: ChunkExecutor[JointCommand] = ChunkExecutor(horizon=spec.action_horizon)
         self._commanded: np.ndarray | None = None
         self.last_chunk: PlannedChunk | None = None  # the last chunk loaded into the executor
         self.last_result: PredictResult | None = None  # the last reply, loaded or refused
@@ -186,21 +195,19 @@ class PlatformClient:
         # even when the chunk of that very reply was refused (e.g. stale after an outage).
         self._recapture_pending = False
 
-    def _check_info(self, info: Mapping[str, object]) -> None:
-        if info.get("action_dim") != layout.CONTAINER_DIM:
+    def _check_spec(self, spec: ModelSpec) -> None:
+        if spec.action_dim != layout.CONTAINER_DIM:
             raise ValueError(f"server info action_dim: expected {layout.CONTAINER_DIM}, got "
-                             f"{info.get('action_dim')!r}")
-        cameras = list(info.get("cameras") or [])
-        missing = [c for c in self.platform.cameras if c not in cameras]
+                             f"{spec.action_dim}")
+        missing = [c for c in self.platform.cameras if c not in spec.cameras]
         if missing:
             raise ValueError(f"platform {self.platform.name!r} cameras {missing} are not served by the model "
-                             f"(it takes {cameras})")
-        if info.get("tactile", True):
-            views = list(info.get("tactile_views") or [])
-            missing = [v for v in self.platform.tactile_views if v not in views]
+                             f"(it takes {list(spec.cameras)})")
+        if spec.tactile:
+            missing = [v for v in self.platform.tactile_views if v not in spec.tactile_views]
             if missing:
                 raise ValueError(f"platform {self.platform.name!r} tactile views {missing} are not served "
-                                 f"by the model (it takes {views})")
+                                 f"by the model (it takes {list(spec.tactile_views)})")
 
     # -- episode ----------------------------------------------------------------------------
 
@@ -208,10 +215,12 @@ class PlatformClient:
         """Reset the server session (call with the grippers open and out of contact).
 
         The first observation after this is captured as each tactile view's zero-contact
-        baseline. Any pending chunk of a previous episode is dropped.
+        baseline. Any pending chunk of a previous episode is dropped. `prompt`: the episode's
+        task (None: the client's `prompt`).
         """
         views = list(self.platform.tactile_views) if self.send_tactile else None
-        self._require_client().reset(prompt=prompt, robot=self.platform.robot_schema, tactile_views=views)
+        self._require_client().reset(prompt=prompt if prompt is not None else self.prompt,
+                                     robot=self.platform.robot_schema, tactile_views=views)
         self.executor.abort()
         self._commanded = None
         self._recapture_pending = False
@@ -295,6 +304,9 @@ class PlatformClient:
             absolute = relative.to_absolute(scaled, state, self.action_convention, num_arms=num_arms)
         except ValueError as exc:  # e.g. a degenerate rot6d in the chunk: no rotation to execute
             raise SafetyViolation("invalid_action", f"chunk cannot be made absolute: {exc}") from None
+        # Dims no arm of this platform uses (slot 1 of a single arm, the padding) carry nothing: the
+        # commanded state sent with the next request must not echo what the model put there.
+        absolute = np.where(self._used_dims, absolute, 0.0)
         horizon = absolute.shape[0]
         joints, grippers, targets, pos_errs, rot_errs = [], [], [], [], []
         if self.action_space == "joint":
@@ -423,4 +435,17 @@ class PlatformClient:
         command = self.executor.next_step()
         self._commanded = command.container
         return command
+
+    # -- as a client.runtime agent ------------------------------------------------------------
+
+    def reset(self) -> None:
+        """`start_episode()` with the client's prompt."""
+        self.start_episode()
+
+    def act(self, observation: Observation) -> JointCommand:
+        return self.step(observation)
+
+    @property
+    def chunk(self) -> PlannedChunk | None:
+        return self.last_chunk
 

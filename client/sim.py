@@ -28,7 +28,8 @@ def _gradient(height: int, width: int, seed: int) -> np.ndarray:
 
 
 class SimRobot:
-    """Simulated platform: `observe()` for readings, `apply(command)` to move.
+    """Simulated platform: `observe()` for readings, `apply(command)` to move (or, as a
+    `client.runtime` environment, `reset()` and `step(command)`).
 
     platform: a `PlatformConfig` or a registered name.
     joints: start joint positions per arm (default: each arm's home).
@@ -99,6 +100,18 @@ class SimRobot:
             images={cam: self.camera_frame(cam) for cam in self.platform.cameras},
             tactile={view: self.tactile_frame(view) for view in self.platform.tactile_views},
             joints=[q.copy() for q in self.joints], grippers=list(self.grippers), captured_at=self.clock())
+
+    # -- as a client.runtime environment ----------------------------------------------------
+
+    done = False  # a simulated arm runs until the loop stops it
+
+    def reset(self) -> Observation:
+        """The first observation of an episode (the arm stays where it is)."""
+        return self.observe()
+
+    def step(self, command: JointCommand) -> Observation:
+        self.apply(command)
+        return self.observe()
 
     # -- acting -----------------------------------------------------------------------------
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -30,20 +29,13 @@ from typing import Any
 import numpy as np
 
 from client.cli import HelpFormatter
-from episodes.dataset import (
-    INFO_PATH,
-    STATS_PATH,
-    DatasetError,
-    LeRobotDataset,
-    _load_jsonl,
-    find_nested_dataset_roots,
-)
+from episodes.check_video import check_video_file
+from episodes.dataset import DatasetError, LeRobotDataset, find_nested_dataset_roots, load_jsonl
+from episodes.layout import INFO_PATH, MAX_GOP, STATS_PATH
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_relative
 
-MAX_GOP = 30
 BASELINE_S = 0.5
 MAX_POSITION_M = 3.0  # no arm reaches 3 m from its base: larger magnitudes mean millimetres
-BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 SYMPTOMS = {
     "not_a_dataset": "The training data loader finds no dataset at the configured root.",
@@ -144,84 +136,6 @@ def chunk_relative_actions(
 # --------------------------------------------------------------------------------------------------
 # Video scan: one pass per file gives keyframe spacing, frame times, and the frames the tactile checks need
 # --------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class _VideoScan:
-    frame_times: list[float]
-    max_gop: int
-    kept: dict[int, np.ndarray]
-    error: str | None
-    shape: tuple[int, ...] | None
-
-
-def _scan_video(path: Path, keep: set[int] | None = None) -> _VideoScan:
-    """Decode every frame; keep decoded frames whose decode position is in ``keep``."""
-    import av
-
-    keep = keep or set()
-    times: list[float] = []
-    kept: dict[int, np.ndarray] = {}
-    gaps: list[int] = []
-    since_key: int | None = None
-    shape = None
-    try:
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            time_base = float(stream.time_base)
-            for packet in container.demux(stream):
-                if packet.size == 0:
-                    continue
-                if packet.is_keyframe:
-                    if since_key is not None:
-                        gaps.append(since_key)
-                    since_key = 1
-                elif since_key is None:
-                    since_key = 10**9  # stream does not start on a keyframe: nothing before it decodes
-                else:
-                    since_key += 1
-                for frame in packet.decode():
-                    if len(times) in keep:
-                        kept[len(times)] = frame.to_ndarray(format="rgb24")
-                    elif shape is None:
-                        shape = (frame.height, frame.width, 3)
-                    times.append(float(frame.pts * time_base) if frame.pts is not None else math.nan)
-            for frame in stream.codec_context.decode(None):
-                if len(times) in keep:
-                    kept[len(times)] = frame.to_ndarray(format="rgb24")
-                times.append(float(frame.pts * time_base) if frame.pts is not None else math.nan)
-        error = None
-    except Exception as exc:
-        error = f"{type(exc).__name__}: {exc}"
-    if since_key is not None:
-        gaps.append(since_key)
-    if kept and shape is None:
-        shape = next(iter(kept.values())).shape
-    return _VideoScan(times, max(gaps) if gaps else 0, kept, error, shape)
-
-
-def _padded_border(frames: np.ndarray, tolerance: int = 3) -> dict[str, int]:
-    """Number of constant lines (identical in every frame, one value per channel) along each edge."""
-
-    def constant(line: np.ndarray) -> bool:  # line: (S, L, 3)
-        flat = line.reshape(-1, 3).astype(np.int16)
-        return bool(np.all(flat.max(axis=0) - flat.min(axis=0) <= tolerance))
-
-    h, w = frames.shape[1:3]
-    sides = {
-        "top": lambda i: frames[:, i, :, :],
-        "bottom": lambda i: frames[:, h - 1 - i, :, :],
-        "left": lambda i: frames[:, :, i, :],
-        "right": lambda i: frames[:, :, w - 1 - i, :],
-    }
-    result = {}
-    for side, line in sides.items():
-        limit = h if side in ("top", "bottom") else w
-        count = 0
-        while count < limit // 2 and constant(line(count)):
-            count += 1
-        result[side] = count
-    return result
 
 
 # --------------------------------------------------------------------------------------------------
@@ -409,7 +323,7 @@ class _Checker:
             by_file: dict[Path, list[tuple[int, float, int]]] = {}
             for index in ds.episodes:
                 try:
-                    ref = ds._video_ref(index, ds.episode_meta(index), key)
+                    ref = ds.video_ref(index, ds.episode_meta(index), key)
                 except DatasetError as exc:
                     self.add("invalid_metadata", str(exc), index)
                     continue
@@ -417,120 +331,8 @@ class _Checker:
                     (index, ref.from_timestamp, ds.episode_meta(index)["length"])
                 )
             for path, members in by_file.items():
-                self._check_video_file(key, path, members, key in tactile_keys, baseline_frames, episodes)
-
-    def _check_video_file(
-        self, key, path: Path, members, is_tactile: bool, baseline_frames: int, episodes
-    ) -> None:
-        fps = self.dataset.fps
-        if not path.is_file():
-            for index, _, _ in members:
-                self.add("corrupt_video", f"video file for {key} is missing", index, path)
-            return
-        # Positions of the frames the tactile checks need, assuming frames are stored in order.
-        keep: set[int] = set()
-        offset = 0
-        for _, _, length in sorted(members, key=lambda m: m[1]):
-            if is_tactile:
-                keep.update(range(offset, offset + min(baseline_frames, length)))
-                keep.update(range(offset, offset + length, max(1, length // 16)))
-            offset += length
-        scan = _scan_video(path, keep)
-        if scan.error is not None:
-            self.add(
-                "corrupt_video",
-                f"{key}: video does not decode ({scan.error}) after {len(scan.frame_times)} frames",
-                members[0][0],
-                path,
-            )
-            return
-        if scan.max_gop > self.max_gop:
-            self.add(
-                "gop_too_large",
-                f"{key}: keyframes up to {scan.max_gop} frames apart (max {self.max_gop})",
-                members[0][0],
-                path,
-            )
-        expected_shape = self.dataset.features[key].get("shape")
-        if scan.shape is not None and expected_shape and list(scan.shape) != list(expected_shape):
-            self.add(
-                "invalid_metadata",
-                f"{key}: frames are {list(scan.shape)}, info.json declares {list(expected_shape)}",
-                members[0][0],
-                path,
-            )
-        times = np.asarray(scan.frame_times)
-        half = 0.5 / fps
-        offset = 0
-        for index, start, length in sorted(members, key=lambda m: m[1]):
-            count = int(np.sum((times >= start - half) & (times < start + length / fps - half)))
-            if count != length:
-                self.add(
-                    "corrupt_video",
-                    f"{key}: {count} frames in [{start:.3f}s, {start + length / fps:.3f}s), "
-                    f"the episode has {length} (truncated or misaligned video)",
-                    index,
-                    path,
-                )
-            elif is_tactile:
-                frames = [scan.kept[i] for i in range(offset, offset + length) if i in scan.kept]
-                self._check_tactile(
-                    key,
-                    index,
-                    path,
-                    frames[: min(baseline_frames, length)],
-                    frames,
-                    length,
-                    baseline_frames,
-                    episodes.get(index),
-                )
-            offset += length
-
-    def _check_tactile(self, key, index, path, baseline, sampled, length, baseline_frames, episode) -> None:
-        stack = np.stack(sampled)
-        border = _padded_border(stack)
-        padded = {side: n for side, n in border.items() if n >= 2}
-        if padded:
-            edge_values = []
-            for side, n in padded.items():
-                region = {
-                    "top": stack[:, :n],
-                    "bottom": stack[:, -n:],
-                    "left": stack[:, :, :n],
-                    "right": stack[:, :, -n:],
-                }[side]
-                edge_values.append(int(region.max()))
-            kind = "black" if max(edge_values) <= 16 else "constant"
-            height, width = stack.shape[1:3]
-            self.add(
-                "tactile_padded",
-                f"{key}: {kind} borders of {padded} pixels in every frame: the stream was "
-                f"padded to {height}x{width} instead of stored at native resolution",
-                index,
-                path,
-            )
-        if length < baseline_frames:
-            self.add(
-                "missing_baseline",
-                f"{key}: episode is {length} frames, shorter than the {self.baseline_s}s baseline period",
-                index,
-                path,
-            )
-            return
-        reference = baseline[0].astype(np.float32)
-        for j, frame in enumerate(baseline[1:], start=1):
-            diff = np.abs(frame.astype(np.float32) - reference)
-            changed = float(np.mean(diff > 25))
-            if diff.mean() > 3.0 or changed > 0.002:
-                self.add(
-                    "missing_baseline",
-                    f"{key}: frame {j} ({j / self.dataset.fps:.2f}s) differs from frame 0 "
-                    f"(mean |diff| {diff.mean():.1f}, {changed:.1%} of pixels changed > 25): no static "
-                    f"contact-free {self.baseline_s}s baseline at the episode start",
-                    index,
-                    path,
-                )
-                return
+                check_video_file(self.add, ds, key, path, members, key in tactile_keys, baseline_frames,
+                                 self.max_gop, self.baseline_s)
 
     # -- statistics ----------------------------------------------------------------------------------
 
@@ -542,9 +344,9 @@ class _Checker:
         path = self.root / "meta" / "episodes_stats.jsonl"
         if not path.is_file():
             return None
-        from episodes.recorder import aggregate_stats
+        from episodes.stats import aggregate_stats
 
-        rows = _load_jsonl(path)
+        rows = load_jsonl(path)
         per_key: dict[str, list] = {}
         for row in rows:
             for key, s in row.get("stats", {}).items():

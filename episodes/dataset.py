@@ -13,36 +13,26 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 from collections.abc import Collection, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from client.protocol import CAMERAS, TACTILE_VIEWS
+from episodes.features import FeatureMap, is_visual_feature
+from episodes.layout import (
+    EPISODES_DIR,
+    INFO_PATH,
+    LEGACY_EPISODES_PATH,
+    LEGACY_TASKS_PATH,
+    STATS_PATH,
+    SUPPORTED_VERSIONS,
+    TASKS_PARQUET_PATH,
+    DatasetError,
+)
 
 log = logging.getLogger(__name__)
-
-PROTOCOL_CAMERAS = CAMERAS
-
-INFO_PATH = "meta/info.json"
-STATS_PATH = "meta/stats.json"
-TASKS_PARQUET_PATH = "meta/tasks.parquet"
-EPISODES_DIR = "meta/episodes"
-LEGACY_EPISODES_PATH = "meta/episodes.jsonl"
-LEGACY_TASKS_PATH = "meta/tasks.jsonl"
-
-# Columns every LeRobot frame carries; they are bookkeeping, not observations.
-DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-
-SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
-
-
-class DatasetError(ValueError):
-    """A dataset on disk is missing something or does not match what its metadata declares."""
-
 
 # --------------------------------------------------------------------------------------------------
 # Small file helpers
@@ -59,7 +49,7 @@ def _load_json(path: Path) -> Any:
         raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
 
 
-def _load_jsonl(path: Path) -> list[dict]:
+def load_jsonl(path: Path) -> list[dict]:
     rows = []
     try:
         with open(path, encoding="utf-8") as f:
@@ -99,219 +89,6 @@ def dataset_version(info: Mapping[str, Any], where: Path | str = INFO_PATH) -> s
             f"{where}: codebase_version {version!r} is not supported; expected one of {SUPPORTED_VERSIONS}"
         )
     return version
-
-
-def is_visual_feature(spec: Mapping[str, Any]) -> bool:
-    return spec.get("dtype") in ("video", "image")
-
-
-def feature_image_shape(key: str, spec: Mapping[str, Any]) -> tuple[int, int]:
-    """(height, width) of an image/video feature, whichever axis order its 'names' declare."""
-    shape = list(spec.get("shape") or [])
-    names = list(spec.get("names") or [])
-    if len(shape) != 3:
-        raise DatasetError(f"{INFO_PATH}: feature {key!r}: expected a 3-d image shape, got {shape}")
-    if names and len(names) == 3 and names[0] in ("channels", "channel", "c"):
-        return int(shape[1]), int(shape[2])
-    return int(shape[0]), int(shape[1])
-
-
-# --------------------------------------------------------------------------------------------------
-# Feature map
-# --------------------------------------------------------------------------------------------------
-
-_BASE_CAMERA_WORDS = (
-    "base",
-    "high",
-    "front",
-    "top",
-    "head",
-    "main",
-    "scene",
-    "third",
-    "exterior",
-    "global",
-    "overhead",
-    "agentview",
-    "static",
-    "table",
-    "room",
-)
-_WRIST_WORDS = ("wrist", "hand", "gripper", "eye_in_hand", "arm")
-_TACTILE_WORDS = ("tactile", "tactil", "gelsight", "digit", "visuotactile")
-
-
-def _key_tokens(key: str) -> list[str]:
-    tail = key
-    for prefix in ("observation.images.", "observation.image.", "observation.tactile.", "observation."):
-        if tail.startswith(prefix):
-            tail = tail[len(prefix) :]
-            break
-    return [t for t in re.split(r"[._\-/ ]+", tail.lower()) if t]
-
-
-def _is_tactile_key(key: str) -> bool:
-    lowered = key.lower()
-    return any(word in lowered for word in _TACTILE_WORDS)
-
-
-def _side_words(tokens: list[str]) -> list[str]:
-    sides = []
-    for token in tokens:
-        for side in ("left", "right"):
-            if token == side or token.startswith(side) or token.endswith(side):
-                sides.append(side)
-                break
-    return sides
-
-
-def _guess_tactile_view(key: str) -> str | None:
-    tokens = _key_tokens(key)
-    joined = "_".join(tokens)
-    for view in TACTILE_VIEWS:
-        if view in joined:
-            return view
-    sides = _side_words(tokens)
-    if len(sides) >= 2:  # "<arm side> ... <finger side>", e.g. left_arm_right_finger
-        return f"{sides[0]}_wrist_{sides[1]}"
-    return None
-
-
-def _guess_camera(key: str) -> str | None:
-    tokens = _key_tokens(key)
-    joined = "_".join(tokens)
-    for camera in PROTOCOL_CAMERAS:
-        if camera in joined:
-            return camera
-    is_wrist = any(word in joined for word in _WRIST_WORDS)
-    sides = _side_words(tokens)
-    if is_wrist:
-        return "right_wrist_0_rgb" if sides and sides[0] == "right" else "left_wrist_0_rgb"
-    if any(word in tokens for word in _BASE_CAMERA_WORDS) or tokens in (["image"], ["rgb"]):
-        return "base_0_rgb"
-    return None
-
-
-@dataclass
-class FeatureMap:
-    """Which dataset key feeds each protocol camera, tactile view, the state and the action.
-
-    ``cameras`` maps protocol camera name -> dataset key, ``tactile`` maps tactile view -> dataset key.
-    ``unmapped`` lists visual keys the guess could not place (they are not decoded).
-    """
-
-    cameras: dict[str, str] = field(default_factory=dict)
-    tactile: dict[str, str] = field(default_factory=dict)
-    state: str | None = None
-    action: str | None = None
-    unmapped: list[str] = field(default_factory=list)
-
-    @classmethod
-    def guess(
-        cls,
-        features: Mapping[str, Mapping[str, Any]],
-        *,
-        cameras: Mapping[str, str | None] | None = None,
-        tactile: Mapping[str, str | None] | None = None,
-        state: str | None = None,
-        action: str | None = None,
-    ) -> FeatureMap:
-        """Guess the map from key names, then apply overrides.
-
-        An override maps a protocol name to a dataset key, or to ``None`` to leave that slot empty.
-        Overridden keys are removed from any slot the guess had put them in.
-        """
-        visual = [k for k, spec in features.items() if is_visual_feature(spec)]
-        fmap = cls()
-        tactile_keys = [k for k in visual if _is_tactile_key(k)]
-        camera_keys = [k for k in visual if k not in tactile_keys]
-
-        leftover_tactile = []
-        for key in tactile_keys:
-            view = _guess_tactile_view(key)
-            if view is not None and view not in fmap.tactile:
-                fmap.tactile[view] = key
-            else:
-                leftover_tactile.append(key)
-        # Keys without arm/finger words (e.g. left_tactile, right_tactile) fill free views in canonical
-        # order: a single-arm robot's two fingers land in the first (left-arm) slot.
-        free_views = [v for v in TACTILE_VIEWS if v not in fmap.tactile]
-        for key in sorted(leftover_tactile, key=_tactile_sort_key):
-            if free_views:
-                fmap.tactile[free_views.pop(0)] = key
-            else:
-                fmap.unmapped.append(key)
-
-        leftover_cameras = []
-        for key in camera_keys:
-            camera = _guess_camera(key)
-            if camera is not None and camera not in fmap.cameras:
-                fmap.cameras[camera] = key
-            else:
-                leftover_cameras.append(key)
-        # A single unrecognised camera with no base camera found is the base camera.
-        if "base_0_rgb" not in fmap.cameras and len(leftover_cameras) == 1:
-            fmap.cameras["base_0_rgb"] = leftover_cameras.pop()
-        fmap.unmapped.extend(leftover_cameras)
-
-        non_visual = [k for k in features if not is_visual_feature(features[k]) and k not in DEFAULT_COLUMNS]
-        if "observation.state" in features:
-            fmap.state = "observation.state"
-        else:
-            fmap.state = next((k for k in non_visual if k.startswith("observation.state")), None)
-        fmap.action = next((k for k in ("action", "actions") if k in features), None)
-
-        fmap._apply_overrides(features, cameras or {}, tactile or {}, state, action)
-        return fmap
-
-    def _apply_overrides(
-        self,
-        features: Mapping[str, Mapping[str, Any]],
-        cameras: Mapping[str, str | None],
-        tactile: Mapping[str, str | None],
-        state: str | None,
-        action: str | None,
-    ) -> None:
-        for kind, overrides, allowed, slots in (
-            ("camera", cameras, PROTOCOL_CAMERAS, self.cameras),
-            ("tactile view", tactile, TACTILE_VIEWS, self.tactile),
-        ):
-            for name, key in overrides.items():
-                if name not in allowed:
-                    raise DatasetError(f"feature map: unknown {kind} {name!r}; expected one of {allowed}")
-                if key is None:
-                    slots.pop(name, None)
-                    continue
-                if key not in features or not is_visual_feature(features[key]):
-                    visual = sorted(k for k, s in features.items() if is_visual_feature(s))
-                    raise DatasetError(
-                        f"feature map: {kind} {name!r} -> {key!r}: not an image/video feature of this "
-                        f"dataset; visual features are {visual}"
-                    )
-                self._forget_key(key)
-                slots[name] = key
-        for name, key in (("state", state), ("action", action)):
-            if key is None:
-                continue
-            if key not in features or is_visual_feature(features[key]):
-                raise DatasetError(f"feature map: {name} -> {key!r}: not a numeric feature of this dataset")
-            setattr(self, name, key)
-
-    def _forget_key(self, key: str) -> None:
-        for slots in (self.cameras, self.tactile):
-            for name in [n for n, k in slots.items() if k == key]:
-                del slots[name]
-        if key in self.unmapped:
-            self.unmapped.remove(key)
-
-    def visual_keys(self) -> list[str]:
-        return list(self.cameras.values()) + list(self.tactile.values())
-
-
-def _tactile_sort_key(key: str) -> tuple[int, str]:
-    # "left" before "right" so left_tactile -> left finger.
-    sides = _side_words(_key_tokens(key))
-    return (0 if sides[:1] == ["left"] else 1 if sides[:1] == ["right"] else 2, key)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -440,7 +217,7 @@ def _decode_image_cell(cell: Any, where: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def _column_to_numpy(column: Any, key: str, where: str) -> np.ndarray:
+def column_to_numpy(column: Any, key: str, where: str) -> np.ndarray:
     """A parquet column (scalar, fixed-size list, or nested list) as a dense numpy array."""
     import pyarrow as pa
 
@@ -473,7 +250,7 @@ def _column_to_numpy(column: Any, key: str, where: str) -> np.ndarray:
 
 
 @dataclass
-class _VideoRef:
+class VideoRef:
     path: Path
     from_timestamp: float
 
@@ -519,7 +296,7 @@ class Episode:
     def _numeric(self, key: str) -> np.ndarray:
         if key not in self._table.column_names:
             raise DatasetError(f"{self.dataset._data_file(self.index, self.meta)}: column {key!r} missing")
-        return _column_to_numpy(
+        return column_to_numpy(
             self._table.column(key), key, str(self.dataset._data_file(self.index, self.meta))
         )
 
@@ -529,8 +306,8 @@ class Episode:
             raise DatasetError(f"column {key!r} is an image/video feature; use frames() to decode it")
         return self._numeric(key)
 
-    def video_ref(self, key: str) -> _VideoRef:
-        return self.dataset._video_ref(self.index, self.meta, key)
+    def video_ref(self, key: str) -> VideoRef:
+        return self.dataset.video_ref(self.index, self.meta, key)
 
     def _visual_sources(self, keys: list[str]) -> dict[str, Any]:
         sources: dict[str, Any] = {}
@@ -576,7 +353,7 @@ class Episode:
         readers: dict[str, VideoStreamReader] = {}
         try:
             for key, source in sources.items():
-                if isinstance(source, _VideoRef):
+                if isinstance(source, VideoRef):
                     reader = VideoStreamReader(source.path, tolerance_s)
                     reader.seek(source.from_timestamp + float(self.timestamps[start]) if self.length else 0.0)
                     readers[key] = reader
@@ -584,7 +361,7 @@ class Episode:
             for i in range(start, stop):
                 images: dict[str, np.ndarray] = {}
                 for key, source in sources.items():
-                    if isinstance(source, _VideoRef):
+                    if isinstance(source, VideoRef):
                         images[key] = readers[key].read_at(source.from_timestamp + float(self.timestamps[i]))
                     else:
                         images[key] = _decode_image_cell(source[i].as_py(), f"{key} frame {i}")
@@ -697,7 +474,7 @@ class LeRobotDataset:
 
     def _load_tasks(self) -> dict[int, str]:
         if self.is_legacy:
-            rows = _load_jsonl(self.root / LEGACY_TASKS_PATH)
+            rows = load_jsonl(self.root / LEGACY_TASKS_PATH)
             try:
                 return {int(r["task_index"]): str(r["task"]) for r in rows}
             except KeyError as exc:
@@ -720,7 +497,7 @@ class LeRobotDataset:
 
     def _load_episode_meta(self) -> dict[int, dict[str, Any]]:
         if self.is_legacy:
-            rows = _load_jsonl(self.root / LEGACY_EPISODES_PATH)
+            rows = load_jsonl(self.root / LEGACY_EPISODES_PATH)
             episodes = {}
             for row in rows:
                 if "episode_index" not in row or "length" not in row:
@@ -762,13 +539,13 @@ class LeRobotDataset:
             )
         return self.root / rel
 
-    def _video_ref(self, index: int, meta: Mapping[str, Any], key: str) -> _VideoRef:
+    def video_ref(self, index: int, meta: Mapping[str, Any], key: str) -> VideoRef:
         if key not in self.video_keys:
             raise DatasetError(f"{key!r} is not a video feature of {self.root}")
         template = self.info["video_path"]
         if self.is_legacy:
             rel = template.format(episode_chunk=index // self.chunks_size, episode_index=index, video_key=key)
-            return _VideoRef(self.root / rel, 0.0)
+            return VideoRef(self.root / rel, 0.0)
         try:
             chunk = int(meta[f"videos/{key}/chunk_index"])
             file = int(meta[f"videos/{key}/file_index"])
@@ -776,10 +553,10 @@ class LeRobotDataset:
         except KeyError as exc:
             raise DatasetError(f"{self.root / EPISODES_DIR}: episode {index} has no column {exc}") from None
         rel = template.format(video_key=key, chunk_index=chunk, file_index=file)
-        return _VideoRef(self.root / rel, start)
+        return VideoRef(self.root / rel, start)
 
     def video_path(self, index: int, key: str) -> Path:
-        return self._video_ref(index, self.episode_meta(index), key).path
+        return self.video_ref(index, self.episode_meta(index), key).path
 
     def _read_episode_table(self, index: int, meta: Mapping[str, Any], columns: list[str] | None = None):
         import pyarrow.compute as pc

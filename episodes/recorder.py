@@ -21,408 +21,53 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
-import queue
 import shutil
-import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from episodes.dataset import (
+from episodes.dataset import LeRobotDataset
+from episodes.layout import (
+    ACTION_KEY,
+    CHUNK_KEY,
+    CHUNK_VALID_KEY,
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_PATH,
     EPISODES_DIR,
+    EPISODES_PATH,
     INFO_PATH,
+    INTERVENTION_KEY,
+    MAX_GOP,
+    OUTCOMES,
+    STATE_KEY,
     STATS_PATH,
     TASKS_PARQUET_PATH,
-    LeRobotDataset,
+    VIDEO_PATH,
+    recorder_info,
+)
+from episodes.stats import aggregate_stats, feature_stats, stats_to_json
+from episodes.writing import (
+    DirectoryLock,
+    EncoderSpec,
+    EncodeWorker,
+    RecorderError,
+    VideoWriter,
+    choose_encoder,
+    has_encoder,
+    replace_into,
+    tasks_table,
+    write_json_atomic,
 )
 
 log = logging.getLogger(__name__)
 
-# Columns every LeRobot frame row carries, besides the features.
-DEFAULT_COLUMNS = (
-    ("timestamp", "float32"),
-    ("frame_index", "int64"),
-    ("episode_index", "int64"),
-    ("index", "int64"),
-    ("task_index", "int64"),
-)
-CODEBASE_VERSION = "v3.0"
-CHUNKS_SIZE = 1000
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = EPISODES_DIR + "/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 STAGING_DIR = ".staging"
-LOCK_FILE = ".recorder.lock"
-
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
-CHUNK_KEY = "action.chunk"
-CHUNK_VALID_KEY = "action.chunk_valid"
-INTERVENTION_KEY = "intervention"
-OUTCOMES = ("success", "failure", "aborted")
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-EXACT_STATS_KEYS = (STATE_KEY, ACTION_KEY)
-MAX_GOP = 30
-
-
-def camera_key(name: str) -> str:
-    return f"observation.images.{name}"
-
-
-def tactile_key(view: str) -> str:
-    return f"observation.tactile.{view}"
-
-
-def canonical_action_names() -> list[str]:
-    slot = ["x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21", "gripper"]
-    return [f"arm{arm}_{c}" for arm in (0, 1) for c in slot] + [f"pad{i}" for i in range(20, 32)]
-
-
-class RecorderError(RuntimeError):
-    """The recorder was used out of order or given data that does not match its configuration."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Encoder choice
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class EncoderSpec:
-    codec: str
-    pix_fmt: str
-    options: dict[str, str]
-    lossless: bool
-
-
-def _has_encoder(name: str) -> bool:
-    import av
-
-    try:
-        av.codec.Codec(name, "w")
-        return True
-    except Exception:
-        return False
-
-
-def choose_encoder(kind: str, gop: int = MAX_GOP, codec: str | None = None) -> EncoderSpec:
-    """Pick the video encoder for ``kind`` ("camera" or "tactile") from what PyAV's FFmpeg provides.
-
-    Cameras: H.264 (libx264, yuv420p, CRF 20), else AV1 (libsvtav1). Tactile: lossless RGB H.264
-    (libx264rgb, QP 0): contact is read as ``tac_t - tac_0``, so codec noise would appear as spurious
-    contact; lossless keeps the zero-contact difference exactly zero. Fallbacks: libx264 yuv444p QP 0
-    (lossless in YUV, off by at most a rounding step after RGB conversion), then libsvtav1 at low CRF.
-    """
-    if not 1 <= gop <= MAX_GOP:
-        raise ValueError(
-            f"gop must be in 1..{MAX_GOP} (random access decodes from the last keyframe), got {gop}"
-        )
-    g = str(gop)
-    candidates = {
-        "camera": [
-            EncoderSpec("libx264", "yuv420p", {"crf": "20", "preset": "veryfast", "g": g}, False),
-            EncoderSpec("libsvtav1", "yuv420p", {"crf": "30", "preset": "10", "g": g}, False),
-        ],
-        "tactile": [
-            EncoderSpec("libx264rgb", "rgb24", {"qp": "0", "preset": "veryfast", "g": g}, True),
-            EncoderSpec("libx264", "yuv444p", {"qp": "0", "preset": "veryfast", "g": g}, False),
-            EncoderSpec("libsvtav1", "yuv420p", {"crf": "10", "preset": "10", "g": g}, False),
-        ],
-    }[kind]
-    if codec is not None:
-        chosen = [c for c in candidates if c.codec == codec]
-        if not chosen:
-            raise ValueError(
-                f"{kind} codec {codec!r} not supported; choose one of {[c.codec for c in candidates]}"
-            )
-        if not _has_encoder(codec):
-            raise RecorderError(f"{kind} codec {codec!r}: no such encoder in this PyAV build")
-        return chosen[0]
-    for spec in candidates:
-        if _has_encoder(spec.codec):
-            return spec
-    raise RecorderError(
-        f"no {kind} video encoder available in this PyAV build; tried {[c.codec for c in candidates]}"
-    )
-
-
-# --------------------------------------------------------------------------------------------------
-# Statistics (LeRobot stats.json layout: per feature min/max/mean/std/count/q01..q99)
-# --------------------------------------------------------------------------------------------------
-
-
-def _quantile_key(q: float) -> str:
-    return f"q{round(q * 100):02d}"
-
-
-def feature_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """Stats over axis 0 of ``values`` (T, ...), as LeRobot computes them for numeric features."""
-    data = np.asarray(values, dtype=np.float64)
-    if data.ndim == 1:
-        data = data[:, None]
-    stats = {
-        "min": data.min(axis=0),
-        "max": data.max(axis=0),
-        "mean": data.mean(axis=0),
-        "std": data.std(axis=0),
-        "count": np.array([data.shape[0]], dtype=np.int64),
-    }
-    for q in QUANTILES:
-        stats[_quantile_key(q)] = np.quantile(data, q, axis=0)
-    return stats
-
-
-def aggregate_stats(per_episode: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
-    """Combine per-episode stats: exact min/max/mean/std, count-weighted quantiles (as LeRobot does)."""
-    counts = np.array([float(s["count"][0]) for s in per_episode])
-    weights = counts / counts.sum()
-    shape = (len(per_episode),) + (1,) * np.asarray(per_episode[0]["mean"]).ndim
-
-    def stack(name: str) -> np.ndarray:
-        return np.stack([np.asarray(s[name], dtype=np.float64) for s in per_episode])
-
-    means = stack("mean")
-    mean = (means * weights.reshape(shape)).sum(axis=0)
-    variance = ((stack("std") ** 2 + (means - mean) ** 2) * weights.reshape(shape)).sum(axis=0)
-    out = {
-        "min": stack("min").min(axis=0),
-        "max": stack("max").max(axis=0),
-        "mean": mean,
-        "std": np.sqrt(variance),
-        "count": np.array([int(counts.sum())], dtype=np.int64),
-    }
-    for q in QUANTILES:
-        key = _quantile_key(q)
-        if all(key in s for s in per_episode):
-            out[key] = (stack(key) * weights.reshape(shape)).sum(axis=0)
-    return out
-
-
-class _ImageStats:
-    """Per-channel running stats of uint8 frames, with exact quantiles from 256-bin histograms."""
-
-    def __init__(self) -> None:
-        self.frames = 0
-        self.pixels = 0
-        self.sum = np.zeros(3)
-        self.sum_sq = np.zeros(3)
-        self.hist = np.zeros((3, 256), dtype=np.int64)
-
-    def add(self, image: np.ndarray) -> None:
-        # Large frames are subsampled: stats need the distribution, not every pixel.
-        step = max(1, max(image.shape[:2]) // 160)
-        pixels = image[::step, ::step].reshape(-1, 3)
-        self.frames += 1
-        self.pixels += pixels.shape[0]
-        as_float = pixels.astype(np.float64)
-        self.sum += as_float.sum(axis=0)
-        self.sum_sq += (as_float**2).sum(axis=0)
-        for c in range(3):
-            self.hist[c] += np.bincount(pixels[:, c], minlength=256)
-
-    def result(self) -> dict[str, np.ndarray]:
-        mean = self.sum / self.pixels
-        std = np.sqrt(np.maximum(self.sum_sq / self.pixels - mean**2, 0.0))
-        cumulative = np.cumsum(self.hist, axis=1)
-        levels = np.arange(256)
-        present = self.hist > 0
-        stats = {
-            "min": np.array([levels[present[c]].min() for c in range(3)], dtype=np.float64),
-            "max": np.array([levels[present[c]].max() for c in range(3)], dtype=np.float64),
-            "mean": mean,
-            "std": std,
-        }
-        for q in QUANTILES:
-            target = q * self.pixels
-            stats[_quantile_key(q)] = np.array(
-                [np.searchsorted(cumulative[c], target) for c in range(3)], dtype=np.float64
-            )
-        # LeRobot keeps image stats per channel as (3, 1, 1), scaled to [0, 1].
-        out = {k: (v / 255.0).reshape(3, 1, 1) for k, v in stats.items()}
-        out["count"] = np.array([self.frames], dtype=np.int64)
-        return out
-
-
-# --------------------------------------------------------------------------------------------------
-# Video writing
-# --------------------------------------------------------------------------------------------------
-
-
-class _VideoWriter:
-    def __init__(self, path: Path, key: str, height: int, width: int, fps: int, spec: EncoderSpec):
-        import av
-
-        if spec.pix_fmt == "yuv420p" and (height % 2 or width % 2):
-            raise RecorderError(
-                f"{key}: {spec.codec} with yuv420p needs even height and width, got {height}x{width}"
-            )
-        self.path = path
-        self.key = key
-        self.shape = (height, width, 3)
-        self.time_base = Fraction(1, fps)
-        self.container = av.open(str(path), "w", format="mp4")
-        self.stream = self.container.add_stream(spec.codec, rate=fps)
-        self.stream.width = width
-        self.stream.height = height
-        self.stream.pix_fmt = spec.pix_fmt
-        self.stream.options = dict(spec.options)
-        self.stream.codec_context.gop_size = int(spec.options["g"])
-        self.frames = 0
-        self.stats = _ImageStats()
-
-    def add(self, image: np.ndarray) -> None:
-        import av
-
-        frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-        frame.pts = self.frames
-        frame.time_base = self.time_base
-        for packet in self.stream.encode(frame):
-            self.container.mux(packet)
-        self.stats.add(image)
-        self.frames += 1
-
-    def close(self) -> None:
-        for packet in self.stream.encode():
-            self.container.mux(packet)
-        self.container.close()
-
-
-class _EncodeWorker:
-    """Encodes frames on a background thread so ``add_frame`` does not block the control loop."""
-
-    def __init__(self, writers: dict[str, _VideoWriter], max_queue: int):
-        self.writers = writers
-        self.queue: queue.Queue = queue.Queue(maxsize=max_queue)
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, name="episode-video-encoder", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while True:
-            item = self.queue.get()
-            if item is None:
-                return
-            if self.error is not None:
-                continue  # drain; the error is reported to the caller
-            try:
-                for key, image in item.items():
-                    self.writers[key].add(image)
-            except BaseException as exc:
-                self.error = exc
-
-    def raise_if_failed(self) -> None:
-        if self.error is not None:
-            raise RecorderError(f"video encoding failed: {self.error}") from self.error
-
-    def put(self, images: dict[str, np.ndarray]) -> None:
-        self.raise_if_failed()
-        self.queue.put(images)
-
-    def finish(self) -> None:
-        self.queue.put(None)
-        self.thread.join()
-        self.raise_if_failed()
-        for writer in self.writers.values():
-            writer.close()
-
-    def abandon(self) -> None:
-        self.queue.put(None)
-        self.thread.join()
-        for writer in self.writers.values():
-            with contextlib.suppress(Exception):  # files are deleted next; a broken stream is expected
-                writer.container.close()
-
-
-# --------------------------------------------------------------------------------------------------
-# Atomic file helpers
-# --------------------------------------------------------------------------------------------------
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):  # not every platform can open directories
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _replace_into(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    _fsync_file(src)
-    os.replace(src, dst)
-    _fsync_dir(dst.parent)
-
-
-def write_json_atomic(path: Path, payload: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(payload, f, indent=4)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _stats_to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
-    return {key: {name: np.asarray(v).tolist() for name, v in s.items()} for key, s in stats.items()}
-
-
-def _tasks_table(tasks: list[str]):
-    """meta/tasks.parquet as pandas would write a frame indexed by 'task' (LeRobot reads it with pandas)."""
-    import pyarrow as pa
-
-    table = pa.table(
-        {"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())}
-    )
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [
-            {
-                "name": None,
-                "field_name": None,
-                "pandas_type": "unicode",
-                "numpy_type": "object",
-                "metadata": {"encoding": "UTF-8"},
-            },
-        ],
-        "columns": [
-            {
-                "name": "task_index",
-                "field_name": "task_index",
-                "pandas_type": "int64",
-                "numpy_type": "int64",
-                "metadata": None,
-            },
-            {
-                "name": "task",
-                "field_name": "task",
-                "pandas_type": "unicode",
-                "numpy_type": "object",
-                "metadata": None,
-            },
-        ],
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.3",
-    }
-    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
-
-
-# --------------------------------------------------------------------------------------------------
-# Recorder
-# --------------------------------------------------------------------------------------------------
+EXACT_STATS_KEYS = (STATE_KEY, ACTION_KEY)  # stats over every frame, not aggregated per episode
 
 
 @dataclass
@@ -430,7 +75,7 @@ class _EpisodeBuffer:
     index: int
     task: str
     staging: Path
-    worker: _EncodeWorker | None
+    worker: EncodeWorker | None
     started_at: float
     state: list[np.ndarray] = field(default_factory=list)
     action: list[np.ndarray] = field(default_factory=list)
@@ -470,7 +115,7 @@ class EpisodeRecorder:
     ):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self._lock_fd = self._acquire_lock()
+        self._lock = DirectoryLock(self.root)
         self._episode: _EpisodeBuffer | None = None
         self._exact_values: dict[str, list[np.ndarray]] | None = None
         self._max_queued_frames = max_queued_frames
@@ -499,30 +144,10 @@ class EpisodeRecorder:
                     chunk_convention,
                 )
         except BaseException:
-            self._release_lock()
+            self._lock.release()
             raise
 
     # -- setup ---------------------------------------------------------------------------------------
-
-    def _acquire_lock(self) -> int | None:
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - no advisory locks on this platform
-            return None
-        fd = os.open(self.root / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            raise RecorderError(f"{self.root}: another recorder is writing to this dataset") from None
-        return fd
-
-    def _release_lock(self) -> None:
-        if self._lock_fd is not None:
-            with contextlib.suppress(OSError):
-                (self.root / LOCK_FILE).unlink()
-            os.close(self._lock_fd)
-            self._lock_fd = None
 
     def _create(
         self,
@@ -543,78 +168,9 @@ class EpisodeRecorder:
             raise ValueError("fps, state_dim, action_dim and chunk_horizon must be positive")
         camera_spec = choose_encoder("camera", gop, camera_codec)
         tactile_spec = choose_encoder("tactile", gop, tactile_codec)
-        features: dict[str, dict[str, Any]] = {
-            STATE_KEY: {
-                "dtype": "float32",
-                "shape": [state_dim],
-                "names": [f"state_{i}" for i in range(state_dim)],
-            },
-            ACTION_KEY: {
-                "dtype": "float32",
-                "shape": [action_dim],
-                "names": canonical_action_names()
-                if action_dim == 32
-                else [f"action_{i}" for i in range(action_dim)],
-            },
-            CHUNK_KEY: {"dtype": "float32", "shape": [chunk_horizon, action_dim], "names": ["step", "dim"]},
-            CHUNK_VALID_KEY: {"dtype": "bool", "shape": [1], "names": None},
-            INTERVENTION_KEY: {"dtype": "bool", "shape": [1], "names": None},
-        }
-        video_specs = {}
-        for names, key_of, spec in ((cameras, camera_key, camera_spec), (tactile, tactile_key, tactile_spec)):
-            for name, size in names.items():
-                height, width = (int(v) for v in size)
-                key = key_of(name)
-                features[key] = {
-                    "dtype": "video",
-                    "shape": [height, width, 3],
-                    "names": ["height", "width", "channels"],
-                    "info": {
-                        "video.height": height,
-                        "video.width": width,
-                        "video.codec": "h264" if spec.codec.startswith("libx264") else "av1",
-                        "video.pix_fmt": spec.pix_fmt,
-                        "video.is_depth_map": False,
-                        "video.fps": fps,
-                        "video.channels": 3,
-                        "video.g": gop,
-                        "video.lossless": spec.lossless,
-                        "has_audio": False,
-                    },
-                }
-                video_specs[key] = spec
-        for key, dtype in DEFAULT_COLUMNS:
-            features[key] = {"dtype": dtype, "shape": [1], "names": None}
-        self.info: dict[str, Any] = {
-            "codebase_version": CODEBASE_VERSION,
-            "robot_type": robot,
-            "total_episodes": 0,
-            "total_frames": 0,
-            "total_tasks": 0,
-            "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 200,
-            "fps": fps,
-            "splits": {},
-            "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if video_specs else None,
-            "features": features,
-            "n0": {
-                "recorder": "n0-vtla-serve",
-                "action_frame": "absolute",
-                "action_units": "m",
-                "action_stats": "absolute",
-                "chunk_representation": chunk_representation,
-                **({} if chunk_convention is None else {"chunk_convention": chunk_convention}),
-                "chunk_horizon": chunk_horizon,
-                "cameras": {name: camera_key(name) for name in cameras},
-                "tactile": {view: tactile_key(view) for view in tactile},
-                "encoders": {
-                    key: {"codec": s.codec, "pix_fmt": s.pix_fmt, **s.options}
-                    for key, s in video_specs.items()
-                },
-            },
-        }
+        self.info: dict[str, Any] = recorder_info(
+            fps, cameras, tactile, state_dim, action_dim, robot, chunk_horizon, gop,
+            {"camera": camera_spec, "tactile": tactile_spec}, chunk_representation, chunk_convention)
         self._load_config()
         self.tasks: list[str] = []
         self._episode_rows: list[dict[str, Any]] = []
@@ -643,7 +199,7 @@ class EpisodeRecorder:
             for key, e in n0["encoders"].items()
         }
         for key, spec in self._encoders.items():
-            if not _has_encoder(spec.codec):
+            if not has_encoder(spec.codec):
                 raise RecorderError(
                     f"{key}: dataset was encoded with {spec.codec}, not available in this PyAV build"
                 )
@@ -724,7 +280,7 @@ class EpisodeRecorder:
         if self._exact_values is None:
             import pyarrow.parquet as pq
 
-            from episodes.dataset import _column_to_numpy
+            from episodes.dataset import column_to_numpy
 
             self._exact_values = {key: [] for key in EXACT_STATS_KEYS}
             for row in self._episode_rows:
@@ -733,7 +289,7 @@ class EpisodeRecorder:
                 )
                 table = pq.read_table(path, columns=list(EXACT_STATS_KEYS))
                 for key in EXACT_STATS_KEYS:
-                    self._exact_values[key].append(_column_to_numpy(table.column(key), key, str(path)))
+                    self._exact_values[key].append(column_to_numpy(table.column(key), key, str(path)))
         return {key: np.concatenate(parts) for key, parts in self._exact_values.items() if parts}
 
     def _remove_uncommitted_files(self) -> None:
@@ -759,6 +315,11 @@ class EpisodeRecorder:
     def recording(self) -> bool:
         return self._episode is not None
 
+    @property
+    def episode_length(self) -> int:
+        """Frames of the episode being recorded (0 when none is)."""
+        return 0 if self._episode is None else self._episode.length
+
     def start_episode(self, task: str) -> int:
         """Begin a new episode; returns its episode index."""
         if self._closed:
@@ -781,11 +342,11 @@ class EpisodeRecorder:
                 h, w, _ = self.info["features"][key]["shape"]
                 path = staging / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
                 path.parent.mkdir(parents=True, exist_ok=True)
-                writers[key] = _VideoWriter(path, key, h, w, self.fps, spec)
+                writers[key] = VideoWriter(path, key, h, w, self.fps, spec)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
-        worker = _EncodeWorker(writers, self._max_queued_frames) if writers else None
+        worker = EncodeWorker(writers, self._max_queued_frames) if writers else None
         self._episode = _EpisodeBuffer(index, task.strip(), staging, worker, time.time())
         return index
 
@@ -884,7 +445,7 @@ class EpisodeRecorder:
             self._closed = True
             with contextlib.suppress(OSError):
                 (self.root / STAGING_DIR).rmdir()
-            self._release_lock()
+            self._lock.release()
 
     def __enter__(self) -> EpisodeRecorder:
         return self
@@ -1022,15 +583,15 @@ class EpisodeRecorder:
         pq.write_table(table, staging / episodes_rel)
 
         # Publish: media and data first, then tasks, then the episode row (the commit point).
-        _replace_into(staging / data_rel, self.root / data_rel)
+        replace_into(staging / data_rel, self.root / data_rel)
         for writer in writers.values():
             rel = writer.path.relative_to(staging)
-            _replace_into(writer.path, self.root / rel)
+            replace_into(writer.path, self.root / rel)
         if new_tasks != self.tasks:
             tmp = staging / "tasks.parquet"
-            pq.write_table(_tasks_table(new_tasks), tmp)
-            _replace_into(tmp, self.root / TASKS_PARQUET_PATH)
-        _replace_into(staging / episodes_rel, self.root / episodes_rel)
+            pq.write_table(tasks_table(new_tasks), tmp)
+            replace_into(tmp, self.root / TASKS_PARQUET_PATH)
+        replace_into(staging / episodes_rel, self.root / episodes_rel)
 
         self.tasks = new_tasks
         self._episode_rows.append(row)
@@ -1051,5 +612,5 @@ class EpisodeRecorder:
             # The normalization inputs get exact dataset-wide quantiles, not averages of per-episode ones.
             for key, values in self._exact_stats_values().items():
                 dataset_stats[key] = feature_stats(values)
-            write_json_atomic(self.root / STATS_PATH, _stats_to_json(dataset_stats))
+            write_json_atomic(self.root / STATS_PATH, stats_to_json(dataset_stats))
         write_json_atomic(self.root / INFO_PATH, self.info)

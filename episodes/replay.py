@@ -24,7 +24,7 @@ import numpy as np
 from client.cli import HelpFormatter, fail
 from client.n0_client import N0Client, N0ClientError
 from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
-from kinematics.relative import DEFAULT_CONVENTION, parse_convention, to_absolute
+from kinematics.relative import parse_convention, to_absolute
 from kinematics.se3 import rotation_error
 
 log = logging.getLogger(__name__)
@@ -217,11 +217,9 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
     reports: list[EpisodeReport] = []
     started = time.perf_counter()
     with N0Client(server, timeout_s=timeout_s, robot=robot, curve=curve) as client:
-        info = client.info()
-        horizon = int(info["action_horizon"])
-        convention = str(info.get("action_convention", DEFAULT_CONVENTION))
-        action_space = str(info.get("action_space", "ee_pose"))
-        accepted = (list(info.get("cameras", ())), list(info.get("tactile_views", ())))
+        spec = client.describe()
+        horizon, convention, action_space = spec.action_horizon, spec.action_convention, spec.action_space
+        accepted = (list(spec.cameras), list(spec.tactile_views))
         features = dataset.feature_map
         not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
         if not_sent:
@@ -242,7 +240,7 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
     overall = merged.to_dict()
     overall.pop("episode"), overall.pop("task"), overall.pop("error")
     return {
-        "dataset": str(dataset_root), "server": server, "model": info.get("model"),
+        "dataset": str(dataset_root), "server": server, "model": spec.model,
         "action_convention": convention, "action_space": action_space, "action_horizon": horizon,
         "episodes": [r.to_dict() for r in reports], "overall": overall,
         "wall_s": wall_s, "frames_per_s": frames / wall_s if wall_s > 0 else 0.0, "not_sent": not_sent,

@@ -3,9 +3,12 @@
     n0-serve --preset tiny --bind tcp://127.0.0.1:5556 &
     python examples/control_loop.py --server tcp://127.0.0.1:5556 --platform ur5e --chunks 3
 
-The loop is what a robot's loop looks like: read sensors, `step()`, send the command, every
-control tick. `PlatformClient.step` asks the server for a chunk only when the previous one has
-been executed to its last step, and checks each chunk before any of its commands comes out.
+The loop is what a robot's loop looks like, composed with `client.runtime`: the environment (here
+`SimRobot`; on hardware, your sensor reads and command writes) gives an observation, the agent
+(`PlatformClient`) gives the command for that tick, subscribers (here a printer; a recorder or a
+Rerun logger alike) see every tick. `PlatformClient` asks the server for a chunk only when the
+previous one has been executed to its last step, and checks each chunk before any of its commands
+comes out.
 
 The `tiny` preset serves random weights: its chunk-relative offsets are of order a metre and
 its gripper channel is unbounded, which the safety layer rightly refuses. Against that preset
@@ -27,13 +30,13 @@ import argparse
 import dataclasses
 import logging
 import sys
-import time
 
 import numpy as np
 
 from client.n0_client import N0Client, N0ClientError
 from client.platforms import get_platform, platform_names
 from client.robot_client import PlatformClient
+from client.runtime import Runtime, Subscriber, Tick
 from client.safety import SafetyViolation
 from client.sim import SimRobot
 
@@ -47,6 +50,23 @@ def observation_age_limit(platform_limit_s: float, latency_s: float) -> float:
     the loop, whichever is more: a call slower than every warm-up one (a CPU shared with other
     work) must still pass."""
     return max(platform_limit_s, round(3.0 * latency_s + 0.25, 2))
+
+
+class ChunkReport(Subscriber):
+    """Prints each chunk as its first step goes out."""
+
+    def on_tick(self, tick: Tick) -> None:
+        if not tick.new_chunk:
+            return
+        chunk, command = tick.chunk, tick.action
+        timing = chunk.result.timing
+        note = " (tactile baseline re-captured: the server lost the session)" \
+            if command.baseline_recaptured else ""
+        print(f"chunk {tick.chunk_index}: server step {chunk.result.step}, "
+              f"infer {timing.get('infer_ms', float('nan')):.1f} ms, roundtrip "
+              f"{timing['roundtrip_ms']:.1f} ms, plan {chunk.plan_ms:.1f} ms, max IK error "
+              f"{max(float(e.max()) for e in chunk.ik_pos_err) * 1e3:.3f} mm, baseline captured "
+              f"{list(chunk.result.baseline_captured)}{note}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with N0Client(args.server, timeout_s=args.timeout, retries=args.retries) as client:
         try:
-            info = client.info()
+            spec = client.describe()
         except N0ClientError as exc:
             print(f"cannot reach the server: {exc}", file=sys.stderr)
             return 3
@@ -82,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             platform = platform.replace(state_source=args.state_source)
         if args.max_observation_age is not None:
             platform = platform.replace(max_observation_age_s=args.max_observation_age)
-        untrained = info.get("model") in UNTRAINED_PRESETS
+        untrained = spec.model in UNTRAINED_PRESETS
         scale = args.action_scale if args.action_scale is not None else (
             UNTRAINED_ACTION_SCALE if untrained else 1.0)
         if untrained:
@@ -91,17 +111,17 @@ def main(argv: list[str] | None = None) -> int:
                                                                             container_open=hi))
                          for a in platform.arms)
             platform = platform.replace(arms=arms)
-            print(f"note: server model {info.get('model')!r} is an untrained preset: chunk-relative motion "
+            print(f"note: server model {spec.model!r} is an untrained preset: chunk-relative motion "
                   f"scaled by {scale}, gripper container range widened to {UNTRAINED_GRIPPER_RANGE}")
         platform = platform.replace(action_scale=scale)
-        print(f"server {args.server}: model {info.get('model')!r}, horizon {info['action_horizon']}, "
-              f"convention {info.get('action_convention')!r}, device {info.get('device')}")
+        print(f"server {args.server}: model {spec.model!r}, horizon {spec.action_horizon}, "
+              f"convention {spec.action_convention!r}, device {spec.device}")
         print(f"platform {platform.name}: {platform.num_arms} arm(s) {[a.robot for a in platform.arms]}, "
               f"{platform.control_hz:g} Hz, state {platform.state_source}")
 
         robot = SimRobot(platform)
         start = [p[:3, 3] for p in robot.ee_poses()]
-        policy = PlatformClient(platform, client)
+        policy = PlatformClient(platform, client, prompt=args.prompt)
         latency = policy.measure_latency(robot.observe())
         if args.max_observation_age is None:
             limit = observation_age_limit(platform.max_observation_age_s, latency)
@@ -112,27 +132,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"{platform.max_observation_age_s:.2f} s")
         print(f"predict latency {latency * 1e3:.0f} ms; observation age limit "
               f"{policy.limits.max_observation_age_s:.2f} s")
-        policy.start_episode(args.prompt)  # grippers open, no contact: the baseline is captured next
-        period = platform.control_period_s
-        next_tick = time.monotonic()
+        runtime = Runtime(robot, policy, [ChunkReport()],
+                          period_s=platform.control_period_s if args.realtime else None)
         try:
-            while policy.executor.chunks_completed < args.chunks:
-                observation = robot.observe()
-                command = policy.step(observation)
-                robot.apply(command)
-                if command.new_chunk:
-                    chunk = policy.last_chunk
-                    timing = chunk.result.timing
-                    note = " (tactile baseline re-captured: the server lost the session)" \
-                        if command.baseline_recaptured else ""
-                    print(f"chunk {command.chunk_index}: server step {chunk.result.step}, "
-                          f"infer {timing.get('infer_ms', float('nan')):.1f} ms, roundtrip "
-                          f"{timing['roundtrip_ms']:.1f} ms, plan {chunk.plan_ms:.1f} ms, max IK error "
-                          f"{max(float(e.max()) for e in chunk.ik_pos_err) * 1e3:.3f} mm, baseline captured "
-                          f"{list(chunk.result.baseline_captured)}{note}")
-                if args.realtime:
-                    next_tick += period
-                    time.sleep(max(0.0, next_tick - time.monotonic()))
+            # reset() opens the session (grippers open, no contact: the baseline is captured next),
+            # then every tick is one command, a new chunk only after the last step of the previous one
+            runtime.run_episode(until=lambda: policy.executor.chunks_completed >= args.chunks)
         except SafetyViolation as exc:
             print(f"safety stop ({exc.kind}): {exc}", file=sys.stderr)
             if exc.kind == "stale_observation":

@@ -84,6 +84,16 @@ class Policy:
             action_horizon=self.config.action_horizon,
             action_dim=self.config.action_dim,
             robots=tuple(self.pre.robots),
+            default_robot=self.deploy.default_robot,
+            model=name,
+            # which family's directory it was read from (model.formats), "preset" for a preset
+            checkpoint_format=(module.checkpoint_info.family if module.checkpoint_info is not None
+                               else "preset"),
+            action_convention=self.deploy.action_convention,
+            action_space=self.deploy.action_space,
+            num_steps=self.config.num_steps,
+            device=device,
+            dtype=str(dtype).removeprefix("torch."),
         )
         self._camera_size = self.config.vision.image_size
         self._tactile_size = self.config.tactile.encoder.image_size
@@ -115,25 +125,7 @@ class Policy:
 
     def describe(self) -> dict[str, Any]:
         """The model half of the `info` reply."""
-        return {
-            "model": self.name,
-            # which family's directory it was read from (model.formats), "preset" for a preset
-            "checkpoint_format": (self.module.checkpoint_info.family
-                                  if self.module.checkpoint_info is not None else "preset"),
-            "action_horizon": self.spec.action_horizon,
-            "action_dim": self.spec.action_dim,
-            "cameras": list(self.spec.cameras),
-            "tactile_views": list(self.spec.tactile_views),
-            "state_dim": self.spec.state_dim,
-            "robots": list(self.spec.robots),
-            "default_robot": self.deploy.default_robot,
-            "action_convention": self.deploy.action_convention,
-            "action_space": self.deploy.action_space,
-            "num_steps": self.config.num_steps,
-            "device": self.device,
-            "dtype": str(self.dtype).removeprefix("torch."),
-            "tactile": self.tactile_enabled,
-        }
+        return self.spec.to_info()
 
     # ---- transport thread --------------------------------------------------------------------
     def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray) -> ModelInputs:

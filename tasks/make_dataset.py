@@ -33,6 +33,7 @@ import numpy as np
 from client.cli import fail
 from client.local_server import ServerStartError
 from client.n0_client import N0ClientError
+from client.runtime import Chunk, ChunkAgent, Runtime, Subscriber, Tick
 from kinematics.relative import DEFAULT_CONVENTION, to_relative
 from tasks.grasp import (
     CAMERAS,
@@ -92,49 +93,69 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
     if policy is not None and policy.horizon != env.config.chunk_horizon:
         raise ValueError(f"policy: serves chunks of {policy.horizon} steps; the task's expert plans "
                          f"{env.config.chunk_horizon}")
-    expert = ScriptedExpert(seed, env.config)
-    # Same per-episode perception and timing as the expert (seeded alike), its own noise stream,
-    # so labelling never changes what the expert executes.
-    labeller = ScriptedExpert(seed, env.config, action_noise=False)
-    mixing = np.random.default_rng([seed, 0xDA66E2])
-    obs = env.reset()
-    if policy is not None:
-        policy.reset()
-    recorder.start_episode(prompt)
-    policy_chunks = 0
-    try:
-        while not env.done:
-            by_expert = policy is None
-            if policy is not None:
-                # Asked at every boundary, even when the expert's plan runs: the session then sees
-                # the episode as served (its tactile baseline is the first frame).
-                plan, _ = policy.plan(obs)
-                by_expert = bool(mixing.random() < expert_chunks)
-                policy_chunks += not by_expert
-            if by_expert:
-                plan = expert.plan(env)
-            for k, action in enumerate(plan):
-                if env.done:
-                    break
-                if k == 0 and by_expert:
-                    label = plan  # the plan that runs
-                else:
-                    label = labeller.plan(env) if chunks == "every-frame" else None
-                chunk = (None if label is None else
-                         to_relative(label, obs["state"], CHUNK_CONVENTION, num_arms=1).astype("float32"))
-                recorder.add_frame(state=obs["state"], action=action, cameras=obs["images"],
-                                   tactile=obs["tactile"], chunk=chunk)
-                obs = env.step(action)
-    except BaseException:
-        recorder.discard_episode()
-        raise
+    driver = _Driver(env, policy, expert_chunks, seed)
+    labels = _Labels(recorder, env, prompt, chunks)
+    Runtime(env, ChunkAgent(driver, env.config.chunk_horizon), [labels]).run_episode()
     outcome = env.outcome()
     outcome["driver"] = "expert" if policy is None else "policy"
     if policy is not None:
-        outcome["policy_chunks"] = policy_chunks
+        outcome["policy_chunks"] = driver.policy_chunks
     outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
                                                     notes=json.dumps(outcome, sort_keys=True))
     return outcome
+
+
+class _Driver:
+    """Who plays each chunk: the expert, or (relabelling) the served policy, with the expert's plan
+    in its place at a boundary with probability ``expert_chunks``."""
+
+    def __init__(self, env: GraspTask, policy: ServedPolicy | None, expert_chunks: float, seed: int) -> None:
+        self.env, self.policy, self.expert_chunks = env, policy, expert_chunks
+        self.expert = ScriptedExpert(seed, env.config)
+        self.mixing = np.random.default_rng([seed, 0xDA66E2])
+        self.policy_chunks = 0
+
+    def reset(self) -> None:
+        if self.policy is not None:
+            self.policy.reset()
+
+    def plan(self, observation: dict[str, Any]) -> Chunk:
+        if self.policy is not None:
+            # Asked at every boundary, even when the expert's plan runs: the session then sees the
+            # episode as served (its tactile baseline is the first frame).
+            chunk = self.policy.plan(observation)
+            if not self.mixing.random() < self.expert_chunks:
+                self.policy_chunks += 1
+                return chunk
+        return Chunk(self.expert.plan(self.env), source="expert")
+
+
+class _Labels(Subscriber):
+    """Records every tick with its ``action.chunk`` label: the expert's plan where it planned the chunk
+    that runs, elsewhere (``every-frame``) the plan it would make from there."""
+
+    def __init__(self, recorder: Any, env: GraspTask, prompt: str, chunks: str) -> None:
+        self.recorder, self.env, self.prompt, self.chunks = recorder, env, prompt, chunks
+        # Same per-episode perception and timing as the expert (seeded alike), its own noise stream,
+        # so labelling never changes what the expert executes.
+        self.labeller = ScriptedExpert(env.seed, env.config, action_noise=False)
+
+    def on_episode_start(self, observation: Any) -> None:
+        self.recorder.start_episode(self.prompt)
+
+    def on_tick(self, tick: Tick) -> None:
+        obs = tick.observation
+        if tick.new_chunk and tick.chunk.source == "expert":
+            label = tick.chunk.steps  # the plan that runs
+        else:
+            label = self.labeller.plan(self.env) if self.chunks == "every-frame" else None
+        chunk = (None if label is None else
+                 to_relative(label, obs["state"], CHUNK_CONVENTION, num_arms=1).astype("float32"))
+        self.recorder.add_frame(state=obs["state"], action=tick.action, cameras=obs["images"],
+                                tactile=obs["tactile"], chunk=chunk)
+
+    def on_episode_error(self, error: BaseException) -> None:
+        self.recorder.discard_episode()
 
 
 def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | None = None,
@@ -162,7 +183,7 @@ def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | 
     return {
         "root": str(root),
         "driver": "expert" if policy is None else "policy",
-        "policy": None if policy is None else policy.info.get("model"),
+        "policy": None if policy is None else policy.spec.model,
         "expert_chunks": expert_chunks if policy is not None else None,
         "seeds": [int(s) for s in seeds],
         "episodes": len(outcomes),

@@ -19,7 +19,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from episodes.recorder import DEFAULT_COLUMNS, EpisodeRecorder, feature_stats
+from episodes.layout import DEFAULT_COLUMNS
+from episodes.recorder import EpisodeRecorder
+from episodes.stats import feature_stats
 from kinematics.relative import to_relative
 from kinematics.se3 import rot6d_from_matrix
 

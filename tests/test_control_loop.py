@@ -21,13 +21,16 @@ import numpy as np
 import pytest
 
 from client.executor import EarlyRequeryError
+from client.inspection import Inspector
 from client.n0_client import N0Client
 from client.platforms import PlatformConfig, get_platform
 from client.robot_client import PlatformClient
+from client.runtime import ChunkLog, Runtime, Subscriber, Tick
 from client.safety import SafetyViolation
 from client.sim import SimRobot
 from kinematics import layout, se3
 from tests.conftest import REPO, start_server
+from tests.rrd import read_rrd
 
 H = 50
 CHUNKS = 3
@@ -56,20 +59,52 @@ def scaled_platform(name: str, **changes) -> PlatformConfig:
                         **changes)
 
 
-def run_loop(server_address: str, platform: PlatformConfig, prompt: str = "pick up the cube"):
+class Collect(Subscriber):
+    """Keeps what the runtime showed: every observation and the chunk of each first step."""
+
+    def __init__(self) -> None:
+        self.chunks, self.observations, self.ended = [], [], []
+
+    def on_tick(self, tick: Tick) -> None:
+        self.observations.append(tick.observation)
+        if tick.new_chunk:
+            self.chunks.append(tick.chunk)
+
+    def on_episode_end(self, result) -> None:
+        self.ended.append(result)
+
+
+def run_loop(server_address: str, platform: PlatformConfig, prompt: str = "pick up the cube",
+             subscribers=()):
     sim = SimRobot(platform)
+    collect = Collect()
     with N0Client(server_address, timeout_s=30.0, retries=1) as client:
-        pc = PlatformClient(platform, client)
-        pc.start_episode(prompt)
-        chunks, observations = [], []
-        for _ in range(CHUNKS * H):
-            obs = sim.observe()
-            observations.append(obs)
-            command = pc.step(obs)
-            if command.new_chunk:
-                chunks.append(pc.last_chunk)
-            sim.apply(command)
-        return sim, pc, chunks, observations
+        pc = PlatformClient(platform, client, prompt=prompt)
+        result = Runtime(sim, pc, [collect, *subscribers]).run_episode(max_ticks=CHUNKS * H)
+    assert result.ticks == CHUNKS * H and result.chunks_completed == CHUNKS and result.dropped_steps == 0
+    assert collect.ended == [result]
+    return sim, pc, collect.chunks, collect.observations
+
+
+def test_runtime_logs_each_chunk_to_rerun_one_recording_per_episode(server, tmp_path):
+    platform = scaled_platform("ur5e")
+    inspector = Inspector(f"save:{tmp_path}", app_id="robot")
+    with N0Client(server.address, timeout_s=30.0, retries=1) as client:
+        pc = PlatformClient(platform, client, prompt="wipe the table")
+        runtime = Runtime(SimRobot(platform), pc, [ChunkLog(inspector, "ur5e-left", pc.spec, pc.prompt)])
+        for _ in range(2):
+            runtime.run_episode(max_ticks=2 * H - 10)  # the second chunk is cut short and dropped
+    inspector.close()
+    assert inspector.stats()["logged"] == 4 and inspector.stats()["failed"] == 0
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["ur5e-left.1.rrd", "ur5e-left.rrd"]
+    for path in tmp_path.glob("*.rrd"):
+        data = read_rrd(path)
+        assert sorted(data["/world/arm0/chunk"]) == [0, 1]  # the server's steps, one per chunk
+        assert sorted(data["/cameras/base_0_rgb"]) == [0, 1]
+        assert set(data["/timing/roundtrip_ms"]) == {0, 1}
+        assert "/world/arm1/chunk" not in data  # one arm: the state sent has nothing in slot 1
+        assert not any(entity.startswith("/tactile/") for entity in data)  # the server's to log
+    assert pc.executor.chunks_aborted == 2
 
 
 @pytest.mark.parametrize(("name", "state_source"), [("ur5e", "commanded"), ("dual_piper", "commanded"),
@@ -79,6 +114,11 @@ def test_three_full_chunks(server, name, state_source):
     sim, pc, chunks, observations = run_loop(server.address, platform)
     limits = pc.limits
 
+    # Nothing outside the platform's slots is commanded (or sent back as the next state).
+    used = np.zeros(32, dtype=bool)
+    for arm in platform.arms:
+        used[layout.slot_slice(arm.slot)] = True
+    assert all(not np.any(c.absolute[:, ~used]) for c in chunks)
     # Three requests, each after the previous chunk's last step; every step went to the arm.
     assert [c.result.step for c in chunks] == [0, 1, 2]
     assert pc.executor.tick == CHUNKS * H and pc.executor.chunks_completed == CHUNKS
@@ -231,3 +271,68 @@ def test_a_client_refuses_a_checkpoint_whose_action_space_is_unknown():
     with pytest.raises(ValueError, match="pose convention 'world_delta' cannot be executed"):
         PlatformClient("ur5e", None,
                        info={**info, "action_space": "joint", "action_convention": "world_delta"})
+
+
+def test_deployment_episodes_are_recorded_as_a_lerobot_dataset(server, tmp_path):
+    from episodes.check import check_dataset
+    from episodes.dataset import open_dataset
+    from episodes.deployment import DeploymentRecording
+    from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
+
+    platform = scaled_platform("ur5e")
+    sim = SimRobot(platform)
+    with N0Client(server.address, timeout_s=30.0, retries=1) as client:
+        pc = PlatformClient(platform, client, prompt="stack the cups")
+        recording = DeploymentRecording(tmp_path / "corpus", pc)
+        collect = Collect()
+        runtime = Runtime(sim, pc, [recording, collect])
+        runtime.run_episode(max_ticks=H + 5)  # the second chunk cut short: its 5 steps are recorded
+        sim.set_contact("left_wrist_left", 0.8)  # touching from the first frame: still recorded
+        runtime.run_episode(max_ticks=H)
+        recording.close()
+    assert recording.episodes == [0, 1]
+    ds = open_dataset(tmp_path / "corpus")
+    assert ds.episodes == [0, 1] and ds.fps == 30
+    assert ds.info["n0"]["chunk_convention"] == pc.action_convention
+    first = ds.episode(0)
+    assert first.length == H + 5 and first.task == "stack the cups"
+    columns = {key: first.column(key) for key in (CHUNK_KEY, CHUNK_VALID_KEY, "action", "observation.state")}
+    valid = columns[CHUNK_VALID_KEY].reshape(-1)
+    assert np.flatnonzero(valid).tolist() == [0, H]  # the frames where a chunk arrived
+    np.testing.assert_allclose(columns[CHUNK_KEY][H], collect.chunks[1].result.actions, atol=1e-6)
+    # The action is what was commanded; the state is what was measured at that tick.
+    np.testing.assert_allclose(columns["action"][:H + 5], [c.container for c in sim.applied[:H + 5]],
+                               atol=1e-6)
+    np.testing.assert_allclose(columns["observation.state"][3], pc.measured_state(collect.observations[3]),
+                               atol=1e-6)
+    frame = first.frame(7)
+    np.testing.assert_array_equal(frame["tactile"]["left_wrist_left"],
+                                  collect.observations[7].tactile["left_wrist_left"])  # lossless
+    violations = [v.code for v in check_dataset(tmp_path / "corpus")]
+    assert "corrupt_video" not in violations and "invalid_metadata" not in violations, violations
+
+
+def test_an_episode_stopped_by_a_safety_violation_is_kept_as_aborted(server, tmp_path):
+    from episodes.dataset import open_dataset
+    from episodes.deployment import DeploymentRecording
+
+    platform = scaled_platform("ur5e")
+
+    class Unscale(Subscriber):  # from the second chunk on, the raw random chunk: refused by the checks
+        def on_tick(self, tick: Tick) -> None:
+            if tick.index == H - 1:
+                pc.platform = platform.replace(action_scale=1.0)
+
+    with N0Client(server.address, timeout_s=30.0, retries=1) as client:
+        pc = PlatformClient(platform, client, prompt="stack the cups")
+        recording = DeploymentRecording(tmp_path / "corpus", pc)
+        runtime = Runtime(SimRobot(platform), pc, [recording, Unscale()])
+        with pytest.raises(SafetyViolation):
+            runtime.run_episode(max_ticks=3 * H)
+        with pytest.raises(SafetyViolation):  # refused before its first frame: nothing to keep
+            Runtime(SimRobot(platform), pc, [recording]).run_episode(max_ticks=H)
+        recording.close()
+    assert recording.episodes == [0]
+    ds = open_dataset(tmp_path / "corpus")
+    assert ds.episodes == [0] and ds.episode(0).length == H
+    assert ds.episode_meta(0)["outcome"] == "aborted" and "SafetyViolation" in ds.episode_meta(0)["notes"]

@@ -17,7 +17,8 @@ import pytest
 
 from episodes.check import check_dataset
 from episodes.dataset import DatasetError, FeatureMap, open_dataset, require_decoder
-from episodes.recorder import EpisodeRecorder, RecorderError
+from episodes.recorder import EpisodeRecorder
+from episodes.writing import RecorderError
 from tests.synthetic import (
     SyntheticConfig,
     make_recorder,

@@ -15,6 +15,7 @@ CLIENT_MODULES = [
     "client.safety",
     "client.platforms",
     "client.robot_client",
+    "client.runtime",
     "client.sim",
     "client.cli",
     "kinematics",
@@ -63,9 +64,12 @@ def test_command_lines_parse_without_torch():
 # The import rules of docs/architecture.md, each checked in a fresh interpreter.
 SERVER_MODULES = ["server", "server.transport", "server.batching", "server.sessions", "server.policy",
                   "server.cli", "server.security", "server.convert"]
-ROBOT_RUNTIME = ("client.robot_client", "client.executor", "client.platforms", "client.sim", "client.safety",
+ROBOT_RUNTIME = ("client.robot_client", "client.runtime",
+                 "client.executor", "client.platforms", "client.sim", "client.safety",
                  "kinematics.ik", "placo", "episodes")
-EPISODES_MODULES = ["episodes", "episodes.dataset", "episodes.recorder", "episodes.check", "episodes.replay"]
+EPISODES_MODULES = ["episodes", "episodes.layout", "episodes.features", "episodes.dataset", "episodes.stats",
+                    "episodes.writing", "episodes.recorder", "episodes.check", "episodes.check_video",
+                    "episodes.replay"]
 
 
 def _loaded_after(modules: list[str], prefixes: tuple[str, ...]) -> list[str]:
@@ -105,11 +109,11 @@ def test_the_wire_names_have_one_home():
     """model.config states the wire's camera and tactile-view names for the network (it imports
     nothing of ours); they are the protocol's."""
     from client import platforms, protocol
-    from episodes import dataset
+    from episodes import features
     from model import config
     from tasks import grasp
 
     assert config.CAMERAS == protocol.CAMERAS and config.TACTILE_VIEWS == protocol.TACTILE_VIEWS
-    assert platforms.DUAL_ARM_CAMERAS == protocol.CAMERAS and dataset.PROTOCOL_CAMERAS is protocol.CAMERAS
+    assert platforms.DUAL_ARM_CAMERAS == protocol.CAMERAS and features.CAMERAS is protocol.CAMERAS
     assert set(grasp.CAMERAS) <= set(protocol.CAMERAS)
     assert set(grasp.TACTILE_VIEWS) <= set(protocol.TACTILE_VIEWS)

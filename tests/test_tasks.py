@@ -14,7 +14,7 @@ import pytest
 
 from episodes.check import check_dataset
 from episodes.dataset import open_dataset
-from episodes.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
 from tasks.grasp import (
     CAMERAS,
     MARKER_REACH_PX,

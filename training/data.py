@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
-from episodes.recorder import CHUNK_KEY, CHUNK_VALID_KEY
+from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
 from training.cli import RECON_MODES, TARGETS

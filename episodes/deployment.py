@@ -1,0 +1,88 @@
+"""Recording deployment episodes: a `client.runtime` subscriber that writes every tick a
+`PlatformClient` plays into a LeRobot v3.0 dataset (`episodes.recorder.EpisodeRecorder`).
+
+    recording = DeploymentRecording("corpus/ur5e", policy)
+    runtime = Runtime(robot, policy, [recording])
+    runtime.run_episode(max_ticks=900)
+    recording.close()
+
+Per frame: the measured state (the container of the measured end-effector poses, or of the joints
+for a joint-space checkpoint), the commanded absolute action, every camera and tactile frame as
+observed (tactile at the sensor's native resolution, lossless), and on the first frame of each
+chunk the chunk as the server returned it (chunk-relative, under the server's convention, which
+the dataset's metadata records). The dataset is created on the first episode, with the frame sizes
+of its first observation; reopening the same root appends.
+
+An episode ends as ``outcome_of(result)`` says ("success" by default; the operator's or a success
+detector's verdict belongs here); an episode stopped by an error (a safety stop, the server gone)
+is kept with outcome "aborted" and the error in its notes: failures are data too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from client.runtime import EpisodeResult, Subscriber, Tick
+
+
+class DeploymentRecording(Subscriber):
+    """Records the episodes a `PlatformClient` plays under a `client.runtime.Runtime`.
+
+    root: the dataset root (created on the first episode, appended to when it exists).
+    policy: the `PlatformClient` the runtime drives (its platform, prompt and the served model's
+        description lay out the dataset).
+    outcome_of: the outcome of an episode that ended normally ("success", "failure" or "aborted").
+    """
+
+    def __init__(self, root: Path | str, policy: Any,
+                 outcome_of: Callable[[EpisodeResult], str] = lambda result: "success") -> None:
+        if not policy.prompt:
+            raise ValueError("policy.prompt: the PlatformClient needs a prompt; it is each episode's task "
+                             "in the dataset")
+        self.root = Path(root)
+        self.policy = policy
+        self.outcome_of = outcome_of
+        self.recorder: Any = None
+        self.episodes: list[int] = []  # indices of the episodes recorded through this object
+
+    def _open(self, observation: Any) -> None:
+        from episodes.recorder import EpisodeRecorder
+
+        platform, spec = self.policy.platform, self.policy.spec
+        self.recorder = EpisodeRecorder(
+            self.root, fps=round(platform.control_hz),
+            cameras={c: tuple(np.asarray(observation.images[c]).shape[:2]) for c in platform.cameras},
+            tactile={v: tuple(np.asarray(observation.tactile[v]).shape[:2])
+                     for v in platform.tactile_views if v in observation.tactile},
+            state_dim=32, action_dim=32, robot=platform.robot_schema or platform.name,
+            chunk_horizon=spec.action_horizon, chunk_convention=self.policy.action_convention)
+
+    def on_episode_start(self, observation: Any) -> None:
+        if self.recorder is None:
+            self._open(observation)
+        self.recorder.start_episode(self.policy.prompt)
+
+    def on_tick(self, tick: Tick) -> None:
+        obs, command = tick.observation, tick.action
+        chunk = tick.chunk.result.actions if tick.new_chunk and tick.chunk.result is not None else None
+        self.recorder.add_frame(state=self.policy.measured_state(obs), action=command.container,
+                                cameras=obs.images, tactile=obs.tactile, chunk=chunk)
+
+    def on_episode_end(self, result: EpisodeResult) -> None:
+        self.episodes.append(self.recorder.end_episode(self.outcome_of(result)))
+
+    def on_episode_error(self, error: BaseException) -> None:
+        if self.recorder is None or not self.recorder.recording:
+            return
+        if self.recorder.episode_length == 0:  # stopped before its first frame: nothing to keep
+            self.recorder.discard_episode()
+            return
+        self.episodes.append(self.recorder.end_episode("aborted", notes=f"{type(error).__name__}: {error}"))
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()

@@ -1,0 +1,270 @@
+"""What the recorder writes files with: the video encoder choice, video writers on a background
+thread, atomic file moves and JSON, the tasks table, and the directory lock."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import threading
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from episodes.layout import MAX_GOP
+from episodes.stats import ImageStats
+
+
+class RecorderError(RuntimeError):
+    """The recorder was used out of order or given data that does not match its configuration."""
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    codec: str
+    pix_fmt: str
+    options: dict[str, str]
+    lossless: bool
+
+
+def has_encoder(name: str) -> bool:
+    import av
+
+    try:
+        av.codec.Codec(name, "w")
+        return True
+    except Exception:
+        return False
+
+
+def choose_encoder(kind: str, gop: int = MAX_GOP, codec: str | None = None) -> EncoderSpec:
+    """Pick the video encoder for ``kind`` ("camera" or "tactile") from what PyAV's FFmpeg provides.
+
+    Cameras: H.264 (libx264, yuv420p, CRF 20), else AV1 (libsvtav1). Tactile: lossless RGB H.264
+    (libx264rgb, QP 0): contact is read as ``tac_t - tac_0``, so codec noise would appear as spurious
+    contact; lossless keeps the zero-contact difference exactly zero. Fallbacks: libx264 yuv444p QP 0
+    (lossless in YUV, off by at most a rounding step after RGB conversion), then libsvtav1 at low CRF.
+    """
+    if not 1 <= gop <= MAX_GOP:
+        raise ValueError(
+            f"gop must be in 1..{MAX_GOP} (random access decodes from the last keyframe), got {gop}"
+        )
+    g = str(gop)
+    candidates = {
+        "camera": [
+            EncoderSpec("libx264", "yuv420p", {"crf": "20", "preset": "veryfast", "g": g}, False),
+            EncoderSpec("libsvtav1", "yuv420p", {"crf": "30", "preset": "10", "g": g}, False),
+        ],
+        "tactile": [
+            EncoderSpec("libx264rgb", "rgb24", {"qp": "0", "preset": "veryfast", "g": g}, True),
+            EncoderSpec("libx264", "yuv444p", {"qp": "0", "preset": "veryfast", "g": g}, False),
+            EncoderSpec("libsvtav1", "yuv420p", {"crf": "10", "preset": "10", "g": g}, False),
+        ],
+    }[kind]
+    if codec is not None:
+        chosen = [c for c in candidates if c.codec == codec]
+        if not chosen:
+            raise ValueError(
+                f"{kind} codec {codec!r} not supported; choose one of {[c.codec for c in candidates]}"
+            )
+        if not has_encoder(codec):
+            raise RecorderError(f"{kind} codec {codec!r}: no such encoder in this PyAV build")
+        return chosen[0]
+    for spec in candidates:
+        if has_encoder(spec.codec):
+            return spec
+    raise RecorderError(
+        f"no {kind} video encoder available in this PyAV build; tried {[c.codec for c in candidates]}"
+    )
+
+
+
+class VideoWriter:
+    def __init__(self, path: Path, key: str, height: int, width: int, fps: int, spec: EncoderSpec):
+        import av
+
+        if spec.pix_fmt == "yuv420p" and (height % 2 or width % 2):
+            raise RecorderError(
+                f"{key}: {spec.codec} with yuv420p needs even height and width, got {height}x{width}"
+            )
+        self.path = path
+        self.key = key
+        self.shape = (height, width, 3)
+        self.time_base = Fraction(1, fps)
+        self.container = av.open(str(path), "w", format="mp4")
+        self.stream = self.container.add_stream(spec.codec, rate=fps)
+        self.stream.width = width
+        self.stream.height = height
+        self.stream.pix_fmt = spec.pix_fmt
+        self.stream.options = dict(spec.options)
+        self.stream.codec_context.gop_size = int(spec.options["g"])
+        self.frames = 0
+        self.stats = ImageStats()
+
+    def add(self, image: np.ndarray) -> None:
+        import av
+
+        frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+        frame.pts = self.frames
+        frame.time_base = self.time_base
+        for packet in self.stream.encode(frame):
+            self.container.mux(packet)
+        self.stats.add(image)
+        self.frames += 1
+
+    def close(self) -> None:
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+
+
+class EncodeWorker:
+    """Encodes frames on a background thread so ``add_frame`` does not block the control loop."""
+
+    def __init__(self, writers: dict[str, VideoWriter], max_queue: int):
+        self.writers = writers
+        self.queue: queue.Queue = queue.Queue(maxsize=max_queue)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="episode-video-encoder", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # drain; the error is reported to the caller
+            try:
+                for key, image in item.items():
+                    self.writers[key].add(image)
+            except BaseException as exc:
+                self.error = exc
+
+    def raise_if_failed(self) -> None:
+        if self.error is not None:
+            raise RecorderError(f"video encoding failed: {self.error}") from self.error
+
+    def put(self, images: dict[str, np.ndarray]) -> None:
+        self.raise_if_failed()
+        self.queue.put(images)
+
+    def finish(self) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        self.raise_if_failed()
+        for writer in self.writers.values():
+            writer.close()
+
+    def abandon(self) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        for writer in self.writers.values():
+            with contextlib.suppress(Exception):  # files are deleted next; a broken stream is expected
+                writer.container.close()
+
+
+def fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):  # not every platform can open directories
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def replace_into(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fsync_file(src)
+    os.replace(src, dst)
+    fsync_dir(dst.parent)
+
+
+def write_json_atomic(path: Path, payload: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(payload, f, indent=4)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def tasks_table(tasks: list[str]):
+    """meta/tasks.parquet as pandas would write a frame indexed by 'task' (LeRobot reads it with pandas)."""
+    import pyarrow as pa
+
+    table = pa.table(
+        {"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())}
+    )
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            },
+        ],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+
+
+class DirectoryLock:
+    """An exclusive advisory lock on ``root`` (a lock file), so two recorders never write one dataset."""
+
+    FILE = ".recorder.lock"
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._fd: int | None = None
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - no advisory locks on this platform
+            return
+        fd = os.open(root / self.FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise RecorderError(f"{root}: another recorder is writing to this dataset") from None
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            with contextlib.suppress(OSError):
+                (self.root / self.FILE).unlink()
+            os.close(self._fd)
+            self._fd = None
