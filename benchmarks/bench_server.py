@@ -26,7 +26,7 @@ import zmq
 
 from client.codec import packb, unpackb
 from client.local_server import start_server
-from client.protocol import check_reply, predict_request, reset_request
+from client.protocol import ModelSpec, check_reply, predict_request, reset_request
 
 
 def request(sock: zmq.Socket, msg: dict, timeout_s: float = 120.0) -> dict:
@@ -62,11 +62,11 @@ def main() -> None:
     sock.connect(address)
     try:
         request(sock, {"cmd": "ping"})
-        info = request(sock, {"cmd": "info"})
+        spec = ModelSpec.from_info(request(sock, {"cmd": "info"}))
         rng = np.random.default_rng(0)
         # Every camera the model takes and its first two tactile views (one gripper's pads).
-        images = {cam: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for cam in info["cameras"]}
-        views = info["tactile_views"][:2] if info["tactile"] else []
+        images = {cam: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for cam in spec.cameras}
+        views = spec.tactile_views[:2]
         tactile = {v: rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for v in views}
         state = rng.uniform(-1, 1, 10).astype(np.float32)
         request(sock, reset_request("bench"))
@@ -87,7 +87,7 @@ def main() -> None:
             rows["infer"].append(t["infer_ms"])
             rows["server_overhead"].append(t["total_ms"] - t["infer_ms"])
             rows["outside_infer"].append(round_trip - t["infer_ms"])
-        print(f"n0-serve {info['model']} on {info['device']} ({info['dtype']}), {args.requests} sequential "
+        print(f"n0-serve {spec.model} on {spec.device} ({spec.dtype}), {args.requests} sequential "
               f"predicts, {len(images)} cameras + {len(tactile)} tactile views at 224x224 (ms):")
         if server is not None:
             print(f"  {'first_predict':16s} {first_ms:8.2f}  (round trip, cold server)")

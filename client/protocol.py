@@ -10,6 +10,10 @@ The reference N0-VTLA ZeroMQ format (no `cmd` means predict, `observation/...` k
 lists, `infer_time_ms`) is translated here, at the boundary, by `from_reference()`, and its
 replies by `to_reference_reply()`; nothing past this module sees that format. The full
 reference is docs/protocol.md.
+
+One module on purpose (about 640 lines): the wire's whole contract — names, the served model's
+description, request builders, validation, replies and the reference adapter — reads in one
+place, and both ends import exactly this.
 """
 
 from __future__ import annotations

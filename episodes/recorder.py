@@ -14,6 +14,11 @@ Atomicity: an episode is written into ``<root>/.staging/episode_XXXXXX/`` while 
 rewritten through a temporary file and a rename. A crash at any moment leaves every earlier episode
 intact; reopening the recorder discards leftover staging, removes files of an uncommitted episode and
 rebuilds ``info.json``/``stats.json`` from the committed episode rows.
+
+Split by job: the layout's names and the new dataset's ``info.json`` are in ``episodes.layout``, the
+statistics in ``episodes.stats``, the encoders, video threads, atomic file moves and the lock in
+``episodes.writing``; this module is the episode's life (create or resume, frames, publish), one
+class of about 450 lines because each of those steps reads and updates the same committed state.
 """
 
 from __future__ import annotations

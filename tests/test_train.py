@@ -19,23 +19,19 @@ from model.preprocess import Preprocessor, PromptTokenizer, read_norm_stats_file
 from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
 from training.cli import TrainConfig, main, stats_main
 from training.data import TrainingData, compute_norm_stats, contact_change_field
-from training.train import (
+from training.losses import (
     LossSettings,
     TrainStep,
     action_loss,
-    build_for_stage,
     flow_matching_loss,
     info_nce,
-    is_trainable,
     latent_of,
     prefix_of,
     recon_l1,
-    retrieval_top1,
     stage1_loss,
-    stage1_retrieval,
     to_device,
-    train,
 )
+from training.train import build_for_stage, is_trainable, retrieval_top1, stage1_retrieval, train
 
 H = 8  # action horizon of the test model
 FUTURE = 4  # z* horizon in the tests

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import time
-import warnings
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -42,11 +41,12 @@ from kinematics.relative import DEFAULT_CONVENTION
 from model.checkpoint import SafetensorsFile, build_model
 from model.config import PRESETS, DeployConfig, ModelConfig, load_config_json, preset
 from model.dinov2 import hub_to_hf_keys
-from model.n0vtla import N0VTLA, Prefix
+from model.n0vtla import N0VTLA
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
 from training.cli import STAGES, TrainConfig
 from training.data import TrainingData, compute_norm_stats, split_episodes
+from training.losses import LossSettings, TrainStep, future_target, latent_of, prefix_of, to_device
 
 LOG_FILE = "train_log.jsonl"
 
@@ -156,154 +156,6 @@ def build_for_stage(init: str | Path | ModelConfig, stage: str, *, tactile: bool
         model.tactile_recon_head = None
     set_stage(model, stage)
     return model.train()
-
-
-# ===================================================================================== losses
-def sample_time(batch: int, device: torch.device | str) -> Tensor:
-    """t ~ Beta(1.5, 1) · 0.999 + 0.001 (openpi): more weight near t = 1 (noise)."""
-    beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0)).sample((batch,))
-    return (beta * 0.999 + 0.001).to(device=device, dtype=torch.float32)
-
-
-def flow_matching_loss(velocity: Tensor, noise: Tensor, actions: Tensor,
-                       is_pad: Tensor | None = None) -> Tensor:
-    """MSE of v against u = noise − actions over (B, H, D), padded chunk steps excluded."""
-    err = (velocity.float() - (noise - actions).float()).square()
-    if is_pad is None:
-        return err.mean()
-    keep = (~is_pad).to(err.dtype)[..., None]
-    return (err * keep).sum() / (keep.sum() * err.shape[-1]).clamp(min=1.0)
-
-
-def _gather(x: Tensor, differentiable: bool) -> Tensor:
-    """Concatenate x over DDP ranks (with gradients flowing back to each rank's part when asked)."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return x
-    if differentiable:  # backward sums each rank's gradient: the exact gradient of the global loss
-        from torch.distributed.nn.functional import all_gather
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
-            return torch.cat(all_gather(x.contiguous()), dim=0)
-    parts = [torch.empty_like(x) for _ in range(dist.get_world_size())]
-    dist.all_gather(parts, x.contiguous())
-    return torch.cat(parts, dim=0)
-
-
-def info_nce(z: Tensor, z_star: Tensor, temperature: float = 0.07, valid: Tensor | None = None) -> Tensor:
-    """Symmetric InfoNCE between h(z) and h(z*), h = mean over tokens then l2-normalize (paper Eq. 3-4).
-
-    z (B, n, D) and z* (B, m, D) may have different token counts. logits s_ij / temperature; the
-    paper's equation is temperature 1, the reference implementation trains with 0.07. Rows with
-    valid False are dropped (before the softmax, so they are not negatives either); under DDP the
-    pool is the global batch. Fewer than two valid rows: a zero loss that keeps the graph.
-    """
-    if not math.isfinite(temperature) or temperature <= 0:
-        raise ValueError(f"temperature: expected a positive number, got {temperature}")
-    hz = F.normalize(pool_tokens(z.float()), dim=-1)
-    hs = F.normalize(pool_tokens(z_star.float()), dim=-1).detach()
-    if valid is None:
-        valid = torch.ones(hz.shape[0], dtype=torch.bool, device=hz.device)
-    hz, hs, valid = _gather(hz, True), _gather(hs, False), _gather(valid, False)
-    if int(valid.sum()) < 2:
-        return hz.sum() * 0.0
-    logits = hz[valid] @ hs[valid].T / temperature
-    labels = torch.arange(logits.shape[0], device=logits.device)
-    return 0.5 * (F.cross_entropy(logits, labels) + F.cross_entropy(logits.T, labels))
-
-
-def recon_l1(pred: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
-    """Mean absolute error of the (B, f, f) predicted field over the valid rows."""
-    err = (pred.float() - target.float()).abs().flatten(1).mean(dim=1)
-    if valid is None:
-        return err.mean()
-    keep = valid.to(err.dtype)
-    return (err * keep).sum() / keep.sum().clamp(min=1.0)
-
-
-# ===================================================================================== forward
-def to_device(batch: dict[str, Any], device: torch.device | str) -> dict[str, Tensor]:
-    return {k: torch.as_tensor(v).to(device, non_blocking=True) for k, v in batch.items()}
-
-
-def prefix_of(model: N0VTLA, batch: dict[str, Tensor]) -> Prefix:
-    images = list(batch["images"].unbind(1))
-    masks = list(batch["image_masks"].unbind(1))
-    return model.prefix_forward(images, masks, batch["tokens"], batch["token_mask"])
-
-
-def latent_of(model: N0VTLA, prefix: Prefix, batch: dict[str, Tensor]) -> Tensor | None:
-    if not model.tactile_enabled:
-        return None
-    return model.latent_forward(prefix, batch.get("tactile"), batch.get("tactile_mask"))
-
-
-def _view_mean(model: N0VTLA, diffs: Tensor, mask: Tensor) -> Tensor:
-    """Mean over the present views of f_enc(diff): (B, V, 3, S, S), (B, V) -> (B, 10, D)."""
-    b, v = mask.shape
-    enc = model.tactile_encoder
-    tokens = torch.zeros(b, v, enc.tokens_per_view, model.config.llm.width, device=diffs.device)
-    if bool(mask.any()):
-        tokens[mask] = enc(diffs[mask].to(enc.tactile_proj.weight.dtype)).float()
-    weights = mask.float()[:, :, None, None]
-    return (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
-
-
-@torch.no_grad()
-def future_target(model: N0VTLA, batch: dict[str, Tensor]) -> Tensor:
-    """z* = mean over present views of f_enc(tac_{τ+H} − tac_τ) (paper Eq. 2), detached (B, 10, D)."""
-    return _view_mean(model, batch["tactile_future"], batch["tactile_mask"])
-
-
-@dataclass
-class LossSettings:
-    temperature: float = 0.07  # InfoNCE temperature (reference implementation; the paper's Eq. is 1)
-    lambda_rec: float = 0.5  # weight of the L1 reconstruction term (reference implementation)
-
-
-def stage1_loss(model: N0VTLA, batch: dict[str, Tensor], settings: LossSettings) -> tuple[Tensor, dict]:
-    """L_1 = InfoNCE(h(z), h(z*)) + λ_rec · L1(r(z), D̄); the base policy runs without gradients."""
-    with torch.no_grad():
-        prefix = prefix_of(model, batch)
-    z = latent_of(model, prefix, batch)
-    z_star = future_target(model, batch)
-    valid = batch["future_valid"]
-    nce = info_nce(z, z_star, settings.temperature, valid)
-    rec = recon_l1(model.tactile_recon_head(z), batch["recon_target"], valid)
-    loss = nce + settings.lambda_rec * rec
-    parts = {"nce": float(nce.detach()), "recon": float(rec.detach()), "valid": float(valid.float().mean())}
-    return loss, parts
-
-
-def action_loss(model: N0VTLA, batch: dict[str, Tensor], stage: str, noise: Tensor | None = None,
-                t: Tensor | None = None) -> tuple[Tensor, dict]:
-    """Flow-matching loss; Stage 2 hides the prefix from the suffix and computes prefix and z without
-    gradients (nothing upstream of z_proj trains there)."""
-    upstream_grad = stage != "2"
-    with torch.set_grad_enabled(upstream_grad and torch.is_grad_enabled()):
-        prefix = prefix_of(model, batch)
-        z = latent_of(model, prefix, batch)
-    actions = batch["actions"].float()
-    noise = torch.randn_like(actions) if noise is None else noise
-    t = sample_time(actions.shape[0], actions.device) if t is None else t
-    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
-    v = model.action_velocity(prefix, z, x_t, t, hide_prefix=stage == "2")
-    loss = flow_matching_loss(v, noise, actions, batch.get("action_is_pad"))
-    return loss, {}
-
-
-class TrainStep(nn.Module):
-    """loss(batch) for one stage, as a module so DDP can wrap it and synchronize its gradients."""
-
-    def __init__(self, model: N0VTLA, stage: str, settings: LossSettings):
-        super().__init__()
-        self.model = model
-        self.stage = stage
-        self.settings = settings
-
-    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
-        if self.stage == "1":
-            return stage1_loss(self.model, batch, self.settings)
-        return action_loss(self.model, batch, self.stage)
 
 
 # ===================================================================================== evaluation
@@ -444,6 +296,82 @@ def save_checkpoint(model: N0VTLA, directory: str | Path, tokenizer: PromptToken
     n0.save(model, directory, tokenizer_path=tokenizer.path, norm_stats={robot: stats})
 
 
+@dataclass
+class _Corpus:
+    """The datasets of one run with what is derived from them: per-dataset train/held-out episodes,
+    the robot name, the convention, the normalization statistics and the preprocessor."""
+
+    cfg: TrainConfig
+    datasets: list[LeRobotDataset]
+    splits: list[tuple[list[int], list[int]]]
+    robot: str
+    convention: str
+    stats: dict[str, Any]
+    tokenizer: PromptTokenizer
+    pre: Preprocessor
+
+    def part(self, i: int, *, future: bool, chunk_weight: int = 1, target: str = "executed",
+             held: bool = False) -> TrainingData:
+        """Dataset ``i``'s training samples (``held``: its held-out episodes, or its training ones
+        when it holds none out)."""
+        cfg = self.cfg
+        train_eps, held_eps = self.splits[i]
+        return TrainingData(self.datasets[i], self.pre, self.robot, convention=self.convention,
+                            episodes=(held_eps or train_eps) if held else train_eps, tactile=cfg.tactile,
+                            future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
+                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target)
+
+
+def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
+    """Open the datasets, compute the statistics over the training episodes, and give the model the
+    deployment config it will be saved with."""
+    convention = cfg.convention or model.deploy.action_convention
+    datasets = open_datasets(cfg.data)
+    robot = dataset_robot(datasets[0].root, cfg.robot)
+    splits = [split_episodes(ds.episodes, cfg.holdout) for ds in datasets]
+    stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
+                               episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
+                               seed=cfg.seed, target=cfg.target)
+    model.deploy = DeployConfig(
+        action_convention=convention, advantage_tag=model.deploy.advantage_tag, default_robot=robot,
+        robots={robot: {"dataset": "+".join(ds.root.name for ds in datasets), "fps": datasets[0].fps,
+                        "dims": stats["actions"].dim, "horizon": model.config.action_horizon}})
+    tokenizer = _tokenizer_for(model)
+    pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
+    return _Corpus(cfg, datasets, splits, robot, convention, stats, tokenizer, pre)
+
+
+def _prepared(parts: list[TrainingData], main: bool, cache_dir: str | None) -> torch.utils.data.Dataset:
+    """Decode every part once (rank 0 fills the disk cache, the others then read it; in memory each
+    rank its own) and join them."""
+    for part in parts:
+        if main or cache_dir is None:
+            part.prepare(progress=main)
+    _barrier()
+    return _joined(parts)
+
+
+def _joined(parts: list[TrainingData]) -> torch.utils.data.Dataset:
+    for part in parts:
+        part.prepare()
+    return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+
+
+def _loader(data: torch.utils.data.Dataset, cfg: TrainConfig, world: int, device: str
+            ) -> tuple[torch.utils.data.DataLoader, Any]:
+    if len(data) < cfg.batch_size * world:
+        raise ValueError(f"dataset has {len(data)} frames, fewer than one global batch "
+                         f"({cfg.batch_size} x {world})")
+    if world > 1:
+        sampler = torch.utils.data.distributed.DistributedSampler(data, shuffle=True, seed=cfg.seed)
+    else:
+        sampler = torch.utils.data.RandomSampler(data, generator=torch.Generator().manual_seed(cfg.seed))
+    loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
+                                         num_workers=cfg.workers, pin_memory=device.startswith("cuda"),
+                                         persistent_workers=cfg.workers > 0)
+    return loader, sampler
+
+
 def train(cfg: TrainConfig) -> Path:
     """Run one stage; returns the output checkpoint directory (also written every save_every steps
     to <out>/checkpoints/step_NNNNNN)."""
@@ -458,48 +386,11 @@ def train(cfg: TrainConfig) -> Path:
 
     model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
                             tactile_backbone=cfg.tactile_backbone)
-    convention = cfg.convention or model.deploy.action_convention
-    datasets = open_datasets(cfg.data)
-    robot = dataset_robot(datasets[0].root, cfg.robot)
-    splits = [split_episodes(ds.episodes, cfg.holdout) for ds in datasets]
-    stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
-                               episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
-                               seed=cfg.seed, target=cfg.target)
-    model.deploy = DeployConfig(
-        action_convention=convention, advantage_tag=model.deploy.advantage_tag, default_robot=robot,
-        robots={robot: {"dataset": "+".join(ds.root.name for ds in datasets), "fps": datasets[0].fps,
-                        "dims": stats["actions"].dim, "horizon": model.config.action_horizon}})
-    tokenizer = _tokenizer_for(model)
-    pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
-
-    def dataset(part: int, future: bool, chunk_weight: int = 1, target: str = "executed",
-                held: bool = False) -> TrainingData:
-        train_eps, held_eps = splits[part]
-        return TrainingData(datasets[part], pre, robot, convention=convention,
-                            episodes=(held_eps or train_eps) if held else train_eps, tactile=cfg.tactile,
-                            future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
-                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target)
-
-    parts = [dataset(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=cfg.target)
-             for i in range(len(datasets))]
-    # Decode once: rank 0 fills the disk cache, the others then read it (in memory: each its own).
-    for part in parts:
-        if main or cfg.cache_dir is None:
-            part.prepare(progress=main)
-    _barrier()
-    for part in parts:
-        part.prepare()
-    data = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
-    if len(data) < cfg.batch_size * world:
-        raise ValueError(f"dataset has {len(data)} frames, fewer than one global batch "
-                         f"({cfg.batch_size} x {world})")
-    if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(data, shuffle=True, seed=cfg.seed)
-    else:
-        sampler = torch.utils.data.RandomSampler(data, generator=torch.Generator().manual_seed(cfg.seed))
-    loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
-                                         num_workers=cfg.workers, pin_memory=device.startswith("cuda"),
-                                         persistent_workers=cfg.workers > 0)
+    corpus = _open_corpus(cfg, model)
+    parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=cfg.target)
+             for i in range(len(corpus.datasets))]
+    data = _prepared(parts, main, cfg.cache_dir)
+    loader, sampler = _loader(data, cfg, world, device)
 
     step_module: nn.Module = TrainStep(model, cfg.stage, LossSettings(cfg.temperature, cfg.lambda_rec))
     if world > 1:
@@ -509,17 +400,20 @@ def train(cfg: TrainConfig) -> Path:
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
                                   eps=1e-8)
     bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and device.startswith("cuda"))
-    n_params = sum(p.numel() for p in params)
-
-    log_file = (out / LOG_FILE).open("a") if main else None
     if main:
         frames = sum(ep.length for part in parts for ep in part.episodes)
         weighting = (f", {len(data)} samples an epoch (chunk frames x{cfg.chunk_weight})"
                      if cfg.chunk_weight > 1 else
                      f", {len(data)} with a recorded chunk (the targets)" if cfg.target == "recorded" else "")
-        print(f"stage {cfg.stage}: {n_params:,} trainable parameters, {frames} frames{weighting} "
-              f"({sum(len(part.episodes) for part in parts)} episodes of {len(parts)} dataset(s)), robot "
-              f"{robot!r}, convention {convention}, device {device}{' bf16' if bf16 else ''}, world {world}")
+        episodes = sum(len(part.episodes) for part in parts)
+        print(f"stage {cfg.stage}: {sum(p.numel() for p in params):,} trainable parameters, {frames} frames"
+              f"{weighting} ({episodes} episodes of {len(parts)} dataset(s)), robot {corpus.robot!r}, "
+              f"convention {corpus.convention}, device {device}{' bf16' if bf16 else ''}, world {world}")
+
+    def save(directory: Path) -> None:
+        save_checkpoint(model, directory, corpus.tokenizer, corpus.robot, corpus.stats)
+
+    log_file = (out / LOG_FILE).open("a") if main else None
     # Rank 0 only, and there on a terminal only (disable=None).
     bar = tqdm(total=cfg.steps, disable=True if not main else None, desc=f"stage {cfg.stage}")
     batches = _batches(loader, sampler)
@@ -529,7 +423,7 @@ def train(cfg: TrainConfig) -> Path:
             group["lr"] = lr_at(step, cfg)
         batch = to_device(next(batches), device)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
-            loss, parts = step_module(batch)
+            loss, loss_terms = step_module(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
@@ -543,23 +437,20 @@ def train(cfg: TrainConfig) -> Path:
             elapsed = time.perf_counter() - window_start
             record = {"step": step + 1, "loss": window_loss / window_n, "lr": lr_at(step, cfg),
                       "grad_norm": grad_norm, "steps_per_s": window_n / elapsed,
-                      "samples_per_s": window_n * cfg.batch_size * world / elapsed, **parts}
+                      "samples_per_s": window_n * cfg.batch_size * world / elapsed, **loss_terms}
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
             window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
         if main and cfg.save_every and (step + 1) % cfg.save_every == 0 and not last:
-            save_checkpoint(model, out / "checkpoints" / f"step_{step + 1:06d}", tokenizer, robot, stats)
+            save(out / "checkpoints" / f"step_{step + 1:06d}")
     bar.close()
     if main:
-        save_checkpoint(model, out, tokenizer, robot, stats)
+        save(out)
         (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
         if cfg.eval_retrieval:
-            held_parts = [dataset(i, future=True, held=True) for i in range(len(datasets))]
-            for part in held_parts:
-                part.prepare()
-            held = held_parts[0] if len(held_parts) == 1 else torch.utils.data.ConcatDataset(held_parts)
-            result = stage1_retrieval(model, held, cfg.pool_size, device=device)
-            result["held_out"] = all(bool(held_eps) for _, held_eps in splits)
+            held_out = [corpus.part(i, future=True, held=True) for i in range(len(corpus.datasets))]
+            result = stage1_retrieval(model, _joined(held_out), cfg.pool_size, device=device)  # rank 0 only
+            result["held_out"] = all(bool(held_eps) for _, held_eps in corpus.splits)
             (out / "retrieval.json").write_text(json.dumps(result, indent=2) + "\n")
             print(json.dumps(result))
         log_file.close()
