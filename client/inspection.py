@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import queue
 import threading
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,8 @@ from kinematics.layout import GRIPPER, SLOT_DIM, infer_num_arms
 from kinematics.relative import to_absolute
 
 log = logging.getLogger(__name__)
+
+MAX_REMEMBERED_NAMES = 4096  # spawn / connect: names whose recording count is kept
 
 # Contact differences live in [-2, 2]; most contact signal is a small fraction of that range,
 # so the picture is amplified before mapping to [0, 255] around mid-grey.
@@ -89,44 +91,75 @@ class Inspector:
             Path(arg).mkdir(parents=True, exist_ok=True)
         if kind == "spawn":
             rerun.spawn(connect=False)  # one viewer for all sessions; streams connect to it below
-        self._queue: queue.Queue[InspectionRecord | _CloseMarker | None] = queue.Queue(maxsize=queue_size)
+        # One queue in order: records (at most `queue_size`; more are dropped and counted) and close
+        # markers (never refused, so a close always lands after its session's last record).
+        self.queue_size = queue_size
+        self._items: deque[InspectionRecord | _CloseMarker | None] = deque()
+        self._records_queued = 0
+        self._cond = threading.Condition()
+        self._submitted: set[str] = set()  # sessions with records since their last close marker
         self._streams: dict[str, object] = {}
-        self._opened: dict[str, int] = {}  # streams opened per session so far: a reused name gets a new file
+        # Streams opened per name so far (spawn / connect: a reused name gets a new recording id);
+        # bounded, as names are the peers' to choose. save:DIR numbers by the files already there.
+        self._opened: OrderedDict[str, int] = OrderedDict()
         self._last_prompt: dict[str, str] = {}
         self.logged = 0
         self.dropped = 0
         self.failed = 0
+        self.closed_streams = 0
         self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
         self._thread.start()
 
-    # -- called from the inference worker: must not block --------------------------------------
+    # -- called from the inference worker and the transport thread: never blocks -----------------
     def submit(self, record: InspectionRecord) -> None:
-        try:
-            self._queue.put_nowait(record)
-        except queue.Full:
-            self.dropped += 1
-            if self.dropped == 1 or self.dropped % 100 == 0:
-                log.warning("rerun logging falls behind: %d records dropped so far", self.dropped)
+        with self._cond:
+            if self._records_queued >= self.queue_size:
+                self.dropped += 1
+                dropped = self.dropped
+            else:
+                self._items.append(record)
+                self._records_queued += 1
+                self._submitted.add(record.session)
+                self._cond.notify()
+                return
+        if dropped == 1 or dropped % 100 == 0:
+            log.warning("rerun logging falls behind: %d records dropped so far", dropped)
 
     def close_session(self, session: str) -> None:
-        """Flush and close the session's stream (its .rrd file is complete afterwards)."""
-        try:
-            self._queue.put(_CloseMarker(session), timeout=1.0)
-        except queue.Full:
-            log.warning("rerun queue full: stream of session %r stays open until shutdown", session)
+        """Flush and close the session's stream after its records queued so far (its .rrd file is
+        complete afterwards). A session that logged nothing since its last close costs nothing."""
+        with self._cond:
+            if session not in self._submitted:
+                return
+            self._submitted.discard(session)
+            self._items.append(_CloseMarker(session))
+            self._cond.notify()
 
     def close(self, timeout_s: float = 10.0) -> None:
-        self._queue.put(None)
+        with self._cond:
+            self._items.append(None)
+            self._cond.notify()
         self._thread.join(timeout_s)
 
     def stats(self) -> dict[str, int]:
-        return {"logged": self.logged, "dropped": self.dropped, "failed": self.failed,
-                "queued": self._queue.qsize()}
+        with self._cond:
+            queued = self._records_queued
+        return {"logged": self.logged, "dropped": self.dropped, "failed": self.failed, "queued": queued,
+                "open_streams": len(self._streams)}
 
     # -- logging thread ------------------------------------------------------------------------
+    def _next(self) -> InspectionRecord | _CloseMarker | None:
+        with self._cond:
+            while not self._items:
+                self._cond.wait()
+            item = self._items.popleft()
+            if isinstance(item, InspectionRecord):
+                self._records_queued -= 1
+            return item
+
     def _run(self) -> None:
         while True:
-            record = self._queue.get()
+            record = self._next()
             if record is None:
                 break
             if isinstance(record, _CloseMarker):
@@ -145,16 +178,19 @@ class Inspector:
         rec = self._streams.get(session)
         if rec is None:
             rr = self._rr
-            n = self._opened.get(session, 0)
-            self._opened[session] = n + 1
-            rec = rr.RecordingStream(self.app_id, recording_id=session if n == 0 else f"{session}.{n}")
             if self.kind == "save":
                 # A name used before (in this process or by an earlier one writing here) gets the
                 # next free ".N": an existing recording is never written over.
-                stem = recording_file_stem(session)
+                stem, n = recording_file_stem(session), 0
                 while (path := Path(self.arg) / f"{stem}{'' if n == 0 else f'.{n}'}.rrd").exists():
                     n += 1
+            else:
+                n = self._opened.pop(session, 0)
                 self._opened[session] = n + 1
+                while len(self._opened) > MAX_REMEMBERED_NAMES:
+                    self._opened.popitem(last=False)
+            rec = rr.RecordingStream(self.app_id, recording_id=session if n == 0 else f"{session}.{n}")
+            if self.kind == "save":
                 rec.save(str(path))
             elif self.kind == "connect":
                 rec.connect_grpc(self.arg)
@@ -166,9 +202,17 @@ class Inspector:
     def _close_stream(self, session: str) -> None:
         rec = self._streams.pop(session, None)
         self._last_prompt.pop(session, None)
-        if rec is not None:
-            rec.flush()
-            rec.disconnect()
+        if rec is None:
+            return
+        rec.flush()
+        rec.disconnect()
+        del rec
+        # The SDK keeps a dropped Python recording alive (and its batcher threads running) until
+        # orphaned recordings are swept; without this every closed session would cost two threads.
+        from rerun_bindings import flush_and_cleanup_orphaned_recordings
+
+        flush_and_cleanup_orphaned_recordings()
+        self.closed_streams += 1
 
     def _log(self, r: InspectionRecord) -> None:
         rr = self._rr

@@ -57,6 +57,7 @@ class Job:
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
     wire: str = "msgpack"  # the request's wire mode, which the reply uses
+    after: Callable[[], None] | None = None  # a ready-made reply's hook, run just before it is sent
 
     @property
     def rows(self) -> int:
@@ -208,7 +209,13 @@ class Batcher:
 
     def _process(self, sock: zmq.Socket, batch: list[Job]) -> None:
         if batch[0].request is None:
-            self._send(sock, batch[0], batch[0].reply, None)
+            job = batch[0]
+            if job.after is not None:
+                try:
+                    job.after()
+                except Exception:  # a hook's failure is logged; the reply still goes
+                    log.exception("the hook of a queued %s reply failed", job.cmd)
+            self._send(sock, job, job.reply, None)
             return
         started = time.perf_counter()
         try:

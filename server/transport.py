@@ -285,12 +285,17 @@ class Server:
         if reply is None:  # queued for the inference worker, which replies
             return
         code = reply.get("code") if reply.get("status") == "error" else None
+        # A closed session's hook (its Rerun recording ends) runs after the session's last predict
+        # was answered, where its reply leaves.
+        after = (lambda: self._on_close(session)) if cmd == "close" and reply.get("closed") else None
         if self.batcher.pending(session, envelope[0]) and code != OVERLOADED:
             # Behind this session's or this connection's queued predicts: the reply waits its turn,
             # so a connection's replies leave in the order its requests arrived.
             self.batcher.submit(Job(envelope=envelope, session=session or f"\x00reply-{id(reply)}",
-                                    received=received, cmd=cmd, reply=reply, wire=wire))
+                                    received=received, cmd=cmd, reply=reply, wire=wire, after=after))
             return
+        if after is not None:
+            after()
         self._forward_replies()  # worker replies already handed over go first
         self.router.send_multipart([*envelope, *encode_body(reply, wire)], copy=False)
         self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
@@ -309,11 +314,8 @@ class Server:
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
             return ok_reply(request.id, session=name)
-        if request.cmd == "close":
-            closed = self.sessions.close(name)
-            if closed:
-                self._on_close(name)
-            return ok_reply(request.id, session=name, closed=closed)
+        if request.cmd == "close":  # `_handle` runs on_close once the session's last reply has gone
+            return ok_reply(request.id, session=name, closed=self.sessions.close(name))
         assert isinstance(request, PredictRequest)
         return self._predict(request, name, envelope, received, decode_ms, wire)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -198,5 +199,91 @@ def test_recording_files_are_an_injective_function_of_session_names(tmp_path):
     for name in names:
         entities = read_rrd(tmp_path / f"{recording_file_stem(name)}.rrd")  # each readable, its own
         assert "/state" in entities
-    assert recording_ids(tmp_path / "old.1.rrd") == ["old"]
+    assert recording_ids(tmp_path / "old.1.rrd") == ["old.1"]  # not merged with the earlier "old"
     assert sorted(read_rrd(tmp_path / "arm.1.rrd")["/state"]) == [50]
+
+
+def _os_threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads through /proc")
+def test_closed_streams_release_their_threads(tmp_path):
+    inspector = Inspector(f"save:{tmp_path}")
+    inspector.submit(_record("warm-up", 0, num_arms=1, probe=False))
+    inspector.close_session("warm-up")
+    inspector.close_session("never-logged")  # nothing queued for it: costs nothing
+    before = None
+    for i in range(40):
+        inspector.submit(_record(f"episode-{i}", 0, num_arms=1, probe=False))
+        inspector.close_session(f"episode-{i}")
+        if i == 4:
+            _wait_idle(inspector)
+            before = _os_threads()
+    _wait_idle(inspector)
+    after = _os_threads()
+    stats = inspector.stats()
+    inspector.close()
+    assert stats["open_streams"] == 0 and stats["logged"] == 41
+    assert after <= before + 1, f"{after - before} threads more after 35 more sessions were closed"
+    assert len(list(tmp_path.glob("episode-*.rrd"))) == 40
+
+
+def test_a_full_queue_never_blocks_a_close_and_the_close_follows_its_records(tmp_path):
+    inspector = Inspector(f"save:{tmp_path}", queue_size=2)
+    started = time.perf_counter()
+    for step in range(50):
+        inspector.submit(_record("ep", step, num_arms=1, probe=False))
+        inspector.close_session("ep")
+        inspector.submit(_record("ep", step, num_arms=1, probe=False))
+    elapsed = time.perf_counter() - started
+    inspector.close()
+    assert elapsed < 1.0  # nothing waited for the logging thread
+    stats = inspector.stats()
+    assert stats["logged"] + stats["dropped"] == 100
+    # Every file is complete (readable to its end): no record landed after its stream's close.
+    files = sorted(tmp_path.glob("ep*.rrd"))
+    assert files and all(read_rrd(path).get("/state") for path in files)
+
+
+def _wait_idle(inspector: Inspector, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while inspector.stats()["queued"] or inspector.stats()["open_streams"]:
+        assert time.monotonic() < deadline, inspector.stats()
+        time.sleep(0.02)
+    time.sleep(0.1)  # the last close finishing after its marker left the queue
+
+
+def test_a_close_pipelined_behind_a_predict_ends_the_recording_after_its_last_step(tmp_path):
+    """A DEALER sends predict, close, predict, close without waiting: each episode's steps land in
+    its own complete file, none in an orphan."""
+    import zmq
+
+    from client.codec import packb, unpackb
+
+    rng = np.random.default_rng(1)
+    with start_server("--preset", "tiny", "--rerun", f"save:{tmp_path}", "--batch-wait-ms", "50") as server:
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(server.address)
+        try:
+            sent = []
+            for _episode in range(2):
+                for _step in range(2):
+                    sent.append({"cmd": "predict", "session": "ep", "id": len(sent), "state": _state(1),
+                                 "images": {"base_0_rgb": rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)}})
+                sent.append({"cmd": "close", "session": "ep", "id": len(sent)})
+            for message in sent:
+                sock.send(packb(message))
+            replies = []
+            while len(replies) < len(sent):
+                assert sock.poll(30_000), f"only {len(replies)} replies"
+                replies.append(unpackb(sock.recv()))
+        finally:
+            sock.close()
+        assert [r["id"] for r in replies] == list(range(len(sent)))  # in the order sent
+        assert all(r["status"] == "ok" for r in replies), replies
+        assert server.stop() == 0
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["ep.1.rrd", "ep.rrd"]
+    for name in ("ep.rrd", "ep.1.rrd"):
+        assert sorted(read_rrd(tmp_path / name)["/state"]) == [0, 1]
