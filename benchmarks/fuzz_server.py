@@ -1,8 +1,20 @@
-"""Long fuzz run against a live `n0-serve`: hostile requests, a bystander session, memory over time.
+"""Hostile peers against a live `n0-serve`: the attack table, then a long random fuzz run.
 
-    python benchmarks/fuzz_server.py --cases 100000
+    python benchmarks/fuzz_server.py --cases 100000           # both parts
+    python benchmarks/fuzz_server.py --cases 0                # the attack table only
+    python benchmarks/fuzz_server.py --skip-attacks           # the fuzz run only
 
-Starts `n0-serve --preset tiny` on loopback, resets a well-behaved session and records its
+The attack table (tests/attacks.py, the table of docs/security.md): each attack runs from its own
+connection while a bystander session pings every 10 ms and predicts back to back with fixed noise.
+Per attack it prints the longest bystander ping and how much longer that is than the unattacked
+median ping, the bystander's median predict round trip against the unattacked one (ratio),
+whether the bystander was ever refused, the server's RSS high-water mark above its level before
+the attack, the largest difference of the bystander's actions from the unattacked ones, and what
+the attacker was answered. A second server with `--rerun save:DIR` takes the Rerun attacks:
+colliding session names, 200 sessions opened and closed (threads and RSS), closes pipelined
+behind predicts (complete files, no orphans).
+
+The fuzz run: `n0-serve --preset tiny` on loopback, a well-behaved session records its
 actions for fixed noise, then sends `--cases` hostile requests (random bytes, mutations of a
 valid predict, forged arrays and pickles, wrong types in every field, unknown commands, broken
 multipart messages: missing, repeated, extra or truncated array frames, forged frame references) from a
@@ -27,14 +39,118 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from client.codec import packb, unpack_body
 from client.local_server import start_server
+from tests.attacks import ATTACKS, Bystander, dealer, receive, reset_peak_rss, rss_mb
 from tests.fuzzing import hostile_messages, valid_predict
 
 
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS")
+def attack_table() -> None:
+    server = start_server("--preset", "tiny", "--log-interval-s", "3600")
+    ctx = zmq.Context.instance()
+    pid = server.proc.pid
+    try:
+        bystander = Bystander(ctx, server.address)
+        bystander.calibrate()
+        # Unattacked, in the same process: a bystander run with nothing else going on.
+        bystander.start()
+        time.sleep(3.0)
+        bystander.stop()
+        base_ping, base_predict = np.median(bystander.pings), np.median(bystander.predicts)
+        print(f"n0-serve --preset tiny, pid {pid}; unattacked bystander: ping median {base_ping * 1e3:.2f} "
+              "ms "
+              f"(max {max(bystander.pings) * 1e3:.1f} ms), predict median {base_predict * 1e3:.1f} ms, "
+              f"RSS {rss_mb(pid):.0f} MB")
+        print(f"{'attack':18s} {'ping max':>9s} {'stall':>8s} {'predict':>8s} {'refused':>8s} "
+              f"{'RSS peak':>9s} {'actions':>9s}  attacker saw")
+        for attack in ATTACKS:
+            before = rss_mb(pid)
+            peak_reset = reset_peak_rss(pid)
+            bystander.start()
+            started = time.perf_counter()
+            seen = attack.run(ctx, server.address)
+            time.sleep(0.5)  # the bystander keeps going while the server finishes the attack's work
+            bystander.stop()
+            took = time.perf_counter() - started
+            peak = rss_mb(pid, "VmHWM") if peak_reset else max(before, rss_mb(pid))
+            ping_max = max(bystander.pings)
+            ratio = np.median(bystander.predicts) / base_predict if bystander.predicts else float("nan")
+            diff = "identical" if bystander.actions_changed == 0 else f"{bystander.max_action_diff:.0e}"
+            refused = f"yes {len(bystander.refused)}" if bystander.refused else "no"
+            print(f"{attack.name:18s} {ping_max * 1e3:7.1f}ms {(ping_max - base_ping) * 1e3:6.1f}ms "
+                  f"{ratio:7.2f}x {refused:>8s} "
+                  f"{peak - before:+7.0f}MB {diff:>9s}  {_seen(seen)} ({took:.1f} s)")
+            if not server.alive():
+                raise SystemExit(f"FAIL: the server died under {attack.name}")
+        print("actions: 'identical', or the largest |difference| (a batch-mate changes the kernels' "
+              "rounding)")
+    finally:
+        server.kill()
+    rerun_attacks()
+
+
+def _seen(seen: dict) -> str:
+    if "codes" in seen:
+        return ", ".join(f"{k} {v}" for k, v in sorted(seen["codes"].items()))
+    return ", ".join(f"{k} {v}" for k, v in seen.items())
+
+
+def rerun_attacks() -> None:
+    import tempfile
+
+    from tests.rrd import read_rrd
+
+    out = Path(tempfile.mkdtemp(prefix="n0-fuzz-rerun-"))
+    server = start_server("--preset", "tiny", "--log-interval-s", "3600", "--rerun", f"save:{out}")
+    ctx = zmq.Context.instance()
+    pid = server.proc.pid
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)
+    predict = {"cmd": "predict", "images": {"base_0_rgb": image}, "state": np.zeros(10, np.float32)}
+    sock = dealer(ctx, server.address)
+    try:
+        names = ["cell/1", "cell_1", "arm.1", "arm", "x" * 100 + "a", "x" * 100 + "b"]
+        for name in names:
+            sock.send(packb({**predict, "session": name}))
+        receive(sock, len(names))
+        sock.send(packb({"cmd": "close", "session": "arm"}))
+        sock.send(packb({**predict, "session": "arm"}))
+        receive(sock, 2)
+
+        def threads() -> int:
+            return len(list(Path(f"/proc/{pid}/task").iterdir()))
+
+        for i in range(20):  # warm-up: the logger's first streams
+            sock.send(packb({**predict, "session": f"warm{i}"}))
+            sock.send(packb({"cmd": "close", "session": f"warm{i}"}))
+        receive(sock, 40)
+        time.sleep(1.0)
+        t0, m0 = threads(), rss_mb(pid)
+        for i in range(200):
+            sock.send(packb({**predict, "session": f"s{i}"}))
+            sock.send(packb({"cmd": "close", "session": f"s{i}"}))
+        receive(sock, 400, timeout_s=300)
+        time.sleep(2.0)
+        t1, m1 = threads(), rss_mb(pid)
+        for episode in range(3):  # closes pipelined behind predicts
+            for step in range(3):
+                sock.send(packb({**predict, "session": "ep", "id": f"{episode}.{step}"}))
+            sock.send(packb({"cmd": "close", "session": "ep"}))
+        receive(sock, 12)
+    finally:
+        sock.close()
+        server.stop()
+    files = sorted(out.glob("*.rrd"))
+    unreadable = []
+    for path in files:
+        try:
+            read_rrd(path)
+        except Exception as exc:  # a file another session wrote over, or left without a footer
+            unreadable.append(f"{path.name}: {type(exc).__name__}")
+    episodes = sorted(p.name for p in files if p.name.startswith("ep"))
+    steps = [sorted(read_rrd(out / name).get("/state", {})) for name in episodes]
+    print(f"rerun save: {len(files)} files for {len(names) + 1 + 20 + 200 + 3} recordings, "
+          f"{len(unreadable)} unreadable {unreadable[:3]}")
+    print(f"rerun save: 200 sessions opened and closed: {t1 - t0:+d} threads, {m1 - m0:+.1f} MB RSS")
+    print(f"rerun save: closes pipelined behind predicts: files {episodes}, steps {steps}")
 
 
 def main() -> int:
@@ -43,7 +159,12 @@ def main() -> int:
     parser.add_argument("--check-every", type=int, default=5_000)
     parser.add_argument("--timeout-s", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip-attacks", action="store_true", help="only the random fuzz run")
     args = parser.parse_args()
+    if not args.skip_attacks:
+        attack_table()
+    if args.cases <= 0:
+        return 0
 
     server = start_server("--preset", "tiny", "--log-interval-s", "3600")
     ctx = zmq.Context.instance()

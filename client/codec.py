@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,7 +50,11 @@ class Limits:
     max_ndim: int = 8
     max_elements: int = 1 << 28  # elements in one numpy array
     max_image_pixels: int = 4096 * 4096  # decoded PNG/JPEG width * height
+    max_decoded_pixels: int = 2 * 4096 * 4096  # all the PNG/JPEG images of one message together
     max_frames: int = 256  # array frames after the header (multipart wire mode)
+    # Items in all the containers of one message (map entries + list elements), counted while it
+    # is read: a message of millions of nils never becomes millions of Python objects.
+    max_items: int = 1 << 21
     # Decoding work bounded before it starts: each JPEG scan is a pass over the whole image (a
     # progressive encoder writes about 10), and a PNG's compressed data cannot need to be larger
     # than its raw pixels (+ deflate's worst-case overhead): bytes beyond that are only work.
@@ -145,7 +150,8 @@ class _Frames:
         return self.frames[index]
 
 
-def unpack_frames(frames: list[Any], limits: Limits = DEFAULT_LIMITS) -> Any:
+def unpack_frames(frames: list[Any], limits: Limits = DEFAULT_LIMITS,
+                  top_level: Callable[[str], None] | None = None) -> Any:
     """Decode a multipart message [header, array frames...] (bytes, memoryviews or zmq.Frames).
 
     Arrays are zero-copy, read-only views of their frames. Raises `DecodeError` for a frame that is
@@ -159,7 +165,7 @@ def unpack_frames(frames: list[Any], limits: Limits = DEFAULT_LIMITS) -> Any:
     if len(views) - 1 > limits.max_frames:
         raise DecodeError(f"message has {len(views) - 1} array frames, at most {limits.max_frames} accepted")
     arrays = _Frames(views[1:])
-    obj = _unpack_header(views[0], limits, arrays)
+    obj = _unpack_header(views[0], limits, arrays, top_level)
     unused = [i for i, used in enumerate(arrays.used) if not used]
     if unused:
         raise DecodeError(f"array frames {unused} are not referenced by the header")
@@ -180,9 +186,20 @@ def _as_view(frame: Any) -> memoryview:
     return view if view.format == "B" and view.ndim == 1 else view.cast("B")
 
 
-def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | None) -> Any:
-    if not data:
-        raise DecodeError("empty message: expected one msgpack map")
+def unpack_message(body: list[Any], limits: Limits = DEFAULT_LIMITS,
+                   top_level: Callable[[str], None] | None = None) -> Any:
+    """`unpack_body`, with `top_level(key)` called on each top-level map key before its value is
+    read: it raises `DecodeError` to refuse the field (a request's unknown field costs nothing to
+    refuse). Raises `DecodeError`."""
+    if len(body) == 1:
+        view = _as_view(body[0])
+        if len(view) > limits.max_message_bytes:
+            raise MessageTooLarge(f"message is {len(view)} bytes, the limit is {limits.max_message_bytes}")
+        return _unpack_header(view, limits, None, top_level)
+    return unpack_frames(body, limits, top_level)
+
+
+def _unpacker(data: bytes | memoryview, limits: Limits) -> msgpack.Unpacker:
     unpacker = msgpack.Unpacker(
         raw=False,
         strict_map_key=False,  # keys are checked below (str or bytes only)
@@ -195,8 +212,21 @@ def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | N
         ext_hook=_refuse_ext,
     )
     unpacker.feed(data)
+    return unpacker
+
+
+def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | None,
+                   top_level: Callable[[str], None] | None = None) -> Any:
+    if not data:
+        raise DecodeError("empty message: expected one msgpack map")
+    unpacker = _unpacker(data, limits)
     try:
-        obj = unpacker.unpack()
+        if len(data) <= limits.max_items:
+            # Every item takes at least a byte: a message this small cannot hold more items than
+            # allowed, so msgpack's C unpacker may build it whole.
+            obj = _convert(unpacker.unpack(), "", 0, limits, frames, top_level)
+        else:
+            obj = _Walker(data, unpacker, limits, frames, top_level).value("", 0)
     except msgpack.OutOfData:
         raise DecodeError("not valid msgpack: message ends early") from None
     except DecodeError:
@@ -206,7 +236,7 @@ def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | N
         raise DecodeError(f"not valid msgpack: {detail}") from None
     if unpacker.tell() != len(data):
         raise DecodeError(f"not valid msgpack: {len(data) - unpacker.tell()} bytes after the message")
-    return _convert(obj, "", 0, limits, frames)
+    return obj
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:
@@ -218,30 +248,99 @@ def _join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _convert(obj: Any, path: str, depth: int, limits: Limits, frames: _Frames | None = None) -> Any:
+def _map_key(key: Any, path: str) -> str:
+    if isinstance(key, bytes):
+        try:
+            return key.decode("utf-8")
+        except UnicodeDecodeError:
+            raise DecodeError(f"map key {key[:32]!r} is not UTF-8", path) from None
+    if not isinstance(key, str):
+        raise DecodeError(f"map key {key!r:.40}: expected a string", path)
+    return key
+
+
+def _check_top_level(key: str, top_level: Callable[[str], None] | None) -> None:
+    if top_level is not None:
+        top_level(key)
+
+
+def _convert(obj: Any, path: str, depth: int, limits: Limits, frames: _Frames | None = None,
+             top_level: Callable[[str], None] | None = None) -> Any:
     """Walk the raw msgpack tree: bound depth, check keys, turn array maps into numpy arrays."""
     if isinstance(obj, dict):
         if depth >= limits.max_depth:
             raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
+        if depth == 0 and top_level is not None:
+            for key in obj:
+                _check_top_level(_map_key(key, path), top_level)
         array = _as_array(obj, path, limits, frames)
         if array is not None:
             return array
         out: dict[Any, Any] = {}
         for key, value in obj.items():
-            if isinstance(key, bytes):
-                try:
-                    key = key.decode("utf-8")
-                except UnicodeDecodeError:
-                    raise DecodeError(f"map key {key[:32]!r} is not UTF-8", path) from None
-            elif not isinstance(key, str):
-                raise DecodeError(f"map key {key!r}: expected a string", path)
-            out[key] = _convert(value, _join(path, key), depth + 1, limits, frames)
+            key = _map_key(key, path)
+            out[key] = _convert(value, _join(path, key), depth + 1, limits, frames) \
+                if isinstance(value, (dict, list)) else value
         return out
     if isinstance(obj, list):
         if depth >= limits.max_depth:
             raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
-        return [_convert(v, _join(path, i), depth + 1, limits, frames) for i, v in enumerate(obj)]
+        # Scalars need no conversion and no path: only containers are walked.
+        return [_convert(v, _join(path, i), depth + 1, limits, frames) if isinstance(v, (dict, list)) else v
+                for i, v in enumerate(obj)]
     return obj
+
+
+# msgpack type bytes of the containers: fixmap, map16/32; fixarray, array16/32
+_MAP_BYTES = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
+_ARRAY_BYTES = frozenset(range(0x90, 0xA0)) | {0xDC, 0xDD}
+
+
+class _Walker:
+    """Reads a large message one item at a time with msgpack's streaming API, counting every
+    container item against `max_items` and the depth against `max_depth` before the item is built;
+    values are what `_convert` would make of them."""
+
+    def __init__(self, data: bytes | memoryview, unpacker: msgpack.Unpacker, limits: Limits,
+                 frames: _Frames | None, top_level: Callable[[str], None] | None) -> None:
+        self.data, self.unpacker, self.limits = data, unpacker, limits
+        self.frames, self.top_level = frames, top_level
+        self.items = 0
+
+    def _peek(self) -> int:
+        pos = self.unpacker.tell()
+        if pos >= len(self.data):
+            raise msgpack.OutOfData
+        return self.data[pos]
+
+    def _count(self, n: int, path: str) -> None:
+        self.items += n
+        if self.items > self.limits.max_items:
+            raise DecodeError(f"message holds more than {self.limits.max_items} items in its maps and lists",
+                              path)
+
+    def value(self, path: str, depth: int) -> Any:
+        kind = self._peek()
+        if (kind in _MAP_BYTES or kind in _ARRAY_BYTES) and depth >= self.limits.max_depth:
+            raise DecodeError(f"nesting deeper than {self.limits.max_depth} levels", path)
+        if kind in _ARRAY_BYTES:
+            n = self.unpacker.read_array_header()
+            self._count(n, path)
+            return [self.value(_join(path, i), depth + 1) for i in range(n)]
+        if kind not in _MAP_BYTES:
+            return self.unpacker.unpack()  # a scalar, str or bin: bounded by msgpack's own limits
+        n = self.unpacker.read_map_header()
+        self._count(n, path)
+        raw: dict[Any, Any] = {}
+        for _ in range(n):
+            if self._peek() in _MAP_BYTES or self._peek() in _ARRAY_BYTES:
+                raise DecodeError("map key: expected a string, got a container", path)
+            key = _map_key(self.unpacker.unpack(), path)
+            if depth == 0:
+                _check_top_level(key, self.top_level)
+            raw[key] = self.value(_join(path, key), depth + 1)
+        array = _as_array(raw, path, self.limits, self.frames)
+        return raw if array is None else array
 
 
 def _get(obj: dict, key: str) -> Any:

@@ -30,10 +30,11 @@ from client.codec import (
     Limits,
     MessageTooLarge,
     decode_image,
+    image_header_size,
+    is_compressed_image,
     pack_frames,
     packb,
-    unpack_body,
-    unpackb,
+    unpack_message,
 )
 from kinematics.relative import DEFAULT_CONVENTION, check_convention
 
@@ -230,13 +231,22 @@ class PredictRequest(Request):
     probe: str | None = None  # None, or the touch-removed counterfactual: one of PROBE_MODES
 
 
+def check_request_field(key: str) -> None:
+    """Refuse (`DecodeError`) a top-level field no request (v1 or reference format) has; called
+    while a message is decoded, before the field's value is read."""
+    if key not in _REQUEST_FIELDS and not key.startswith("observation/"):
+        raise DecodeError(f"unexpected field {key[:64]!r}, expected only {sorted(_REQUEST_FIELDS)} "
+                          "or observation/... keys", key[:64])
+
+
 def decode_message(body: Any, limits: Limits = DEFAULT_LIMITS) -> Any:
-    """The body frames received -> decoded message; codec errors become `ProtocolError`.
+    """The body frames received -> decoded request message; codec errors become `ProtocolError`.
 
     `body`: one msgpack frame (bytes or a buffer), or the list of body frames: a single frame is
-    plain msgpack, several are the multipart wire mode (header + array frames)."""
+    plain msgpack, several are the multipart wire mode (header + array frames). A top-level field
+    no request has is refused before its value is decoded (`check_request_field`)."""
     try:
-        return unpack_body(body, limits) if isinstance(body, list) else unpackb(body, limits)
+        return unpack_message(body if isinstance(body, list) else [body], limits, check_request_field)
     except MessageTooLarge as exc:
         raise ProtocolError(TOO_LARGE, exc.message, exc.field) from None
     except DecodeError as exc:
@@ -307,6 +317,7 @@ def parse_request(msg: Any, spec: ModelSpec, limits: Limits = DEFAULT_LIMITS) ->
 
 
 def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> PredictRequest:
+    _check_decoding_budget(msg, limits)
     images = _frames(msg.get("images", {}), "images", spec.cameras, "camera", limits)
     tactile = _frames(msg.get("tactile", {}), "tactile", spec.tactile_views, "tactile view", limits)
     if "state" not in msg:
@@ -331,6 +342,26 @@ def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> Predic
     return PredictRequest(**common, images=images, tactile=tactile, state=_state(msg["state"], spec),
                           prompt=_optional_str(msg, "prompt"), robot=_robot(msg, spec), noise=noise,
                           probe=probe)
+
+
+def _check_decoding_budget(msg: dict, limits: Limits) -> None:
+    """Refuse a request whose compressed images would decode to more pixels than one request may
+    hold, from their headers alone, before any is decoded."""
+    total = 0
+    for name in ("images", "tactile"):
+        value = msg.get(name)
+        if not isinstance(value, dict):
+            continue
+        for frame in value.values():
+            if isinstance(frame, bytes) and is_compressed_image(frame):
+                try:
+                    width, height = image_header_size(frame)
+                except ValueError:
+                    continue  # refused with its field when it is decoded
+                total += width * height
+    if total > limits.max_decoded_pixels:
+        raise bad_request(f"images and tactile: the PNG/JPEG frames decode to {total} pixels, at most "
+                          f"{limits.max_decoded_pixels} in one request", "images")
 
 
 def _frames(value: Any, name: str, expected: Sequence[str], what: str, limits: Limits) -> dict:
@@ -450,6 +481,8 @@ REFERENCE_TACTILE_NAMES = ("left", "right", "left_wrist_left", "left_wrist_right
                            "right_wrist_right")
 # `noise` is this server's addition (reproducible chunks); the reference's own clients never send it.
 _REFERENCE_FIELDS = ("cmd", "id", "session", "state", "prompt", "noise")
+_REQUEST_FIELDS = frozenset((*_COMMON_FIELDS, *(f for fields in _FIELDS.values() for f in fields),
+                             *_REFERENCE_FIELDS))
 
 
 def is_reference(msg: Mapping[str, Any]) -> bool:

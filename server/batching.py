@@ -5,10 +5,13 @@ The transport thread `submit()`s jobs; the worker takes the oldest job, waits up
 forward pass of at most `max_batch` rows, and sends each reply back over an inproc PAIR socket
 that the transport thread forwards to the ROUTER (only the thread that owns a socket touches it).
 
-Requests of one session are answered in arrival order: a batch takes only each session's
-oldest queued job, so a session's later job waits for the next batch. A reset or close that
-arrives while a predict of its session is still queued (already applied to the session by the
-transport thread) is queued behind it as a ready-made reply, so its reply cannot overtake.
+Requests of one session run in arrival order: a batch takes only each session's oldest queued
+job, so a session's later job waits for the next batch. Replies carry their connection's sequence
+number; the transport releases each connection's replies in arrival order (server.transport).
+
+Bounds: at most `max_queue` predicts and `max_bytes` of their inputs are queued, and one connection
+may hold at most a quarter of the bytes (its count is bounded by the transport); `why_full` says
+which bound a refused predict met.
 """
 
 from __future__ import annotations
@@ -46,10 +49,10 @@ class Job:
     envelope: list[bytes]  # routing frames the reply goes back with
     session: str
     received: float  # perf_counter() when the message arrived
-    cmd: str = "predict"
-    request: PredictRequest | None = None  # None: a ready-made reply queued for ordering only
-    observation: ModelInputs | None = None
-    reply: dict[str, Any] | None = None  # the ready-made reply
+    request: PredictRequest
+    observation: ModelInputs
+    seq: int = 0  # the request's place among its connection's (the transport orders replies by it)
+    nbytes: int = 0  # memory the job holds (its inputs)
     step: int = 0
     captured: list[str] = field(default_factory=list)
     implicit_reset: bool = False
@@ -57,11 +60,10 @@ class Job:
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
     wire: str = "msgpack"  # the request's wire mode, which the reply uses
-    after: Callable[[], None] | None = None  # a ready-made reply's hook, run just before it is sent
 
     @property
     def rows(self) -> int:
-        return self.observation.rows if self.observation is not None else 0
+        return self.observation.rows
 
     @property
     def peer(self) -> bytes:
@@ -74,6 +76,7 @@ class Batcher:
 
     def __init__(self, infer: Callable[[list[ModelInputs]], list[Outcome]], ctx: zmq.Context,
                  reply_address: str, max_batch: int = 8, batch_wait_s: float = 0.002, max_queue: int = 256,
+                 max_bytes: int = 1 << 30,
                  on_batch: Callable[[int], None] | None = None,
                  on_reply: Callable[[str, float, str | None], None] | None = None,
                  on_result: Callable[[Job, Outcome, dict[str, float]], None] | None = None,
@@ -86,12 +89,14 @@ class Batcher:
         self.max_batch = max_batch
         self.batch_wait_s = batch_wait_s
         self.max_queue = max_queue
+        self.max_bytes = max_bytes
+        self._bytes = 0
+        self._bytes_by_peer: dict[bytes, int] = {}
         self._on_batch = on_batch or (lambda rows: None)
         self._on_reply = on_reply or (lambda cmd, ms, code: None)
         self._on_result = on_result
         self.action_convention = action_convention  # applied to reference-format replies
         self._queue: list[Job] = []
-        self._pending_by_session: dict[str, int] = {}
         self._pending_by_peer: dict[bytes, int] = {}
         self._cond = threading.Condition()
         self._stopping = False
@@ -101,18 +106,29 @@ class Batcher:
     def start(self) -> None:
         self._thread.start()
 
-    def has_room(self) -> bool:
+    def why_full(self, nbytes: int, peer: bytes | None = None) -> str | None:
+        """None when a predict of `nbytes` (from `peer`) fits the queue; else what is full."""
         with self._cond:
-            return len(self._queue) < self.max_queue and not self._stopping
+            return self._why_full(nbytes, peer)
 
-    def pending(self, session: str | None = None, peer: bytes | None = None) -> bool:
-        """Whether the session, or the connection, has a job queued or running."""
-        with self._cond:
-            return (session is not None and self._pending_by_session.get(session, 0) > 0) or \
-                (peer is not None and self._pending_by_peer.get(peer, 0) > 0)
+    def _why_full(self, nbytes: int, peer: bytes | None) -> str | None:
+        if self._stopping:
+            return "the server is shutting down"
+        if len(self._queue) >= self.max_queue:
+            peers = len({job.peer for job in self._queue})
+            return (f"the inference queue is full: {len(self._queue)} predicts of {peers} connection(s) "
+                    f"(limit {self.max_queue}); retry later")
+        if self._bytes and self._bytes + nbytes > self.max_bytes:
+            return (f"the inference queue holds {self._bytes >> 20} MiB of inputs (limit "
+                    f"{self.max_bytes >> 20} MiB); retry later")
+        held = self._bytes_by_peer.get(peer, 0) if peer is not None else 0
+        if held and held + nbytes > self.max_bytes // 4:
+            return (f"this connection's queued predicts hold {held >> 20} MiB of inputs (limit "
+                    f"{(self.max_bytes // 4) >> 20} MiB a connection); read the replies before sending more")
+        return None
 
     def pending_for_peer(self, peer: bytes) -> int:
-        """Jobs of one connection queued or running (its replies wait for them, in order)."""
+        """Jobs of one connection queued or running."""
         with self._cond:
             return self._pending_by_peer.get(peer, 0)
 
@@ -122,15 +138,14 @@ class Batcher:
 
     def submit(self, job: Job) -> None:
         with self._cond:
-            if self._stopping:
-                raise ProtocolError(NOT_READY, "the server is shutting down")
-            if job.request is not None and len(self._queue) >= self.max_queue:
-                raise ProtocolError(OVERLOADED, f"{len(self._queue)} predicts are queued (limit "
-                                    f"{self.max_queue}); retry later")
+            full = self._why_full(job.nbytes, job.peer)
+            if full is not None:
+                raise ProtocolError(NOT_READY if self._stopping else OVERLOADED, full)
             job.enqueued = time.perf_counter()
             self._queue.append(job)
-            self._pending_by_session[job.session] = self._pending_by_session.get(job.session, 0) + 1
             self._pending_by_peer[job.peer] = self._pending_by_peer.get(job.peer, 0) + 1
+            self._bytes += job.nbytes
+            self._bytes_by_peer[job.peer] = self._bytes_by_peer.get(job.peer, 0) + job.nbytes
             self._cond.notify()
 
     def stop(self, timeout_s: float = 30.0) -> None:
@@ -174,8 +189,7 @@ class Batcher:
             while True:
                 batch = self._select()
                 remaining = deadline - time.perf_counter()
-                if sum(j.rows for j in batch) >= self.max_batch or remaining <= 0 or self._stopping \
-                        or batch[-1].request is None:
+                if sum(j.rows for j in batch) >= self.max_batch or remaining <= 0 or self._stopping:
                     break
                 self._cond.wait(remaining)
             chosen = {id(j) for j in batch}
@@ -183,40 +197,21 @@ class Batcher:
             return batch
 
     def _select(self) -> list[Job]:
-        """Each session's oldest job, oldest first, within max_batch rows (always at least one).
-
-        A job is taken only when every earlier job of its session and of its connection is taken
-        with it, so each session's requests run in order and each connection's replies (sent in
-        batch order) leave in arrival order. A ready-made reply at the head is taken alone, at once."""
+        """Each session's oldest job, oldest first, within max_batch rows (always at least one): a
+        session's later job waits for a later batch, so each session's requests run in order."""
         batch: list[Job] = []
-        taken: set[str] = set()  # sessions with a job in this batch: one each
-        blocked_sessions: set[str] = set()  # sessions / connections with an earlier job left behind
-        blocked_peers: set[bytes] = set()
+        seen: set[str] = set()  # sessions met so far: only the first job of each may be taken
         rows = 0
         for job in self._queue:
-            free = job.session not in taken and job.session not in blocked_sessions \
-                and job.peer not in blocked_peers
-            if free and job.request is None and not batch:
-                return [job]
-            if free and job.request is not None and (not batch or rows + job.rows <= self.max_batch):
+            if job.session not in seen and (not batch or rows + job.rows <= self.max_batch):
                 batch.append(job)
-                taken.add(job.session)
                 rows += job.rows
-                continue
-            blocked_sessions.add(job.session)
-            blocked_peers.add(job.peer)
-        return batch or [self._queue[0]]
+                if rows >= self.max_batch:
+                    break
+            seen.add(job.session)
+        return batch
 
     def _process(self, sock: zmq.Socket, batch: list[Job]) -> None:
-        if batch[0].request is None:
-            job = batch[0]
-            if job.after is not None:
-                try:
-                    job.after()
-                except Exception:  # a hook's failure is logged; the reply still goes
-                    log.exception("the hook of a queued %s reply failed", job.cmd)
-            self._send(sock, job, job.reply, None)
-            return
         started = time.perf_counter()
         try:
             outcomes = self._infer([job.observation for job in batch])
@@ -263,11 +258,13 @@ class Batcher:
             code = INTERNAL
             body = encode_body(error_reply(INTERNAL, f"reply could not be encoded: {exc}",
                                            request_id=_request_id(job)), job.wire)
-        sock.send_multipart([*job.envelope, *body], copy=False)
-        self._on_reply(job.cmd, (time.perf_counter() - job.received) * 1000.0, code)
+        sock.send_multipart([job.seq.to_bytes(8, "little"), *job.envelope, *body], copy=False)
+        self._on_reply("predict", (time.perf_counter() - job.received) * 1000.0, code)
         with self._cond:
-            for counts, key in ((self._pending_by_session, job.session), (self._pending_by_peer, job.peer)):
-                left = counts.get(key, 1) - 1
+            self._bytes -= job.nbytes
+            for counts, by in ((self._pending_by_peer, 1), (self._bytes_by_peer, job.nbytes)):
+                key = job.peer
+                left = counts.get(key, by) - by
                 if left > 0:
                     counts[key] = left
                 else:
@@ -275,7 +272,5 @@ class Batcher:
 
 
 def _request_id(job: Job) -> Any:
-    if job.request is not None:
-        return job.request.id
-    return job.reply.get("id") if job.reply else None
+    return job.request.id
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -110,6 +111,16 @@ class ServerConfig:
                                    "peer)", type=positive_float)
     max_queue: int = option(256, "most predicts queued for inference; beyond it 'overloaded'",
                             type=positive_int)
+    max_pending_per_connection: int = option(
+        16, "most requests one connection may have waiting for their replies (being read, queued or "
+        "running); beyond it that connection's requests are refused 'overloaded', nobody else's",
+        type=positive_int)
+    max_queue_mb: float = option(1024.0, "memory that requests waiting to be read and predicts queued for "
+                                 "inference may hold, in MiB (one connection: a quarter of it); beyond "
+                                 "it 'overloaded'", type=positive_float)
+    readers: int = option(2, "threads that decode and preprocess requests, off the thread that owns the "
+                          "socket (so no request can hold up ping, info or other connections)",
+                          type=positive_int)
     seed: int = option(0, "seed of preset weights and of the server's noise stream")
     log_interval_s: float = option(60.0, "period of the summary log line (requests/s, latency, "
                                    "sessions, batch sizes)", type=positive_float)
@@ -122,6 +133,10 @@ class ServerConfig:
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * (1 << 20))
+
+    @property
+    def max_queue_bytes(self) -> int:
+        return int(self.max_queue_mb * (1 << 20))
 
 
 def default_source() -> str:
@@ -199,6 +214,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     # The bound address on one line, for scripts and tests that bind port 0.
     print(f"n0-serve listening on {server.address}", flush=True)
+    # The socket thread must not wait on the readers: it gets the GIL back within 1 ms of asking,
+    # and the collector neither walks the loaded model (frozen) nor runs every 700 allocations
+    # while a reader builds a large message (a full collection then held every thread ~0.2 s).
+    sys.setswitchinterval(0.001)
+    gc.freeze()
+    gc.set_threshold(100_000, 50, 100)
     server.serve()
     if inspector is not None:
         inspector.close()

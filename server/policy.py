@@ -49,6 +49,19 @@ class ModelInputs:
 
 
 @dataclass
+class Frames:
+    """A request's frames preprocessed, before any session is touched."""
+
+    images: list[np.ndarray | None]  # per camera in config order: (3, S, S) float32, None = absent
+    tactile: dict[str, np.ndarray]  # view -> (3, S, S) float32, not yet differenced
+
+    @property
+    def nbytes(self) -> int:
+        return (sum(a.nbytes for a in self.images if a is not None)
+                + sum(a.nbytes for a in self.tactile.values()))
+
+
+@dataclass
 class Outcome:
     actions: np.ndarray  # (H, action_dim) float32, chunk-relative, unnormalized
     probe: dict[str, Any] | None = None  # latent_divergence, action_divergence
@@ -127,10 +140,24 @@ class Policy:
         """The model half of the `info` reply."""
         return self.spec.to_info()
 
-    # ---- transport thread --------------------------------------------------------------------
-    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray) -> ModelInputs:
-        """Preprocess one request. Everything that can refuse it runs before the session's
-        tactile baselines change, so a refused request leaves the session as it was."""
+    # ---- request readers ---------------------------------------------------------------------
+    def frames(self, request: PredictRequest) -> Frames:
+        """The request's camera and tactile frames as the network takes them: the costly half of
+        preprocessing, which touches no session (any thread, no lock)."""
+        images = [self.pre.camera(request.images[cam], field=f"images.{cam}") if cam in request.images
+                  else None for cam in self.config.cameras]
+        if not self.tactile_enabled:
+            if request.tactile:
+                raise bad_request("this model has no tactile pathway; send no tactile views", "tactile")
+            return Frames(images, {})
+        return Frames(images, {view: self.pre.tactile(frame, field=f"tactile.{view}")
+                               for view, frame in request.tactile.items()})
+
+    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray,
+                frames: Frames | None = None) -> ModelInputs:
+        """One request against its session (`frames`: from `frames(request)`, made here when None).
+        Everything that can refuse it runs before the session's tactile baselines change, so a
+        refused request leaves the session as it was."""
         robot = request.robot if request.robot is not None else session.robot
         prompt = request.prompt if request.prompt is not None else (session.prompt or "")
         try:
@@ -138,16 +165,14 @@ class Policy:
             tokens, token_mask = self.pre.tokens(prompt, request.state, robot)
         except ValueError as exc:
             raise _preprocess_error(exc) from None
-        images = [self.pre.camera(request.images[cam], field=f"images.{cam}") if cam in request.images
-                  else None for cam in self.config.cameras]
+        frames = frames if frames is not None else self.frames(request)
         tactile = None
         if self.tactile_enabled:
-            tactile = session.tactile_differences(request.tactile, self.spec.tactile_views, self.pre.tactile)
-        elif request.tactile:
-            raise bad_request("this model has no tactile pathway; send no tactile views", "tactile")
+            tactile = session.tactile_differences(request.tactile, self.spec.tactile_views, self.pre.tactile,
+                                                  processed=frames.tactile)
         noise = request.noise if request.noise is not None else noise
-        return ModelInputs(images=images, tokens=tokens, token_mask=token_mask, tactile=tactile, noise=noise,
-                           robot=robot, prompt=prompt, probe=request.probe)
+        return ModelInputs(images=frames.images, tokens=tokens, token_mask=token_mask, tactile=tactile,
+                           noise=noise, robot=robot, prompt=prompt, probe=request.probe)
 
     # ---- inference worker --------------------------------------------------------------------
     def infer(self, batch: list[ModelInputs]) -> list[Outcome]:

@@ -21,7 +21,7 @@ predict of the same session is queued cannot change what that predict was comput
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,8 +61,10 @@ class Session:
         self.was_reset = True
 
     def tactile_differences(self, frames: dict[str, np.ndarray], model_views: Sequence[str],
-                            preprocess: Callable[[np.ndarray], np.ndarray]) -> TactileDifferences:
+                            preprocess: Callable[[np.ndarray], np.ndarray],
+                            processed: Mapping[str, np.ndarray] | None = None) -> TactileDifferences:
         """Difference `frames` (view -> raw HxWx3 uint8) against the baselines, capturing new ones.
+        `processed`: the frames already preprocessed (else `preprocess` makes them here).
 
         Everything is checked before anything is stored, so a refused request leaves the session
         exactly as it was."""
@@ -78,7 +80,8 @@ class Session:
                 raise bad_request(f"tactile view {view!r}: frame shape {tuple(frame.shape)} differs from its "
                                   f"baseline {expected}; reset the session to change sensors",
                                   f"tactile.{view}")
-        processed = {view: preprocess(frame) for view, frame in frames.items()}
+        if processed is None:
+            processed = {view: preprocess(frame) for view, frame in frames.items()}
 
         known = set(self.views or ())
         views = tuple(v for v in model_views if v in known or v in frames)

@@ -1,9 +1,14 @@
-"""The ROUTER loop: every request in, exactly one reply out.
+"""The ROUTER loop: every request in, exactly one reply out, each connection's in arrival order.
 
-One thread owns the ROUTER socket. It decodes and validates each message, answers `info`,
-`ping`, `reset` and `close` itself (also while inference runs), applies each predict to its
-session (tactile baselines, step counter) in arrival order, and queues it for the inference
-worker, whose replies come back over an inproc PAIR socket and are forwarded here.
+One thread owns the ROUTER socket and does nothing there that a peer can make slow. It receives
+each message (frame by frame, within bounds), numbers it among its connection's requests, and
+either answers it itself (a small message, such as `ping`, `info`, `reset` or `close`, of a
+connection with nothing being read) or hands it to the request readers (`server.readers`), which
+decode, validate and preprocess it on their own threads, one message of a connection at a time.
+Predicts are applied to their session (tactile baselines, step counter) in arrival order and
+queued for the inference worker (`server.batching`). Replies come back from the readers (an outbox)
+and the worker (an inproc PAIR socket), and the socket thread releases each connection's replies
+in the order its requests arrived, whoever made them.
 
 Envelopes: `[identity, b"", body...]` (REQ, or a DEALER sending an empty delimiter) and
 `[identity, body...]` (plain DEALER); the reply goes back in the envelope the request came in.
@@ -11,9 +16,10 @@ The body is one msgpack frame, or a msgpack header plus one frame per array (the
 mode, `client.codec.pack_frames`); the reply uses the request's mode. Frames are received without
 copying, so the arrays of a multipart request are views of the received ZeroMQ frames.
 
-Oversize messages: a body above `max_message_bytes` is answered `too_large`. ZeroMQ's own
-MAXMSGSIZE is set to twice that as a backstop against memory exhaustion; a message above it is
-dropped by ZeroMQ and the peer disconnected, without a reply (nothing can be sent then).
+Bounds (docs/security.md): a body above `max_message_bytes` is answered `too_large`, and ZeroMQ's
+MAXMSGSIZE (twice that) drops larger frames; a connection may have `max_pending_per_connection`
+requests being read and as many predicts queued, and the bytes held are bounded; past a bound the
+message is refused `overloaded` at once, saying which bound, and nobody else's requests are.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -53,13 +60,17 @@ from client.protocol import (
 )
 from server.batching import Batcher, Job
 from server.cli import ServerConfig
-from server.policy import Policy
+from server.policy import Frames, Policy
+from server.readers import Message, RequestReaders
 from server.sessions import SessionStore
 
 log = logging.getLogger(__name__)
 
 REPLY_ADDRESS = "inproc://n0-replies"
+WAKE_ADDRESS = "inproc://n0-readers"
 POLL_MS = 50
+INLINE_BYTES = 4096  # a message this small (a control command) is read on the socket thread itself
+RCVHWM = 64
 
 
 class ServerStats:
@@ -67,6 +78,7 @@ class ServerStats:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
+        self._order: dict[bytes, _Order] = {}  # connections with replies outstanding (socket thread only)
         self.started = time.monotonic()
         self._reset_window()
         self.total_requests = 0
@@ -119,6 +131,26 @@ def _bytes(frame: Any) -> bytes:
     return frame.bytes if isinstance(frame, zmq.Frame) else frame
 
 
+def _peek_id(body: list[Any]) -> Any:
+    """The request id of a message refused unread, where a small single-frame message gives it
+    cheaply (None otherwise)."""
+    if len(body) != 1 or len(body[0]) > INLINE_BYTES:
+        return None
+    try:
+        return request_id_of(decode_message(body))
+    except ProtocolError:
+        return None
+
+
+@dataclass
+class _Order:
+    """One connection's requests numbered as they arrive and its replies released in that order."""
+
+    next_in: int = 0
+    next_out: int = 0
+    held: dict[int, tuple[list[Any], Callable[[], None] | None]] = field(default_factory=dict)
+
+
 def identity_session(identity: bytes) -> str:
     """The session a request without `session` belongs to: its connection's routing identity."""
     return IMPLICIT_SESSION_PREFIX + identity.hex()
@@ -148,6 +180,10 @@ class Server:
         self.router = self.ctx.socket(zmq.ROUTER)
         self.router.setsockopt(zmq.LINGER, 1000)
         self.router.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes + (1 << 16))
+        # libzmq queues at most this many messages per connection before it stops reading that
+        # connection's socket (TCP back-pressure): what a peer can make the server hold before
+        # the application sees it (docs/security.md).
+        self.router.setsockopt(zmq.RCVHWM, RCVHWM)
         if before_bind is not None:
             before_bind(self.router)
         self.router.bind(config.bind)
@@ -157,9 +193,22 @@ class Server:
         self.replies.bind(REPLY_ADDRESS + f"-{id(self)}")
         self.batcher = Batcher(policy.infer, self.ctx, REPLY_ADDRESS + f"-{id(self)}",
                                max_batch=config.max_batch, batch_wait_s=config.batch_wait_ms / 1000.0,
-                               max_queue=config.max_queue, on_batch=self.stats.record_batch,
+                               max_queue=config.max_queue, max_bytes=config.max_queue_bytes,
+                               on_batch=self.stats.record_batch,
                                on_reply=self.stats.record_reply, on_result=on_result,
                                action_convention=policy.deploy.action_convention)
+        self._keep_frames = on_result is not None  # the Rerun hook logs the cameras as received
+        self.wake = self.ctx.socket(zmq.PULL)
+        self.wake.setsockopt(zmq.LINGER, 0)
+        self.wake.bind(WAKE_ADDRESS + f"-{id(self)}")
+        self.readers = RequestReaders(self._handle, self.ctx, WAKE_ADDRESS + f"-{id(self)}",
+                                      threads=config.readers,
+                                      max_per_connection=config.max_pending_per_connection,
+                                      max_bytes=config.max_queue_bytes)
+        # Sessions, the noise stream and the queue decisions are shared by the socket thread and the
+        # readers: one lock around everything after a request is decoded (decoding runs outside it).
+        self._lock = threading.Lock()
+        self._order: dict[bytes, _Order] = {}  # connections with replies outstanding (socket thread only)
 
     def stop(self) -> None:
         """Ask `serve()` to finish (safe from a signal handler or another thread)."""
@@ -168,9 +217,11 @@ class Server:
     def serve(self) -> None:
         """Serve until `stop()`; then answer what is in flight, close the sockets and return."""
         self.batcher.start()
+        self.readers.start()
         poller = zmq.Poller()
         poller.register(self.router, zmq.POLLIN)
         poller.register(self.replies, zmq.POLLIN)
+        poller.register(self.wake, zmq.POLLIN)
         log.info("serving %s on %s (max batch %d, batch wait %.1f ms)", self.policy.name, self.address,
                  self.config.max_batch, self.config.batch_wait_ms)
         next_summary = time.monotonic() + self.config.log_interval_s
@@ -178,7 +229,7 @@ class Server:
         try:
             while not self._stop.is_set():
                 events = dict(poller.poll(POLL_MS))
-                if self.replies in events:
+                if self.replies in events or self.wake in events:
                     self._forward_replies()
                 if self.router in events:
                     for _ in range(64):  # bounded, so worker replies are forwarded promptly
@@ -187,7 +238,7 @@ class Server:
                         except zmq.Again:
                             break
                         if frames is not None:
-                            self._handle(frames)
+                            self._route(frames)
                 now = time.monotonic()
                 if now >= next_expiry:
                     for name in self.sessions.expire():
@@ -205,6 +256,10 @@ class Server:
     # ---- shutdown ------------------------------------------------------------------------------
     def _shutdown(self) -> None:
         log.info("shutting down: finishing the running batch, refusing %d queued", self.batcher.queued())
+        for message in self.readers.stop():
+            self._deliver(message.envelope[0], message.seq, [*message.envelope, *encode_body(error_reply(
+                NOT_READY, "the server is shutting down; request not read"), wire_of(message.body))], None)
+        self._forward_replies()
         stopper = threading.Thread(target=self.batcher.stop, name="batcher-stop")
         stopper.start()
         # Keep forwarding worker replies (and refusing new requests) until the worker has gone.
@@ -220,7 +275,9 @@ class Server:
             except zmq.Again:
                 pass
         stopper.join()
+        self._forward_replies()
         self.replies.close()
+        self.wake.close()
         self.router.close()
         log.info("stopped")
 
@@ -249,18 +306,100 @@ class Server:
         self.stats.record_reply("?", 0.0, TOO_LARGE)
         return None
 
+    # ---- replies, in each connection's arrival order ----------------------------------------
     def _forward_replies(self) -> None:
+        """Deliver what the readers and the inference worker answered."""
+        while True:
+            try:
+                self.wake.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+        for peer, seq, frames, after in self.readers.drain_outbox():
+            self._deliver(peer, seq, frames, after)
         while True:
             try:
                 frames = self.replies.recv_multipart(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 return
+            self._deliver(_bytes(frames[1]), int.from_bytes(_bytes(frames[0]), "little"), frames[1:], None)
+
+    def _deliver(self, peer: bytes, seq: int, frames: list[Any], after: Callable[[], None] | None) -> None:
+        """Send the reply to a connection's `seq`-th request once every earlier one has been sent
+        (they come from the socket thread, the readers and the inference worker, in any order);
+        `after` runs as it leaves. Held replies are bounded by the requests a connection may have
+        in flight."""
+        order = self._order.get(peer)
+        if order is None or seq != order.next_out:
+            if order is None:  # cannot happen: every numbered request has its connection's order
+                log.error("a reply for an unknown connection was dropped")
+                return
+            order.held[seq] = (frames, after)
+            return
+        while True:
+            if after is not None:
+                try:
+                    after()
+                except Exception:  # a hook's failure is logged; the reply still goes
+                    log.exception("a reply's hook failed")
             self.router.send_multipart(frames, copy=False)
+            order.next_out += 1
+            if order.next_out in order.held:
+                frames, after = order.held.pop(order.next_out)
+                continue
+            break
+        if order.next_out == order.next_in:  # nothing outstanding: forget the connection
+            del self._order[peer]
+
+    def _number(self, peer: bytes) -> int:
+        order = self._order.get(peer)
+        if order is None:
+            order = self._order[peer] = _Order()
+        seq = order.next_in
+        order.next_in += 1
+        return seq
+
+    def _refuse_now(self, envelope: list[bytes], body: list[Any], code: str, message: str) -> None:
+        """A refusal of a message that was not taken in (no place in its connection's order): it
+        leaves at once, ahead of replies still owed to that connection (docs/protocol.md)."""
+        reply = error_reply(code, message, request_id=_peek_id(body))
+        self.router.send_multipart([*envelope, *encode_body(reply, wire_of(body))], copy=False)
+        self.stats.record_reply("?", 0.0, code)
+
+    def _route(self, frames: list[zmq.Frame]) -> None:
+        """A small message of a connection with nothing being read is handled here; any other goes
+        to the readers (in its connection's order), or is refused at once when they hold too much
+        of that connection's (`overloaded`)."""
+        envelope, body = split_envelope(frames)
+        peer = envelope[0]
+        message = Message(envelope, body, time.perf_counter(), sum(len(f) for f in body))
+        order = self._order.get(peer)
+        outstanding = order.next_in - order.next_out if order is not None else 0
+        limit = 2 * self.config.max_pending_per_connection  # being read + queued for inference
+        if outstanding >= limit:
+            self._refuse_now(envelope, body, OVERLOADED, f"this connection has {outstanding} replies not "
+                             f"yet sent (limit {limit}); read them before sending more")
+            return
+        message.seq = self._number(peer)
+        if message.nbytes <= INLINE_BYTES and self.readers.in_flight(peer) == 0:
+            self._handle(message, self._deliver_now)
+            return
+        refusal = self.readers.admit(message)
+        if refusal is not None:  # its number is used by the refusal, in order
+            self._deliver(peer, message.seq, [*envelope, *encode_body(
+                error_reply(OVERLOADED, refusal, request_id=_peek_id(body)), wire_of(body))], None)
+            self.stats.record_reply("?", 0.0, OVERLOADED)
+
+    def _deliver_now(self, peer: bytes, seq: int, frames: list[Any],
+                     after: Callable[[], None] | None) -> None:
+        """A reply made on the socket thread: the replies already made by others are delivered first."""
+        self._forward_replies()
+        self._deliver(peer, seq, frames, after)
 
     # ---- one request ---------------------------------------------------------------------------
-    def _handle(self, frames: list[zmq.Frame]) -> None:
-        received = time.perf_counter()
-        envelope, body = split_envelope(frames)
+    def _handle(self, message: Message, send: Callable[..., None]) -> None:
+        """Decode, check and answer one message (socket thread or a reader);
+        `send(peer, seq, frames, after)` hands a reply over for delivery."""
+        envelope, body, received = message.envelope, message.body, message.received
         wire = wire_of(body)
         msg: Any = None
         cmd = "?"
@@ -270,13 +409,13 @@ class Server:
                 raise bad_request("expected a message after the envelope, got no frames")
             msg = decode_message(body, self.limits)
             request = parse_request(msg, self.policy.spec, self.limits)
-            decode_ms = (time.perf_counter() - received) * 1000.0
             cmd = request.cmd
             session = request.session or identity_session(envelope[0])
-            if cmd != "predict" and self.batcher.pending_for_peer(envelope[0]) >= self.config.max_queue:
-                raise ProtocolError(OVERLOADED, f"this connection has {self.config.max_queue} requests "
-                                    "waiting for their replies; read them before sending more")
-            reply = self._dispatch(request, envelope, received, decode_ms, wire)
+            # The costly half of preprocessing touches no session: outside the lock.
+            frames = self.policy.frames(request) if isinstance(request, PredictRequest) else None
+            decode_ms = (time.perf_counter() - received) * 1000.0
+            with self._lock:
+                reply = self._dispatch(request, message, decode_ms, wire, frames)
         except ProtocolError as exc:
             reply = exc.reply(request_id_of(msg))
         except Exception as exc:  # a bug must cost one reply, not the server
@@ -284,27 +423,24 @@ class Server:
             reply = error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request_id_of(msg))
         if reply is None:  # queued for the inference worker, which replies
             return
-        code = reply.get("code") if reply.get("status") == "error" else None
-        # A closed session's hook (its Rerun recording ends) runs after the session's last predict
-        # was answered, where its reply leaves.
+        # A closed session's hook (its Rerun recording ends) runs as the reply leaves: after the
+        # replies, and so the records, of the predicts before it.
         after = (lambda: self._on_close(session)) if cmd == "close" and reply.get("closed") else None
-        if self.batcher.pending(session, envelope[0]) and code != OVERLOADED:
-            # Behind this session's or this connection's queued predicts: the reply waits its turn,
-            # so a connection's replies leave in the order its requests arrived.
-            self.batcher.submit(Job(envelope=envelope, session=session or f"\x00reply-{id(reply)}",
-                                    received=received, cmd=cmd, reply=reply, wire=wire, after=after))
-            return
-        if after is not None:
-            after()
-        self._forward_replies()  # worker replies already handed over go first
-        self.router.send_multipart([*envelope, *encode_body(reply, wire)], copy=False)
+        code = reply.get("code") if reply.get("status") == "error" else None
+        send(envelope[0], message.seq, [*envelope, *encode_body(reply, wire)], after)
         self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
         if code is not None and code != BAD_REQUEST:
             log.info("%s -> %s: %s", cmd, code, reply.get("message"))
 
-    def _dispatch(self, request: Request, envelope: list[bytes], received: float,
-                  decode_ms: float, wire: str) -> dict[str, Any] | None:
-        name = request.session or identity_session(envelope[0])
+    def _dispatch(self, request: Request, message: Message, decode_ms: float, wire: str,
+                  frames: Frames | None) -> dict[str, Any] | None:
+        peer = message.envelope[0]
+        name = request.session or identity_session(peer)
+        waiting = self.batcher.pending_for_peer(peer)
+        if request.cmd == "predict" and waiting >= self.config.max_pending_per_connection:
+            raise ProtocolError(OVERLOADED, f"this connection has {waiting} predicts waiting for their "
+                                f"replies (limit {self.config.max_pending_per_connection}); read them before "
+                                "sending more")
         if request.cmd == "info":
             return ok_reply(request.id, **self.info())
         if request.cmd == "ping":
@@ -314,16 +450,17 @@ class Server:
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
             return ok_reply(request.id, session=name)
-        if request.cmd == "close":  # `_handle` runs on_close once the session's last reply has gone
+        if request.cmd == "close":  # on_close runs as the reply leaves
             return ok_reply(request.id, session=name, closed=self.sessions.close(name))
-        assert isinstance(request, PredictRequest)
-        return self._predict(request, name, envelope, received, decode_ms, wire)
+        assert isinstance(request, PredictRequest) and frames is not None
+        return self._predict(request, name, message, decode_ms, wire, frames)
 
-    def _predict(self, request: PredictRequest, name: str, envelope: list[bytes], received: float,
-                 decode_ms: float, wire: str) -> None:
-        if not self.batcher.has_room():
-            raise ProtocolError(OVERLOADED, f"{self.batcher.queued()} predicts are queued (limit "
-                                f"{self.config.max_queue}); retry later")
+    def _predict(self, request: PredictRequest, name: str, message: Message, decode_ms: float, wire: str,
+                 frames: Frames) -> None:
+        nbytes = frames.nbytes + (sum(a.nbytes for a in request.images.values()) if self._keep_frames else 0)
+        full = self.batcher.why_full(nbytes, message.envelope[0])
+        if full is not None:
+            raise ProtocolError(OVERLOADED, full)
         created = name not in self.sessions
         session = self.sessions.open(name)
         implicit = not session.was_reset
@@ -335,15 +472,17 @@ class Server:
         try:
             if request.probe is None and self.config.probe is not None:
                 request.probe = self.config.probe
-            observation = self.policy.prepare(request, session, noise)
+            observation = self.policy.prepare(request, session, noise, frames)
         except ProtocolError:  # a refused request changes no session
             if created:
                 self.sessions.close(name)
             elif implicit:
                 session.was_reset = False
             raise
-        job = Job(envelope=envelope, session=name, received=received, request=request,
-                  observation=observation, step=session.step,
+        if not self._keep_frames:  # the raw frames are done with: the queue holds the model's inputs
+            request.images, request.tactile = {}, {}
+        job = Job(envelope=message.envelope, session=name, received=message.received, request=request,
+                  observation=observation, seq=message.seq, nbytes=nbytes, step=session.step,
                   captured=list(observation.tactile.captured) if observation.tactile else [],
                   implicit_reset=implicit, decode_ms=decode_ms, wire=wire,
                   preprocess_ms=(time.perf_counter() - started) * 1000.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 import struct
+import time
 
 import cv2
 import msgpack
@@ -26,6 +27,7 @@ from client.codec import (
     packb,
     unpack_body,
     unpack_frames,
+    unpack_message,
     unpackb,
 )
 
@@ -327,3 +329,69 @@ def test_decoding_work_is_bounded_before_it_starts():
     empty_scans = b"\xff\xda\x00\x08\x01\x01\x00\x00\x3f\x00" * 20_000
     with pytest.raises(DecodeError, match=r"JPEG has 200\d\d scans, at most 64"):
         decode_image(jpeg[:-2] + empty_scans + jpeg[-2:], "img")
+
+
+# ---------------------------------------------------------------------------------------------
+# Costs bounded while a message is read
+
+
+def _max_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def test_millions_of_nils_are_refused_while_read_not_built():
+    """57 MiB of nils in lists of the maximum length once cost +1 GB and 26 s before any check."""
+    lists = b"".join(b"\xdd" + struct.pack(">I", 1 << 22) + b"\xc0" * (1 << 22) for _ in range(14))
+    body = b"\x81\xa6images\xdd" + struct.pack(">I", 14) + lists
+    before = _max_rss_mb()
+    started = time.perf_counter()
+    with pytest.raises(DecodeError, match=r"more than 2097152 items"):
+        unpack_message([body])
+    assert time.perf_counter() - started < 5.0
+    assert _max_rss_mb() - before < 150  # the message itself is 57 MiB of bytes
+
+
+def test_an_unknown_top_level_field_is_refused_before_its_value_is_read():
+    refused = []
+
+    def only_cmd(key: str) -> None:
+        if key != "cmd":
+            refused.append(key)
+            raise DecodeError(f"unexpected field {key!r}", key)
+
+    big = {"cmd": "ping", "junk": [[None] * 1000] * 5000}  # 5 M items: past the C-unpack bound
+    for body in (packb(big), packb({"cmd": "ping", "junk": [None] * 10})):
+        with pytest.raises(DecodeError, match="unexpected field 'junk'") as err:
+            unpack_message([body], top_level=only_cmd)
+        assert err.value.field == "junk"
+    assert refused == ["junk", "junk"]
+    assert unpack_message([packb({"cmd": "ping"})], top_level=only_cmd) == {"cmd": "ping"}
+
+
+@pytest.mark.parametrize("limit", [1 << 22, 64])  # the C unpacker's path, and the item-by-item one
+def test_both_read_paths_give_the_same_message(limit):
+    rng = np.random.default_rng(0)
+    msg = {"cmd": "predict", "images": {"base_0_rgb": rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)},
+           "state": [0.5, -1.0, 2], "nested": {"a": [{"b": b"\x00\x01"}, None, True, "text"]},
+           "scalar": np.float32(1.5)}
+    got = unpack_message([packb(msg)], Limits(max_items=limit))
+    np.testing.assert_array_equal(got["images"]["base_0_rgb"], msg["images"]["base_0_rgb"])
+    assert got["state"] == [0.5, -1.0, 2] and got["nested"] == {"a": [{"b": b"\x00\x01"}, None, True, "text"]}
+    assert got["scalar"] == 1.5
+    framed = unpack_message(pack_frames(msg), Limits(max_items=limit))
+    np.testing.assert_array_equal(framed["images"]["base_0_rgb"], msg["images"]["base_0_rgb"])
+
+
+def test_the_item_by_item_path_bounds_depth_items_and_keys():
+    small = Limits(max_items=16, max_depth=4)
+    with pytest.raises(DecodeError, match="nesting deeper than 4") as err:
+        unpack_message([packb({"k": {"k": {"k": {"k": {"k": 1}}}}} | {"pad": "x" * 20})], small)
+    assert err.value.field == "k.k.k.k"
+    with pytest.raises(DecodeError, match="more than 16 items"):
+        unpack_message([packb({"list": list(range(20))})], small)
+    with pytest.raises(DecodeError, match="map key: expected a string"):
+        unpack_message([msgpack.packb({(1, 2): "x" * 40})], small)
+    with pytest.raises(DecodeError, match="ends early"):
+        unpack_message([packb({"list": list(range(10)), "pad": "x" * 20})[:-5]], small)

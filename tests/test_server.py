@@ -653,36 +653,3 @@ def test_batcher_takes_each_sessions_oldest_job_only():
     finally:
         batcher.stop()
         sink.close()
-
-
-def test_batcher_answers_one_connection_in_arrival_order():
-    """Jobs of several sessions from one connection: a later session's job never runs (or is
-    answered) before an earlier job of the same connection that had to wait."""
-    ctx = zmq.Context.instance()
-    address = f"inproc://test-batcher-peer-{id(ctx)}"
-    sink = ctx.socket(zmq.PAIR)
-    sink.bind(address)
-    gate = threading.Event()
-
-    def infer(observations):
-        gate.wait(10)
-        return [_Outcome() for _ in observations]
-
-    batcher = Batcher(infer, ctx, address, max_batch=3, batch_wait_s=0.05)
-    batcher.start()
-    try:
-        for i, session in enumerate(["a", "a", "b", "c"]):
-            obs = _Obs()
-            batcher.submit(Job(envelope=[b"one-connection"], session=session, received=time.perf_counter(),
-                               request=PredictRequest(cmd="predict", id=i), observation=obs))
-        batcher.submit(Job(envelope=[b"one-connection"], session="d", received=time.perf_counter(),
-                           cmd="ping", reply={"status": "ok", "id": 4}))
-        gate.set()
-        ids = []
-        for _ in range(5):
-            assert sink.poll(10_000)
-            ids.append(unpackb(sink.recv_multipart()[-1])["id"])
-        assert ids == [0, 1, 2, 3, 4]
-    finally:
-        batcher.stop()
-        sink.close()
