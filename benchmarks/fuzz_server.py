@@ -118,16 +118,20 @@ def rerun_attacks() -> None:
         def threads() -> int:
             return len(list(Path(f"/proc/{pid}/task").iterdir()))
 
-        for i in range(20):  # warm-up: the logger's first streams
-            sock.send(packb({**predict, "session": f"warm{i}"}))
-            sock.send(packb({"cmd": "close", "session": f"warm{i}"}))
-        receive(sock, 40)
+        def open_and_close(prefix: str, count: int) -> None:
+            for start in range(0, count, 8):  # 8 at a time: within the per-connection limits
+                names_ = [f"{prefix}{i}" for i in range(start, min(count, start + 8))]
+                for name in names_:
+                    sock.send(packb({**predict, "session": name}))
+                    sock.send(packb({"cmd": "close", "session": name}))
+                replies = receive(sock, 2 * len(names_), timeout_s=300)
+                if any(r["status"] != "ok" for r in replies):
+                    raise SystemExit(f"FAIL: {[r for r in replies if r['status'] != 'ok'][:2]}")
+
+        open_and_close("warm", 20)  # warm-up: the logger's first streams
         time.sleep(1.0)
         t0, m0 = threads(), rss_mb(pid)
-        for i in range(200):
-            sock.send(packb({**predict, "session": f"s{i}"}))
-            sock.send(packb({"cmd": "close", "session": f"s{i}"}))
-        receive(sock, 400, timeout_s=300)
+        open_and_close("s", 200)
         time.sleep(2.0)
         t1, m1 = threads(), rss_mb(pid)
         for episode in range(3):  # closes pipelined behind predicts

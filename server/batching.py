@@ -16,9 +16,12 @@ which bound a refused predict met.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -60,6 +63,7 @@ class Job:
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
     wire: str = "msgpack"  # the request's wire mode, which the reply uses
+    arrival: int = 0  # the batcher's arrival number
 
     @property
     def rows(self) -> int:
@@ -96,7 +100,13 @@ class Batcher:
         self._on_reply = on_reply or (lambda cmd, ms, code: None)
         self._on_result = on_result
         self.action_convention = action_convention  # applied to reference-format replies
-        self._queue: list[Job] = []
+        # The queue: each session's jobs in arrival order, and a heap of the sessions' first jobs by
+        # arrival, so taking a batch costs O(log n) a job, whatever is queued.
+        self._by_session: dict[str, deque[Job]] = {}
+        self._heads: list[tuple[int, str]] = []  # (arrival number of a session's first job, session)
+        self._head_rows = 0  # rows of the sessions' first jobs: what the next batch could hold
+        self._count = 0
+        self._arrivals = itertools.count()
         self._pending_by_peer: dict[bytes, int] = {}
         self._cond = threading.Condition()
         self._stopping = False
@@ -114,10 +124,9 @@ class Batcher:
     def _why_full(self, nbytes: int, peer: bytes | None) -> str | None:
         if self._stopping:
             return "the server is shutting down"
-        if len(self._queue) >= self.max_queue:
-            peers = len({job.peer for job in self._queue})
-            return (f"the inference queue is full: {len(self._queue)} predicts of {peers} connection(s) "
-                    f"(limit {self.max_queue}); retry later")
+        if self._count >= self.max_queue:
+            return (f"the inference queue is full: {self._count} predicts of {len(self._pending_by_peer)} "
+                    f"connection(s) (limit {self.max_queue}); retry later")
         if self._bytes and self._bytes + nbytes > self.max_bytes:
             return (f"the inference queue holds {self._bytes >> 20} MiB of inputs (limit "
                     f"{self.max_bytes >> 20} MiB); retry later")
@@ -134,7 +143,7 @@ class Batcher:
 
     def queued(self) -> int:
         with self._cond:
-            return len(self._queue)
+            return self._count
 
     def submit(self, job: Job) -> None:
         with self._cond:
@@ -142,7 +151,15 @@ class Batcher:
             if full is not None:
                 raise ProtocolError(NOT_READY if self._stopping else OVERLOADED, full)
             job.enqueued = time.perf_counter()
-            self._queue.append(job)
+            job.arrival = next(self._arrivals)
+            jobs = self._by_session.get(job.session)
+            if jobs is None:
+                self._by_session[job.session] = deque([job])
+                heapq.heappush(self._heads, (job.arrival, job.session))
+                self._head_rows += job.rows
+            else:
+                jobs.append(job)
+            self._count += 1
             self._pending_by_peer[job.peer] = self._pending_by_peer.get(job.peer, 0) + 1
             self._bytes += job.nbytes
             self._bytes_by_peer[job.peer] = self._bytes_by_peer.get(job.peer, 0) + job.nbytes
@@ -172,7 +189,9 @@ class Batcher:
                     break
                 self._process(sock, batch)
             with self._cond:
-                left, self._queue = self._queue, []
+                left = sorted((job for jobs in self._by_session.values() for job in jobs),
+                              key=lambda job: job.arrival)
+                self._by_session, self._heads, self._head_rows, self._count = {}, [], 0, 0
             for job in left:
                 self._send(sock, job, error_reply(NOT_READY, "the server is shutting down; request not run",
                                                   request_id=_request_id(job)), NOT_READY)
@@ -181,34 +200,45 @@ class Batcher:
 
     def _next_batch(self) -> list[Job] | None:
         with self._cond:
-            while not self._queue and not self._stopping:
+            while not self._count and not self._stopping:
                 self._cond.wait()
             if self._stopping:
                 return None
-            deadline = self._queue[0].enqueued + self.batch_wait_s
-            while True:
-                batch = self._select()
+            oldest = self._by_session[self._heads[0][1]][0]  # every session's first job is its oldest
+            deadline = oldest.enqueued + self.batch_wait_s
+            while self._head_rows < self.max_batch and not self._stopping:
                 remaining = deadline - time.perf_counter()
-                if sum(j.rows for j in batch) >= self.max_batch or remaining <= 0 or self._stopping:
+                if remaining <= 0:
                     break
                 self._cond.wait(remaining)
-            chosen = {id(j) for j in batch}
-            self._queue = [j for j in self._queue if id(j) not in chosen]
-            return batch
+            return self._take_batch()
 
-    def _select(self) -> list[Job]:
-        """Each session's oldest job, oldest first, within max_batch rows (always at least one): a
+    def _take_batch(self) -> list[Job]:
+        """Sessions' first jobs, oldest first, within max_batch rows (always at least one): a
         session's later job waits for a later batch, so each session's requests run in order."""
         batch: list[Job] = []
-        seen: set[str] = set()  # sessions met so far: only the first job of each may be taken
         rows = 0
-        for job in self._queue:
-            if job.session not in seen and (not batch or rows + job.rows <= self.max_batch):
-                batch.append(job)
-                rows += job.rows
-                if rows >= self.max_batch:
-                    break
-            seen.add(job.session)
+        skipped: list[tuple[int, str]] = []  # heads too wide for the rows left (a probe's two)
+        following: list[tuple[int, str]] = []  # the next job of a session taken: for a later batch
+        while self._heads and rows < self.max_batch and len(skipped) < self.max_batch:
+            head = heapq.heappop(self._heads)
+            jobs = self._by_session[head[1]]
+            job = jobs[0]
+            if batch and rows + job.rows > self.max_batch:
+                skipped.append(head)
+                continue
+            jobs.popleft()
+            self._head_rows -= job.rows
+            self._count -= 1
+            batch.append(job)
+            rows += job.rows
+            if jobs:
+                following.append((jobs[0].arrival, head[1]))
+                self._head_rows += jobs[0].rows
+            else:
+                del self._by_session[head[1]]
+        for head in (*skipped, *following):
+            heapq.heappush(self._heads, head)
         return batch
 
     def _process(self, sock: zmq.Socket, batch: list[Job]) -> None:

@@ -653,3 +653,28 @@ def test_batcher_takes_each_sessions_oldest_job_only():
     finally:
         batcher.stop()
         sink.close()
+
+
+def test_batches_keep_session_order_rows_and_one_job_per_session():
+    """The queue taken apart batch by batch (no worker thread): every job once, each session's in
+    order, at most max_batch rows (a probe's two included) and one job of a session per batch."""
+    rng = np.random.default_rng(4)
+    batcher = Batcher(lambda observations: [], zmq.Context.instance(), "inproc://unused", max_batch=5,
+                      max_queue=10_000)
+    sessions = [f"s{i}" for i in range(40)]
+    submitted = []
+    for i in range(3000):
+        session = sessions[int(rng.integers(0, len(sessions)))]
+        job = Job(envelope=[session.encode()], session=session, received=0.0,
+                  request=PredictRequest(cmd="predict", id=i), observation=_Obs(rows=int(rng.integers(1, 3))))
+        batcher.submit(job)
+        submitted.append(job)
+    taken: list[Job] = []
+    while batcher.queued():
+        batch = batcher._take_batch()
+        assert batch and sum(j.rows for j in batch) <= 5 and len({j.session for j in batch}) == len(batch)
+        taken.extend(batch)
+    assert sorted(j.request.id for j in taken) == list(range(3000))
+    for session in sessions:
+        ids = [j.request.id for j in taken if j.session == session]
+        assert ids == sorted(ids)
