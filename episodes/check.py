@@ -31,6 +31,7 @@ import numpy as np
 from client.cli import HelpFormatter
 from episodes.check_video import check_video_file
 from episodes.dataset import DatasetError, LeRobotDataset, find_nested_dataset_roots, load_jsonl
+from episodes.labels import LABELS_PARQUET, check_labels
 from episodes.layout import INFO_PATH, MAX_GOP, STATS_PATH
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_relative
 
@@ -64,6 +65,8 @@ SYMPTOMS = {
     "loss starts anomalously high.",
     "stats_not_relative": "Training proceeds and the loss looks healthy, but the model learns at the wrong "
     "action scale (statistics must be computed under the chunk-relative action transform).",
+    "labels_invalid": "Advantage-conditioned training (ALTER) reads labels that do not describe this "
+    "dataset's frames: frames go untagged or tagged from another episode.",
 }
 
 
@@ -182,6 +185,9 @@ class _Checker:
         if self.decode_videos:
             self._check_videos(episodes)
         self._check_stats(episodes)
+        lengths = {index: int(dataset.episode_meta(index)["length"]) for index in dataset.episodes}
+        for problem in check_labels(self.root, lengths):
+            self.add("labels_invalid", problem, file=self.root / LABELS_PARQUET)
         return self.violations
 
     def _check_root(self) -> bool:
