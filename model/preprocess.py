@@ -29,6 +29,7 @@ TINY_VOCAB_SIZE = 1024
 # ALTER (paper Sec. "Advantage-conditioned offline policy learning"): "The tag is appended to the
 # existing task prompt"; at deployment it is always the positive tag. We join it with ", ".
 ADVANTAGE_TAG = "Advantage: positive"
+ADVANTAGE_NEGATIVE_TAG = "Advantage: negative"  # training only: the lower-ranked samples
 ADVANTAGE_SEPARATOR = ", "
 STATE_BINS = 256
 QUANTILE_EPS = 1e-6  # openpi's epsilon in the quantile normalization
@@ -230,18 +231,23 @@ class PromptTokenizer:
         ids = [self.processor.piece_to_id(f"\u2581{b}") for b in range(STATE_BINS)]
         return None if self.processor.unk_id() in ids else ids
 
-    def prompt_text(self, prompt: str, state: np.ndarray | None, advantage: bool = False) -> str:
-        """The text that is tokenized (pi0.5 format with state, pi0 format without)."""
+    def prompt_text(self, prompt: str, state: np.ndarray | None, advantage: bool | str = False) -> str:
+        """The text that is tokenized (pi0.5 format with state, pi0 format without). `advantage`:
+        True or "positive" appends the positive tag, "negative" the negative one, False none."""
         text = clean_prompt(prompt)
         if advantage:
-            text = f"{text}{ADVANTAGE_SEPARATOR}{ADVANTAGE_TAG}"
+            tag = ADVANTAGE_NEGATIVE_TAG if advantage == "negative" else ADVANTAGE_TAG
+            if advantage not in (True, "positive", "negative"):
+                raise ValueError(f"advantage: expected True, 'positive', 'negative' or False, got "
+                                 f"{advantage!r}")
+            text = f"{text}{ADVANTAGE_SEPARATOR}{tag}"
         if state is None:
             return text
         bins = " ".join(map(str, discretize_state(np.asarray(state))))
         return f"Task: {text}, State: {bins};\nAction: "
 
     def encode(self, prompt: str, state: np.ndarray | None, max_len: int,
-               advantage: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               advantage: bool | str = False) -> tuple[np.ndarray, np.ndarray]:
         """-> tokens int64 (max_len,), mask bool (max_len,): BOS + prompt tokens, then 0-padding.
 
         `state` is already normalized to [-1, 1] (1-D); None gives openpi's pi0 format (the
@@ -369,12 +375,14 @@ class Preprocessor:
         """uint8 HxWx3 -> (3, S, S) float32 in [-1, 1], S = the tactile encoder's image size."""
         return image_to_model(check_image(frame, field), self.cfg.tactile.encoder.image_size)
 
-    def tokens(self, prompt: str, state: np.ndarray, robot: str | None) -> tuple[np.ndarray, np.ndarray]:
+    def tokens(self, prompt: str, state: np.ndarray, robot: str | None,
+               advantage: bool | str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Prompt + raw state -> (tokens int64 (L,), mask bool (L,)), L = cfg.max_token_len.
 
         The state's dims are normalized with the robot's stats and tokenized as they come (openpi
         tokenizes before padding the state to the 32-d container), so send the dims the model was
-        trained with.
+        trained with. `advantage`: the tag to append (None: the checkpoint's deployment rule, the
+        positive tag when it was trained advantage-conditioned).
         """
         if not isinstance(prompt, str):
             raise ValueError(f"prompt: expected a string, got {type(prompt).__name__}")
@@ -382,7 +390,7 @@ class Preprocessor:
         stats = self.stats(robot)
         normalized = stats["state"].normalize(state) if stats is not None else state
         return self.tokenizer.encode(prompt, normalized, self.cfg.max_token_len,
-                                     advantage=self.deploy.advantage_tag)
+                                     advantage=self.deploy.advantage_tag if advantage is None else advantage)
 
     def unnormalize_actions(self, actions: np.ndarray, robot: str | None) -> np.ndarray:
         """(H, action_dim) normalized model output -> chunk-relative raw units, float32."""

@@ -454,3 +454,71 @@ def test_a_grafted_pathway_with_a_gate_starts_muted(tmp_path):
     assert torch.count_nonzero(model.latent_tokens(z)) == 0
     trained = build_for_stage(tmp_path / "base", "3", seed=3)  # Stage 3 trains the gate
     assert trained.z_gate.item() == 0.0 and trained.z_gate.requires_grad
+
+
+# ------------------------------------------------------------------------------ ALTER
+def _label_every_frame(root, positive_every=3):
+    """A label sidecar: every third frame positive (progress and stages of no consequence here)."""
+    from episodes.labels import write_labels
+
+    ds = open_dataset(root)
+    rows = {k: [] for k in ("episode_index", "frame_index", "advantage", "progress", "local_change", "stage")}
+    for e in ds.episodes:
+        n = ds.episode(e).length
+        rows["episode_index"].append(np.full(n, e, np.int64))
+        rows["frame_index"].append(np.arange(n, dtype=np.int64))
+        rows["advantage"].append(np.arange(n) % positive_every == 0)
+        rows["progress"].append(np.linspace(0, 1, n, dtype=np.float32))
+        rows["local_change"].append(np.zeros(n, np.float32))
+        rows["stage"].append(np.zeros(n, np.int16))
+    write_labels(root, {k: np.concatenate(v) for k, v in rows.items()}, {"stages": ["all"], "rho": 0.3})
+
+
+def test_advantage_tags_follow_the_labels_and_are_left_off_at_the_dropout_rate(env, tmp_path):
+    import shutil
+
+    root = tmp_path / "labelled"
+    shutil.copytree(env.root, root)
+    _label_every_frame(root)
+    data = TrainingData(open_dataset(root), env.pre, ROBOT, advantage=True, advantage_dropout=0.3)
+    torch.manual_seed(0)
+    seen = {"positive": 0, "negative": 0, None: 0}
+    for i in range(len(data)):
+        for _ in range(10):
+            text = env.pre.tokenizer.decode(*_tokens(data[i]))
+            tag = next((t for t in ("positive", "negative") if f"Advantage: {t}" in text), None)
+            seen[tag] += 1
+            _, t = data.index[i]
+            if tag is not None:
+                assert (tag == "positive") == (t % 3 == 0), (i, text)
+    total = sum(seen.values())
+    assert seen[None] / total == pytest.approx(0.3, abs=0.03)
+    share = np.mean([t % 3 == 0 for _, t in data.index])
+    assert seen["positive"] / total == pytest.approx(0.7 * share, abs=0.03)
+    with pytest.raises(ValueError, match="advantage_dropout"):
+        TrainingData(open_dataset(root), env.pre, ROBOT, advantage=True, advantage_dropout=1.0, decode=False)
+    from episodes.dataset import DatasetError
+
+    with pytest.raises(DatasetError, match=r"n0_advantage\.parquet; label the dataset first"):
+        TrainingData(env.ds, env.pre, ROBOT, advantage=True, decode=False)
+
+
+def _tokens(sample):
+    return sample["tokens"], sample["token_mask"]
+
+
+def test_an_advantage_trained_checkpoint_asks_for_the_positive_tag_when_served(env, tmp_path):
+    import shutil
+
+    root = tmp_path / "labelled"
+    shutil.copytree(env.root, root)
+    _label_every_frame(root)
+    init, out = tmp_path / "init", tmp_path / "alter"
+    n0.save(build_model(env.cfg, seed=4), init)
+    main(["--data", str(root), "--out", str(out), "--stage", "3", "--init", str(init), "--steps", "2",
+          "--batch-size", "4", "--warmup", "1", "--advantage"])
+    assert json.loads((out / "config.json").read_text())["advantage_tag"] is True
+    m = n0.load(out)
+    pre = Preprocessor.from_checkpoint(out, m.config, m.deploy)
+    tokens, mask = pre.tokens("pick up the cup", np.zeros(10, np.float32), None)
+    assert ", Advantage: positive, State: " in pre.tokenizer.decode(tokens, mask)

@@ -22,6 +22,7 @@ RECON_MODES = ("magnitude", "signed")
 # What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
 # (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
 TARGETS = ("executed", "recorded")
+ADVANTAGE_DROPOUT = 0.3  # ALTER: the share of samples trained without their advantage tag
 
 
 def _convention(text: str) -> str:
@@ -97,6 +98,12 @@ class TrainConfig:
     target: str = option("executed", "action target: the actions executed after each frame, or the chunk "
                          "recorded on it (action.chunk; only frames carrying one are trained on)",
                          choices=TARGETS)
+    advantage: bool = option(False, "ALTER: advantage-conditioned training from each dataset's labels "
+                             "(meta/n0_advantage.parquet, from n0-alter label): every sample's prompt ends "
+                             "with 'Advantage: positive' or 'Advantage: negative'; the checkpoint then asks "
+                             "n0-serve for the positive tag at deployment")
+    advantage_dropout: float = option(ADVANTAGE_DROPOUT, "with --advantage, the probability that a sample "
+                                      "is trained without its tag (the plain prompt)", type=float)
 
 
 STATS_OPTIONS = ("data", "out", "init", "convention", "robot", "holdout", "max_stats_frames", "target")

@@ -39,7 +39,7 @@ from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
 from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
-from training.cli import RECON_MODES, TARGETS
+from training.cli import ADVANTAGE_DROPOUT, RECON_MODES, TARGETS
 
 
 # ------------------------------------------------------------------------------ frame cache
@@ -280,7 +280,8 @@ class TrainingData(torch.utils.data.Dataset):
                  convention: str = DEFAULT_CONVENTION, episodes: Sequence[int] | None = None,
                  tactile: bool = True, future: bool = False, future_offset: int | None = None,
                  recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
-                 progress: bool = False, chunk_weight: int = 1, target: str = "executed"):
+                 progress: bool = False, chunk_weight: int = 1, target: str = "executed",
+                 advantage: bool = False, advantage_dropout: float = ADVANTAGE_DROPOUT):
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
         self.pre = pre
         self.cfg = pre.cfg
@@ -328,6 +329,14 @@ class TrainingData(torch.utils.data.Dataset):
         if chunk_weight > 1:
             self.index += [(k, int(t)) for k, ep in enumerate(self.episodes)
                            for t in ep.planned] * (chunk_weight - 1)
+        # ALTER: each sample's prompt ends with its advantage tag (meta/n0_advantage.parquet), left off
+        # with probability `advantage_dropout` so the policy also sees the plain prompt.
+        if not 0.0 <= advantage_dropout < 1.0:
+            raise ValueError(f"advantage_dropout: expected a probability in [0, 1), got {advantage_dropout}")
+        self.advantage_dropout = advantage_dropout
+        self.advantage: dict[tuple[int, int], bool] | None = None
+        if advantage:
+            self.advantage = _advantage_labels(self.ds)
         if decode:
             self.prepare(progress)
 
@@ -383,7 +392,10 @@ class TrainingData(torch.utils.data.Dataset):
             images[c] = self.pre.camera(self.cache.get(ep.index, cam, s)[t])
             image_masks[c] = True
         state = ep.state[t]
-        tokens, token_mask = self.pre.tokens(ep.tasks[t], state, self.robot)
+        tag: bool | str = False  # no tag: a plain supervised sample
+        if self.advantage is not None and float(torch.rand(())) >= self.advantage_dropout:
+            tag = "positive" if self.advantage[(ep.index, t)] else "negative"
+        tokens, token_mask = self.pre.tokens(ep.tasks[t], state, self.robot, advantage=tag)
         if ep.chunks is not None:
             chunk, is_pad = ep.chunks[t], np.zeros(self.horizon, bool)
         else:
@@ -406,6 +418,18 @@ class TrainingData(torch.utils.data.Dataset):
                 sample["recon_target"] = contact_change_field(future, mask, cfg.tactile.recon_field,
                                                               self.recon_mode)
         return sample
+
+
+def _advantage_labels(ds: LeRobotDataset) -> dict[tuple[int, int], bool]:
+    """Every frame's advantage label, from the dataset's label sidecar (checked against it)."""
+    from episodes.labels import LABELS_PARQUET, check_labels, read_labels
+
+    if not (ds.root / LABELS_PARQUET).is_file():
+        raise DatasetError(f"{ds.root}: no {LABELS_PARQUET}; label the dataset first (n0-alter label)")
+    problems = check_labels(ds.root, {i: int(ds.episode_meta(i)["length"]) for i in ds.episodes})
+    if problems:
+        raise DatasetError(f"{ds.root}: {problems[0]}")
+    return read_labels(ds.root)[0]
 
 
 def split_episodes(episodes: Sequence[int], holdout: float) -> tuple[list[int], list[int]]:

@@ -319,7 +319,8 @@ class _Corpus:
         return TrainingData(self.datasets[i], self.pre, self.robot, convention=self.convention,
                             episodes=(held_eps or train_eps) if held else train_eps, tactile=cfg.tactile,
                             future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
-                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target)
+                            cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target,
+                            advantage=cfg.advantage and not held, advantage_dropout=cfg.advantage_dropout)
 
 
 def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
@@ -332,8 +333,10 @@ def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
     stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
                                episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
                                seed=cfg.seed, target=cfg.target)
+    # Trained advantage-conditioned, the checkpoint asks for the positive tag at deployment.
     model.deploy = DeployConfig(
-        action_convention=convention, advantage_tag=model.deploy.advantage_tag, default_robot=robot,
+        action_convention=convention, advantage_tag=model.deploy.advantage_tag or cfg.advantage,
+        default_robot=robot,
         robots={robot: {"dataset": "+".join(ds.root.name for ds in datasets), "fps": datasets[0].fps,
                         "dims": stats["actions"].dim, "horizon": model.config.action_horizon}})
     tokenizer = _tokenizer_for(model)
