@@ -20,6 +20,7 @@ is kept with outcome "aborted" and the error in its notes: failures are data too
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from client.runtime import EpisodeResult, Subscriber, Tick
+from episodes.layout import EPISODE_CATEGORIES
 
 
 class DeploymentRecording(Subscriber):
@@ -36,16 +38,22 @@ class DeploymentRecording(Subscriber):
     policy: the `PlatformClient` the runtime drives (its platform, prompt and the served model's
         description lay out the dataset).
     outcome_of: the outcome of an episode that ended normally ("success", "failure" or "aborted").
+    category: the corpus category written in every episode's notes (ALTER: "autonomous" rollouts,
+        "hil" where a person corrects, "demonstration" for teleoperation).
     """
 
     def __init__(self, root: Path | str, policy: Any,
-                 outcome_of: Callable[[EpisodeResult], str] = lambda result: "success") -> None:
+                 outcome_of: Callable[[EpisodeResult], str] = lambda result: "success",
+                 category: str = "autonomous") -> None:
         if not policy.prompt:
             raise ValueError("policy.prompt: the PlatformClient needs a prompt; it is each episode's task "
                              "in the dataset")
+        if category not in EPISODE_CATEGORIES:
+            raise ValueError(f"category: expected one of {EPISODE_CATEGORIES}, got {category!r}")
         self.root = Path(root)
         self.policy = policy
         self.outcome_of = outcome_of
+        self.category = category
         self.recorder: Any = None
         self.episodes: list[int] = []  # indices of the episodes recorded through this object
 
@@ -73,7 +81,8 @@ class DeploymentRecording(Subscriber):
                                 cameras=obs.images, tactile=obs.tactile, chunk=chunk)
 
     def on_episode_end(self, result: EpisodeResult) -> None:
-        self.episodes.append(self.recorder.end_episode(self.outcome_of(result)))
+        notes = json.dumps({"category": self.category, "ticks": result.ticks})
+        self.episodes.append(self.recorder.end_episode(self.outcome_of(result), notes=notes))
 
     def on_episode_error(self, error: BaseException) -> None:
         if self.recorder is None or not self.recorder.recording:
@@ -81,7 +90,8 @@ class DeploymentRecording(Subscriber):
         if self.recorder.episode_length == 0:  # stopped before its first frame: nothing to keep
             self.recorder.discard_episode()
             return
-        self.episodes.append(self.recorder.end_episode("aborted", notes=f"{type(error).__name__}: {error}"))
+        notes = json.dumps({"category": self.category, "error": f"{type(error).__name__}: {error}"})
+        self.episodes.append(self.recorder.end_episode("aborted", notes=notes))
 
     def close(self) -> None:
         if self.recorder is not None:

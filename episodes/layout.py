@@ -38,8 +38,23 @@ CHUNK_KEY = "action.chunk"  # (H, action_dim) chunk received on the frame
 CHUNK_VALID_KEY = "action.chunk_valid"  # whether the frame has one
 INTERVENTION_KEY = "intervention"
 OUTCOMES = ("success", "failure", "aborted")
+# ALTER's deployment corpus: what an episode is, recorded in its notes ({"category": ...}).
+EPISODE_CATEGORIES = ("demonstration", "autonomous", "hil", "recovery")
 
 MAX_GOP = 30  # keyframe spacing at most: random access decodes from the last keyframe
+
+def category_from_notes(notes: str | None) -> str | None:
+    """An episode's corpus category from its notes (a JSON object with "category"), if it has one."""
+    import json
+
+    if not notes or not notes.lstrip().startswith("{"):
+        return None
+    try:
+        value = json.loads(notes).get("category")
+    except (ValueError, AttributeError):
+        return None
+    return value if value in EPISODE_CATEGORIES else None
+
 
 class DatasetError(ValueError):
     """A dataset on disk is missing something or does not match what its metadata declares."""

@@ -15,6 +15,13 @@ episode's hidden parameters (stiffness, diameter, peak force) as notes.
 
 records DAgger-style relabelled episodes instead: the policy served from ``CKPT`` (or a running
 server's address) drives each scene, the expert labels every frame.
+
+ALTER's deployment corpus, three mutually exclusive categories (in each episode's notes):
+
+    n0-make-task-data corpus/demos --episodes 100                            # demonstration
+    n0-make-task-data corpus/rollouts --episodes 100 --seed 3000 --policy CKPT   # autonomous
+    n0-make-task-data corpus/hil --episodes 60 --seed 4000 --policy CKPT --hil   # hil
+    n0-make-task-data corpus/recovery --episodes 40 --seed 5000 --recovery mixed  # recovery (HIL)
 """
 
 from __future__ import annotations
@@ -70,7 +77,8 @@ def open_recorder(root: Path | str, config: GraspConfig):
 
 def record_episode(recorder, seed: int, config: GraspConfig | None = None,
                    prompt: str = DEFAULT_PROMPT, chunks: str = "every-frame",
-                   policy: ServedPolicy | None = None, expert_chunks: float = 0.0) -> dict[str, Any]:
+                   policy: ServedPolicy | None = None, expert_chunks: float = 0.0,
+                   hil: bool = False) -> dict[str, Any]:
     """Run the scripted expert on seed ``seed`` and record every tick; returns the episode's outcome.
 
     ``chunks`` says which frames carry an ``action.chunk``: ``"plans"``, the frames where the expert
@@ -82,6 +90,13 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
     chunk per request (full-chunk execution), except that with probability ``expert_chunks`` a
     chunk boundary's expert plan runs in its place. The recorded actions are what ran; the labels,
     on every frame, are the expert's.
+
+    ``hil`` (with ``policy``): human-in-the-loop rollouts. At a chunk boundary where the policy is in
+    trouble (``needs_help``: pads squeezing near the crush force, the ball slipping or dropped, the
+    gripper closed on nothing) the scripted expert takes over for ``TAKEOVER_CHUNKS`` chunks, as a
+    human corrector would, and those frames are recorded with ``intervention`` set.
+
+    The episode's category (``demonstration``, ``autonomous``, ``hil``) is in its notes.
     """
     if chunks not in CHUNK_LABELS:
         raise ValueError(f"chunks: expected one of {CHUNK_LABELS}, got {chunks!r}")
@@ -89,31 +104,56 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
         raise ValueError("chunks: a policy-driven episode is labelled on every frame ('every-frame')")
     if not 0.0 <= expert_chunks <= 1.0:
         raise ValueError(f"expert_chunks: expected a probability in [0, 1], got {expert_chunks}")
+    if hil and policy is None:
+        raise ValueError("hil: a human-in-the-loop rollout needs a policy to correct")
     env = GraspTask(seed, config)
     if policy is not None and policy.horizon != env.config.chunk_horizon:
         raise ValueError(f"policy: serves chunks of {policy.horizon} steps; the task's expert plans "
                          f"{env.config.chunk_horizon}")
-    driver = _Driver(env, policy, expert_chunks, seed)
+    driver = _Driver(env, policy, expert_chunks, seed, hil)
     labels = _Labels(recorder, env, prompt, chunks)
     Runtime(env, ChunkAgent(driver, env.config.chunk_horizon), [labels]).run_episode()
     outcome = env.outcome()
     outcome["driver"] = "expert" if policy is None else "policy"
+    outcome["category"] = "demonstration" if policy is None else "hil" if hil else "autonomous"
     if policy is not None:
         outcome["policy_chunks"] = driver.policy_chunks
+    if hil:
+        outcome["corrections"] = driver.corrections
     outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
                                                     notes=json.dumps(outcome, sort_keys=True))
     return outcome
 
 
-class _Driver:
-    """Who plays each chunk: the expert, or (relabelling) the served policy, with the expert's plan
-    in its place at a boundary with probability ``expert_chunks``."""
+TAKEOVER_CHUNKS = 2  # chunks a corrector plays once it takes over
 
-    def __init__(self, env: GraspTask, policy: ServedPolicy | None, expert_chunks: float, seed: int) -> None:
-        self.env, self.policy, self.expert_chunks = env, policy, expert_chunks
+
+def needs_help(env: GraspTask) -> str | None:
+    """Why a corrector would take over now (None: the policy is doing fine). Read from the
+    simulator's state, as a person watching the cell would see it."""
+    cfg = env.config
+    if env.holding and env.force > 0.8 * cfg.crush_force:
+        return "squeezing near the crush force"
+    if env.ever_slipped and not env.holding:
+        return "the ball slipped or dropped"
+    if env.gap < 2 * env.radius and not env.holding and env.gripper_command > 0.1:
+        return "the gripper closed on nothing"  # narrower than the ball, and not holding it
+    return None
+
+
+class _Driver:
+    """Who plays each chunk: the expert, or the served policy, with the expert's plan in its place
+    at a boundary with probability ``expert_chunks``, or (``hil``) for ``TAKEOVER_CHUNKS`` chunks
+    once the policy needs help."""
+
+    def __init__(self, env: GraspTask, policy: ServedPolicy | None, expert_chunks: float, seed: int,
+                 hil: bool = False) -> None:
+        self.env, self.policy, self.expert_chunks, self.hil = env, policy, expert_chunks, hil
         self.expert = ScriptedExpert(seed, env.config)
         self.mixing = np.random.default_rng([seed, 0xDA66E2])
         self.policy_chunks = 0
+        self.corrections: list[dict[str, Any]] = []  # when and why the expert took over
+        self._takeover_left = 0
 
     def reset(self) -> None:
         if self.policy is not None:
@@ -124,6 +164,14 @@ class _Driver:
             # Asked at every boundary, even when the expert's plan runs: the session then sees the
             # episode as served (its tactile baseline is the first frame).
             chunk = self.policy.plan(observation)
+            if self.hil:
+                why = needs_help(self.env) if self._takeover_left == 0 else None
+                if why is not None:
+                    self._takeover_left = TAKEOVER_CHUNKS
+                    self.corrections.append({"tick": self.env.tick, "why": why})
+                if self._takeover_left:
+                    self._takeover_left -= 1
+                    return Chunk(self.expert.plan(self.env), source="correction")
             if not self.mixing.random() < self.expert_chunks:
                 self.policy_chunks += 1
                 return chunk
@@ -145,26 +193,100 @@ class _Labels(Subscriber):
 
     def on_tick(self, tick: Tick) -> None:
         obs = tick.observation
-        if tick.new_chunk and tick.chunk.source == "expert":
+        if tick.new_chunk and tick.chunk.source in ("expert", "correction", "recovery"):
             label = tick.chunk.steps  # the plan that runs
         else:
             label = self.labeller.plan(self.env) if self.chunks == "every-frame" else None
         chunk = (None if label is None else
                  to_relative(label, obs["state"], CHUNK_CONVENTION, num_arms=1).astype("float32"))
         self.recorder.add_frame(state=obs["state"], action=tick.action, cameras=obs["images"],
-                                tactile=obs["tactile"], chunk=chunk)
+                                tactile=obs["tactile"], chunk=chunk,
+                                intervention=tick.chunk.source in ("correction", "recovery"))
 
     def on_episode_error(self, error: BaseException) -> None:
         self.recorder.discard_episode()
 
 
+RECOVERY_ERRORS = ("missed", "dropped")
+
+
+class _FromHere:
+    """The environment as it is now: an episode that starts from its current state (reset does not
+    reset it)."""
+
+    def __init__(self, env: GraspTask) -> None:
+        self.env = env
+
+    def reset(self) -> dict[str, Any]:
+        return self.env.observation()
+
+    def step(self, action: np.ndarray) -> dict[str, Any]:
+        return self.env.step(action)
+
+    @property
+    def done(self) -> bool:
+        return self.env.done
+
+
+class _Recovery:
+    """The corrector's chunks of a staged-recovery episode."""
+
+    def __init__(self, env: GraspTask, expert: ScriptedExpert) -> None:
+        self.env, self.expert = env, expert
+
+    def reset(self) -> None:
+        pass
+
+    def plan(self, observation: dict[str, Any]) -> Chunk:
+        return Chunk(self.expert.plan(self.env), source="recovery")
+
+
+def record_recovery_episode(recorder, seed: int, config: GraspConfig | None = None,
+                            prompt: str = DEFAULT_PROMPT, error: str = "missed") -> dict[str, Any]:
+    """A staged-recovery episode: a faulty run of the expert (``missed``: it sees the ball 7 cm off
+    and closes beside it; ``dropped``: it squeezes to 0.3 N, and the ball slips out at lift) leads
+    the scene to an error state, unrecorded; the recording starts there, and the correct expert
+    recovers, every frame a correction (``intervention`` set). Its category is ``recovery``."""
+    if error not in RECOVERY_ERRORS:
+        raise ValueError(f"error: expected one of {RECOVERY_ERRORS}, got {error!r}")
+    env = GraspTask(seed, config)
+    env.reset()
+    faulty = ScriptedExpert(seed, env.config)
+    if error == "missed":
+        faulty.perception_xy = faulty.perception_xy + np.array([0.0, 0.07])
+    else:
+        faulty.target_force = 0.3
+    why = None
+    while not env.done and why is None:
+        for action in faulty.plan(env):
+            env.step(action)
+            why = needs_help(env)
+            if env.done or why is not None:  # the error state: the recording starts here
+                break
+    if why is None:
+        raise RuntimeError(f"seed {seed}: the faulty run ({error}) never reached an error state")
+    start_tick = env.tick
+    labels = _Labels(recorder, env, prompt, "every-frame")
+    corrector = ScriptedExpert(seed, env.config)
+    Runtime(_FromHere(env), ChunkAgent(_Recovery(env, corrector), env.config.chunk_horizon),
+            [labels]).run_episode()
+    outcome = env.outcome()
+    outcome.update(driver="expert", category="recovery", error=error, error_state=why, error_tick=start_tick,
+                   ticks=env.tick - start_tick)
+    outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
+                                                    notes=json.dumps(outcome, sort_keys=True))
+    return outcome
+
+
 def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | None = None,
                   prompt: str = DEFAULT_PROMPT, progress: bool | None = None,
                   chunks: str = "every-frame", policy: ServedPolicy | None = None,
-                  expert_chunks: float = 0.0) -> dict[str, Any]:
-    """Record one episode per seed (the expert's, or with ``policy`` the policy's, relabelled) into a
-    new dataset at ``root``; returns a summary. ``progress``: a bar on stderr (None: on a terminal
-    only)."""
+                  expert_chunks: float = 0.0, hil: bool = False,
+                  recovery: str | None = None) -> dict[str, Any]:
+    """Record one episode per seed (the expert's, or with ``policy`` the policy's, relabelled; with
+    ``hil`` corrected where it needs help; with ``recovery`` (an error kind, or ``mixed``: the kinds
+    in turn) staged-recovery episodes) into a new dataset at ``root``; returns a summary.
+    ``progress``: a bar on stderr (None: on a terminal only)."""
     from client.cli import progress as bar
 
     root = Path(root)
@@ -175,14 +297,20 @@ def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | 
     outcomes = []
     with open_recorder(root, config) as recorder:
         episodes = bar(seeds, root.name, progress, unit="ep")
-        for seed in episodes:
-            outcomes.append(record_episode(recorder, seed, config, prompt, chunks, policy, expert_chunks))
+        for i, seed in enumerate(episodes):
+            if recovery is not None:
+                kind = RECOVERY_ERRORS[i % len(RECOVERY_ERRORS)] if recovery == "mixed" else recovery
+                outcomes.append(record_recovery_episode(recorder, seed, config, prompt, kind))
+            else:
+                outcomes.append(record_episode(recorder, seed, config, prompt, chunks, policy, expert_chunks,
+                                               hil))
             if hasattr(episodes, "set_postfix"):
                 episodes.set_postfix(success=f"{sum(o['success'] for o in outcomes)}/{len(outcomes)}")
     successes = sum(o["success"] for o in outcomes)
     return {
         "root": str(root),
         "driver": "expert" if policy is None else "policy",
+        "categories": sorted({o["category"] for o in outcomes}),
         "policy": None if policy is None else policy.spec.model,
         "expert_chunks": expert_chunks if policy is not None else None,
         "seeds": [int(s) for s in seeds],
@@ -238,6 +366,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--expert-chunks", type=float, default=0.0, metavar="P",
                         help="with --policy: the probability that a chunk boundary runs the expert's "
                              "plan instead of the policy's (default 0)")
+    parser.add_argument("--hil", action="store_true",
+                        help="with --policy: human-in-the-loop rollouts, the expert taking over for "
+                             f"{TAKEOVER_CHUNKS} chunks where the policy needs help (intervention set)")
+    parser.add_argument("--recovery", choices=(*RECOVERY_ERRORS, "mixed"), default=None,
+                        help="staged-recovery episodes: recorded from an error state (a missed grasp, a "
+                             "dropped ball; mixed: in turn) while the expert recovers")
     shown = parser.add_mutually_exclusive_group()
     shown.add_argument("--progress", dest="progress", action="store_const", const=True, default=None,
                        help="a progress bar per split on stderr even when it is not a terminal "
@@ -247,6 +381,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.policy is None and args.expert_chunks:
         parser.error("--expert-chunks: only with --policy")
+    if args.hil and args.policy is None:
+        parser.error("--hil: only with --policy (the policy whose rollouts are corrected)")
+    if args.recovery is not None and args.policy is not None:
+        parser.error("--recovery: the expert records recovery episodes; no --policy")
     if not 0.0 <= args.expert_chunks <= 1.0:
         parser.error(f"--expert-chunks: expected a probability in [0, 1], got {args.expert_chunks}")
     if args.policy is not None and args.chunks != "every-frame":
@@ -291,7 +429,8 @@ def record_splits(args: argparse.Namespace, splits: dict[str, list[int]],
         policy = None if args.policy is None else stack.enter_context(served_policy(args.policy, args.prompt))
         for name, seeds in splits.items():
             result = write_dataset(args.out / name, seeds, config, args.prompt, progress=args.progress,
-                                   chunks=args.chunks, policy=policy, expert_chunks=args.expert_chunks)
+                                   chunks=args.chunks, policy=policy, expert_chunks=args.expert_chunks,
+                                   hil=args.hil, recovery=args.recovery)
             summary["splits"][name] = result
             print(f"{name}: {result['episodes']} episodes, {result['frames']} frames, {result['driver']} "
                   f"success {result['successes']}/{result['episodes']} ({result['success_rate']:.0%}), "

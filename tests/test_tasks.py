@@ -357,3 +357,47 @@ def test_relabelled_episodes_run_the_policy_and_carry_the_experts_labels(tiny_se
         pass
     with pytest.raises(SystemExit):
         make_task_data([str(tmp_path / "cli"), "--episodes", "1", "--expert-chunks", "0.5"])
+
+
+def test_hil_rollouts_mark_the_correctors_frames(tiny_server, tmp_path, monkeypatch):
+    import tasks.make_dataset as make
+
+    config = replace(CONFIG, episode_ticks=200)
+    # The random-weight policy needs help whenever; here, deterministically, at the second boundary.
+    monkeypatch.setattr(make, "needs_help", lambda env: "the test says so" if env.tick == 50 else None)
+    with served_policy(tiny_server.address) as policy:
+        summary = write_dataset(tmp_path / "hil", [3], config, policy=policy, hil=True)
+        with pytest.raises(ValueError, match="needs a policy"):
+            write_dataset(tmp_path / "bad", [3], config, hil=True)
+    assert summary["categories"] == ["hil"]
+    ds = open_dataset(tmp_path / "hil")
+    notes = json.loads(ds.episode_meta(0)["notes"])
+    assert notes["category"] == "hil" and notes["corrections"] == [{"tick": 50, "why": "the test says so"}]
+    intervention = np.asarray(ds.episode(0).column("intervention"), bool).reshape(-1)
+    np.testing.assert_array_equal(np.flatnonzero(intervention), np.arange(50, 50 + make.TAKEOVER_CHUNKS * 50))
+    assert notes["policy_chunks"] == 4 - make.TAKEOVER_CHUNKS
+
+
+def test_recovery_episodes_start_at_an_error_state_and_are_corrections_throughout(tmp_path):
+    from episodes.check import check_dataset
+    from episodes.layout import category_from_notes
+    from training.stages import EpisodeSignals, event_pairs
+
+    summary = write_dataset(tmp_path / "recovery", [0, 1], recovery="mixed", progress=False)
+    assert summary["categories"] == ["recovery"] and summary["episodes"] == 2
+    ds = open_dataset(tmp_path / "recovery")
+    kinds = []
+    for i in ds.episodes:
+        meta = ds.episode_meta(i)
+        notes = json.loads(meta["notes"])
+        kinds.append(notes["error"])
+        assert category_from_notes(meta["notes"]) == "recovery"
+        assert notes["error_tick"] > 0 and meta["length"] == CONFIG.episode_ticks - notes["error_tick"]
+        signals = EpisodeSignals.from_episode(ds.episode(i))
+        assert signals.intervention.all()
+        (pair,) = [p for p in event_pairs(signals) if p.kind == "correction"]
+        assert pair.a > pair.b and pair.y == 1
+    assert kinds == ["missed", "dropped"]
+    assert check_dataset(tmp_path / "recovery") == []  # the recording starts contact-free and still
+    with pytest.raises(ValueError, match="error: expected one of"):
+        write_dataset(tmp_path / "bad", [0], recovery="sideways")

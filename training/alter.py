@@ -29,20 +29,7 @@ from typing import Any
 import numpy as np
 
 from client.cli import HelpFormatter, fail, progress
-
-RECOVERY_NOTE = (
-    "recovery"  # an episode whose notes JSON says {"category": "recovery"} starts from an error state
-)
-
-
-def _episode_category(ds: Any, index: int) -> str | None:
-    notes = ds.episode_meta(index).get("notes") or ""
-    try:
-        value = json.loads(notes).get("category") if notes.strip().startswith("{") else None
-    except (ValueError, AttributeError):
-        return None
-    return value if isinstance(value, str) else None
-
+from episodes.layout import category_from_notes
 
 # ---------------------------------------------------------------------------------------------
 # annotate
@@ -213,7 +200,7 @@ def label_command(args: argparse.Namespace) -> int:
                 return score_pairs(model, obs, d, index, np.asarray(a), np.asarray(b))
 
             offset = 0.0
-            if _episode_category(ds, index) == RECOVERY_NOTE and references:
+            if category_from_notes(ds.episode_meta(index).get("notes")) == "recovery" and references:
                 starts = [
                     float(_cross_score(model, obs, (d, index), ref))
                     for ref in references[:RECOVERY_REFERENCES]
