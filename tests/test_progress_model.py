@@ -138,7 +138,25 @@ def test_the_alter_commands_run_end_to_end_on_grasp_demonstrations(tmp_path):
     labels, meta = read_labels(demos)
     assert len(labels) == 2 * 170 and meta["rho"] == 0.3 and meta["stages"] == annotations["template"]
     assert not [v for v in check_dataset(demos) if v.code == "labels_invalid"]
+    # The chi0-style baseline: equal stage shares, no event pairs, and its labels' stages alike.
+    chi0 = tmp_path / "chi0"
+    assert main(["train-progress", "--annotations", str(ann), "--events", str(demos), "--init",
+                 "model/assets/grasp-tiny", "--out", str(chi0), "--steps", "2", "--batch-size", "4",
+                 "--targets", "chi0", "--no-progress"]) == 0
+    info = json.loads((chi0 / "progress.json").read_text())
+    assert info["targets"] == "chi0" and info["event_pairs"] == 0
+    assert main(["label", str(demos), "--progress-model", str(chi0), "--annotations", str(ann),
+                 "--no-progress"]) == 0
+    assert read_labels(demos)[1]["weights"] == pytest.approx([1 / 6] * 6)
     png = tmp_path / "progress.png"
     assert main(["plot", str(demos), "--episodes", "0,1", "--progress-model", str(pm), "--annotations",
                  str(ann), "--out", str(png), "--rerun", f"save:{tmp_path / 'rrd'}", "--no-progress"]) == 0
     assert png.stat().st_size > 1000 and list((tmp_path / "rrd").glob("*.rrd"))
+
+
+def test_the_chi0_baseline_gives_every_stage_an_equal_share():
+    from training.alter import stage_weights_for
+
+    annotations = {"weights": [0.1, 0.2, 0.7]}
+    assert stage_weights_for(annotations, "alter").tolist() == [0.1, 0.2, 0.7]
+    assert stage_weights_for(annotations, "chi0") == pytest.approx([1 / 3] * 3)

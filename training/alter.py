@@ -90,13 +90,23 @@ def _load_annotations(path: str | Path) -> dict[str, Any]:
 # train-progress
 
 
-def _pairs_sources(annotations: dict[str, Any], event_roots: Sequence[str]) -> tuple[list, list, list]:
+def stage_weights_for(annotations: dict[str, Any], targets: str) -> np.ndarray:
+    """The stage weights progress targets use: ALTER's duration-calibrated ones, or (the χ0-style
+    stage-advantage baseline) every stage an equal share."""
+    weights = np.asarray(annotations["weights"], np.float64)
+    if targets == "chi0":
+        return np.full(weights.size, 1.0 / weights.size)
+    return weights
+
+
+def _pairs_sources(annotations: dict[str, Any], event_roots: Sequence[str], targets: str = "alter"
+                   ) -> tuple[list, list, list]:
     """(datasets, demonstration pairs' sources (dataset, episode, φ), events (dataset, episode, a, b, y))."""
     from episodes.dataset import open_dataset
     from training.stages import EpisodeSignals, StageInterval, event_pairs
     from training.stages import progress as stage_progress
 
-    weights = np.asarray(annotations["weights"])
+    weights = stage_weights_for(annotations, targets)
     datasets, demos, events = [], [], []
     for root, episodes in annotations["datasets"].items():
         ds = open_dataset(root)
@@ -106,7 +116,7 @@ def _pairs_sources(annotations: dict[str, Any], event_roots: Sequence[str]) -> t
             demos.append(
                 (len(datasets) - 1, int(index), stage_progress(ivs, weights, ds.episode(int(index)).length))
             )
-    for root in event_roots:
+    for root in event_roots if targets == "alter" else ():  # the χ0-style baseline has no events
         ds = open_dataset(root)
         datasets.append(ds)
         for index in ds.episodes:
@@ -121,7 +131,7 @@ def train_progress_command(args: argparse.Namespace) -> int:
     from training.progress import Observations, PairwiseProgress, save_progress_model, train_progress_model
 
     annotations = _load_annotations(args.annotations)
-    datasets, demos, events = _pairs_sources(annotations, args.events or [])
+    datasets, demos, events = _pairs_sources(annotations, args.events or [], args.targets)
     policy = n0.load(args.init)
     pre = Preprocessor.from_checkpoint(policy.checkpoint_dir, policy.config, policy.deploy)
     model = PairwiseProgress.from_policy(policy)
@@ -145,6 +155,7 @@ def train_progress_command(args: argparse.Namespace) -> int:
         "init": str(args.init),
         "annotations": str(args.annotations),
         "events": list(args.events or []),
+        "targets": args.targets,
         "steps": args.steps,
         "batch_size": args.batch_size,
         "lr": args.lr,
@@ -179,7 +190,8 @@ def label_command(args: argparse.Namespace) -> int:
     from training.progress import Observations, load_progress_model, score_pairs
 
     annotations = _load_annotations(args.annotations)
-    weights = np.asarray(annotations["weights"])
+    info = json.loads((Path(args.progress_model) / "progress.json").read_text())
+    weights = stage_weights_for(annotations, info.get("targets", "alter"))
     names = annotations["template"]
     model = load_progress_model(args.progress_model)
     cfg = model.backbone.config
@@ -356,6 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=16)
     t.add_argument("--lr", type=float, default=1e-4)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--targets", choices=("alter", "chi0"), default="alter",
+                   help="progress targets: ALTER's (duration-calibrated stages and event pairs) or the "
+                        "chi0-style stage-advantage baseline's (every stage an equal share, elapsed time "
+                        "within it, no events); label uses the same stage spans")
     lab = sub.add_parser(
         "label", help="write advantage labels beside datasets", formatter_class=HelpFormatter
     )
