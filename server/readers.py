@@ -47,10 +47,12 @@ class RequestReaders:
 
     def __init__(self, handle: Callable[[Message, Callable[..., None]], None], ctx: zmq.Context,
                  wake_address: str, threads: int = 2, max_per_connection: int = 16,
-                 max_bytes: int = 1 << 30) -> None:
+                 max_bytes: int = 1 << 30,
+                 on_failure: Callable[[Message, Callable[..., None]], None] | None = None) -> None:
         if threads < 1:
             raise ValueError("threads must be at least 1")
         self._handle = handle
+        self._on_failure = on_failure  # answers a message whose handler failed (its reply is owed)
         self._ctx = ctx
         self._wake_address = wake_address
         self.max_per_connection = max_per_connection
@@ -148,6 +150,8 @@ class RequestReaders:
                     self._handle(message, send)
                 except Exception:  # the handler answers its own errors; this is a bug, kept to one message
                     log.exception("a request reader failed")
+                    if self._on_failure is not None:
+                        self._on_failure(message, send)
                 with self._cond:
                     left = self._in_flight[peer] - 1
                     self._bytes[peer] -= message.nbytes

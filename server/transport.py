@@ -204,7 +204,7 @@ class Server:
         self.readers = RequestReaders(self._handle, self.ctx, WAKE_ADDRESS + f"-{id(self)}",
                                       threads=config.readers,
                                       max_per_connection=config.max_pending_per_connection,
-                                      max_bytes=config.max_queue_bytes)
+                                      max_bytes=config.max_queue_bytes, on_failure=self._answer_failure)
         # Sessions, the noise stream and the queue decisions are shared by the socket thread and the
         # readers: one lock around everything after a request is decoded (decoding runs outside it).
         self._lock = threading.Lock()
@@ -329,10 +329,12 @@ class Server:
         `after` runs as it leaves. Held replies are bounded by the requests a connection may have
         in flight."""
         order = self._order.get(peer)
-        if order is None or seq != order.next_out:
-            if order is None:  # cannot happen: every numbered request has its connection's order
-                log.error("a reply for an unknown connection was dropped")
-                return
+        if order is None or seq < order.next_out or seq in order.held:
+            # Cannot happen: every numbered request is answered once, while its connection's order
+            # is kept. A second answer is a bug, and is dropped rather than sent out of order.
+            log.error("a second reply to one request was dropped (seq %d)", seq)
+            return
+        if seq != order.next_out:
             order.held[seq] = (frames, after)
             return
         while True:
@@ -431,6 +433,13 @@ class Server:
         self.stats.record_reply(cmd, (time.perf_counter() - received) * 1000.0, code)
         if code is not None and code != BAD_REQUEST:
             log.info("%s -> %s: %s", cmd, code, reply.get("message"))
+
+    def _answer_failure(self, message: Message, send: Callable[..., None]) -> None:
+        """A reader's handler failed before replying: the reply its connection is owed, so the
+        connection's later replies are not held behind it."""
+        reply = error_reply(INTERNAL, "the request could not be handled (a server bug; see its log)")
+        frames = [*message.envelope, *encode_body(reply, wire_of(message.body))]
+        send(message.envelope[0], message.seq, frames, None)
 
     def _dispatch(self, request: Request, message: Message, decode_ms: float, wire: str,
                   frames: Frames | None) -> dict[str, Any] | None:

@@ -678,3 +678,50 @@ def test_batches_keep_session_order_rows_and_one_job_per_session():
     for session in sessions:
         ids = [j.request.id for j in taken if j.session == session]
         assert ids == sorted(ids)
+
+
+def test_readers_take_connections_round_robin_bound_them_and_answer_a_failed_handler():
+    from server.readers import Message, RequestReaders
+
+    ctx = zmq.Context.instance()
+    address = f"inproc://test-readers-{id(ctx)}"
+    wake = ctx.socket(zmq.PULL)
+    wake.bind(address)
+    seen, gate = [], threading.Event()
+
+    def handle(message, send):
+        gate.wait(10)
+        seen.append((message.envelope[0], message.seq))
+        if message.body == [b"boom"]:
+            raise RuntimeError("a bug")
+        send(message.envelope[0], message.seq, [b"reply"], None)
+
+    def on_failure(message, send):
+        send(message.envelope[0], message.seq, [b"internal"], None)
+
+    readers = RequestReaders(handle, ctx, address, threads=1, max_per_connection=3, max_bytes=1000,
+                             on_failure=on_failure)
+    readers.start()
+    try:
+        def message(peer, seq, body=b"x", nbytes=10):
+            return Message([peer], [body], 0.0, nbytes, seq)
+
+        assert readers.admit(message(b"A", 0)) is None
+        assert readers.admit(message(b"A", 1, b"boom")) is None
+        assert readers.admit(message(b"A", 2)) is None
+        assert "this connection has 3 requests waiting" in readers.admit(message(b"A", 3))
+        assert "MiB of requests" in readers.admit(message(b"B", 0, nbytes=2000))  # past the byte bound
+        assert readers.admit(message(b"B", 0)) is None
+        gate.set()
+        deadline = time.monotonic() + 10
+        while (readers.in_flight(b"A") or readers.in_flight(b"B")) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # B's one message went between A's first and second, not after all of A's.
+        assert seen.index((b"B", 0)) < seen.index((b"A", 2))
+        out = readers.drain_outbox()
+        assert [(peer, seq, frames) for peer, seq, frames, _ in out if peer == b"A"] == \
+            [(b"A", 0, [b"reply"]), (b"A", 1, [b"internal"]), (b"A", 2, [b"reply"])]
+        assert wake.poll(1000)  # the socket thread is woken
+    finally:
+        readers.stop()
+        wake.close()
