@@ -288,33 +288,8 @@ def plot_command(args: argparse.Namespace) -> int:
         length = ds.episode(index).length
         t = np.arange(length)
         curves[index] = score_pairs(model, obs, 0, index, t, np.zeros(length, int))
-    width, height, margin = 900, 380, 40
-    image = np.full((height, width, 3), 255, np.uint8)
-    longest = max(c.size for c in curves.values())
-    for edge in edges:
-        y = int(height - margin - edge * (height - 2 * margin))
-        cv2.line(image, (margin, y), (width - margin, y), (220, 220, 220), 1)
-    colours = [(200, 80, 40), (40, 140, 40), (40, 60, 200), (160, 40, 160), (20, 160, 170)]
-    for k, (index, curve) in enumerate(curves.items()):
-        pts = np.stack(
-            [
-                margin + np.arange(curve.size) * (width - 2 * margin) / max(1, longest - 1),
-                height - margin - np.clip(curve, -0.2, 1.2) * (height - 2 * margin),
-            ],
-            axis=1,
-        )
-        cv2.polylines(image, [pts.astype(np.int32)], False, colours[k % len(colours)], 2, cv2.LINE_AA)
-        cv2.putText(
-            image,
-            f"episode {index} ({ds.episode_meta(index).get('outcome', '?')})",
-            (margin + 10, 20 + 18 * k),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.5,
-            colours[k % len(colours)],
-            1,
-            cv2.LINE_AA,
-        )
-    cv2.rectangle(image, (margin, margin), (width - margin, height - margin), (0, 0, 0), 1)
+    image = _progress_figure(curves, edges, {i: str(ds.episode_meta(i).get("outcome", "?")) for i in curves},
+                             title=f"predicted progress, {ds.root.name}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if args.rerun:
@@ -337,6 +312,43 @@ def plot_command(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
+
+
+def _progress_figure(curves: dict[int, np.ndarray], edges: np.ndarray, outcomes: dict[int, str],
+                     title: str) -> np.ndarray:
+    """An RGB image of φ̂ over frames per episode, stage boundaries as grey lines, 0 and 1 marked."""
+    import cv2
+
+    width, height, left, right, top, bottom = 960, 420, 60, 20, 40, 40
+    image = np.full((height, width, 3), 255, np.uint8)
+    values = np.concatenate(list(curves.values()))
+    low, high = min(-0.1, float(values.min())), max(1.0, float(values.max()))
+    longest = max(c.size for c in curves.values())
+
+    def y_of(v: float | np.ndarray) -> np.ndarray:
+        return height - bottom - (np.asarray(v) - low) / (high - low) * (height - top - bottom)
+
+    for edge in edges:
+        y = int(y_of(edge))
+        cv2.line(image, (left, y), (width - right, y), (225, 225, 225), 1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for v in (0.0, 1.0):
+        y = int(y_of(v))
+        cv2.line(image, (left, y), (width - right, y), (120, 120, 120), 1)
+        cv2.putText(image, f"{v:.0f}", (left - 20, y + 4), font, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
+    colours = [(200, 80, 40), (40, 140, 40), (40, 60, 200), (160, 40, 160), (20, 160, 170)]
+    for k, (index, curve) in enumerate(curves.items()):
+        colour = colours[k % len(colours)]
+        x = left + np.arange(curve.size) * (width - left - right) / max(1, longest - 1)
+        pts = np.stack([x, y_of(curve)], axis=1).astype(np.int32)
+        cv2.polylines(image, [pts], False, colour, 2, cv2.LINE_AA)
+        cv2.putText(image, f"episode {index} ({outcomes[index]})", (width - right - 220, top + 18 + 18 * k),
+                    font, 0.45, colour, 1, cv2.LINE_AA)
+    cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
+    cv2.putText(image, title, (left, top - 12), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(image, f"frame (0..{longest - 1}); grey lines: stage boundaries", (left, height - 12), font,
+                0.45, (80, 80, 80), 1, cv2.LINE_AA)
+    return image
 
 
 def _episodes(text: str) -> list[int]:
