@@ -53,6 +53,10 @@ def test_the_score_is_in_range_and_depends_on_both_observations(corpus):
     obs = Observations([ds], pre, policy.config.cameras)
     a = score_pairs(model, obs, 0, 0, np.array([0, 5, 23]), np.array([23, 5, 0]))
     assert a.shape == (3,) and np.all(np.abs(a) <= 1.0)
+    # Scored a frame at a time (nothing reused) the pairs score the same as an episode at a time.
+    one = [score_pairs(model, obs, 0, 0, np.array([x]), np.array([y]))[0]
+           for x, y in ((0, 23), (5, 5), (23, 0))]
+    np.testing.assert_allclose(a, one, atol=1e-6)
     with torch.no_grad():  # swapping the two observations changes the score (the slots differ)
         model.slot.normal_()
     b = score_pairs(model, obs, 0, 0, np.array([0, 23]), np.array([23, 0]))

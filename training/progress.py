@@ -183,6 +183,7 @@ class Observations:
         self.size = pre.cfg.vision.image_size
         self.caches = [FrameCache(ds, cache_dir) for ds in self.datasets]
         self._tokens: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._episode_frames: dict[str, Any] = {}  # the cameras of one episode, preprocessed
 
     def present(self, dataset: int) -> list[str]:
         return [c for c in self.cameras if c in self.datasets[dataset].feature_map.cameras]
@@ -200,6 +201,18 @@ class Observations:
             self._tokens[key] = self.pre.tokenizer.encode(task, None, self.pre.cfg.max_token_len)
         return self._tokens[key]
 
+    def _model_frames(self, dataset: int, episode: int, cam: str, frames: Sequence[int]) -> np.ndarray:
+        """The model's input for these frames; when scoring, a whole episode's frames are made
+        once (scoring asks for x_0 with every frame, and for most frames twice)."""
+        raw = self.caches[dataset].get(episode, cam, self.size)
+        if len(frames) == 1:  # training: random single frames, nothing to reuse
+            return self.pre.camera(raw[frames[0]])[None]
+        if self._episode_frames.get("key") != (dataset, episode):
+            self._episode_frames = {"key": (dataset, episode)}
+        if cam not in self._episode_frames:
+            self._episode_frames[cam] = np.stack([self.pre.camera(f) for f in raw])
+        return self._episode_frames[cam][np.asarray(frames)]
+
     def images(self, dataset: int, episode: int, frames: Sequence[int]) -> tuple[list[Tensor], list[Tensor]]:
         """Per model camera: (N, 3, S, S) float32 and (N,) bool for these frames of one episode."""
         self.prepare(dataset, episode)
@@ -207,8 +220,8 @@ class Observations:
         out, masks = [], []
         for cam in self.cameras:
             if cam in present:
-                raw = self.caches[dataset].get(episode, cam, self.size)
-                out.append(torch.from_numpy(np.stack([self.pre.camera(raw[t]) for t in frames])))
+                pixels = self._model_frames(dataset, episode, cam, frames)
+                out.append(torch.from_numpy(np.ascontiguousarray(pixels)))
                 masks.append(torch.ones(len(frames), dtype=torch.bool))
             else:
                 out.append(torch.zeros(len(frames), 3, self.size, self.size))
