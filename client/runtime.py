@@ -69,7 +69,11 @@ class ChunkPolicy(Protocol[ObsT]):
 
 class ChunkAgent(Generic[ObsT, ActT]):
     """An agent over a chunk policy: asks it for a chunk only when the last one was played to its
-    last step, then hands out one step per tick."""
+    last step, then hands out one step per tick.
+
+    A policy with an `interrupt(observation) -> Chunk | None` method is asked on every other tick
+    too: a chunk it returns replaces the rest of the current one, which is dropped on purpose
+    (`ChunkExecutor.abort`, counted), as when a person takes over mid-chunk."""
 
     def __init__(self, policy: ChunkPolicy[ObsT], horizon: int | None = None) -> None:
         self.policy = policy
@@ -86,8 +90,14 @@ class ChunkAgent(Generic[ObsT, ActT]):
         self.policy.reset()
 
     def act(self, observation: ObsT) -> ActT:
+        chunk = None
         if self.executor.needs_chunk:
             chunk = self.policy.plan(observation)
+        elif hasattr(self.policy, "interrupt"):
+            chunk = self.policy.interrupt(observation)
+            if chunk is not None:
+                self.executor.abort()
+        if chunk is not None:
             self.executor.load(chunk.steps)
             self._chunk = chunk
         return self.executor.next_step()

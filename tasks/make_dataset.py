@@ -91,10 +91,11 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
     chunk boundary's expert plan runs in its place. The recorded actions are what ran; the labels,
     on every frame, are the expert's.
 
-    ``hil`` (with ``policy``): human-in-the-loop rollouts. At a chunk boundary where the policy is in
+    ``hil`` (with ``policy``): human-in-the-loop rollouts. At the tick where the policy gets into
     trouble (``needs_help``: pads squeezing near the crush force, the ball slipping or dropped, the
-    gripper closed on nothing) the scripted expert takes over for ``TAKEOVER_CHUNKS`` chunks, as a
-    human corrector would, and those frames are recorded with ``intervention`` set.
+    gripper closed on nothing) the scripted expert takes over, mid-chunk (the policy's chunk is
+    dropped), for ``TAKEOVER_CHUNKS`` chunks, as a human corrector would, and those frames are
+    recorded with ``intervention`` set.
 
     The episode's category (``demonstration``, ``autonomous``, ``hil``) is in its notes.
     """
@@ -154,21 +155,25 @@ class _Driver:
         self.policy_chunks = 0
         self.corrections: list[dict[str, Any]] = []  # when and why the expert took over
         self._takeover_left = 0
+        self._playing = "policy"  # who plays the current chunk
 
     def reset(self) -> None:
         if self.policy is not None:
             self.policy.reset()
 
     def plan(self, observation: dict[str, Any]) -> Chunk:
+        chunk = self._plan(observation)
+        self._playing = chunk.source
+        return chunk
+
+    def _plan(self, observation: dict[str, Any]) -> Chunk:
         if self.policy is not None:
             # Asked at every boundary, even when the expert's plan runs: the session then sees the
             # episode as served (its tactile baseline is the first frame).
             chunk = self.policy.plan(observation)
             if self.hil:
-                why = needs_help(self.env) if self._takeover_left == 0 else None
-                if why is not None:
-                    self._takeover_left = TAKEOVER_CHUNKS
-                    self.corrections.append({"tick": self.env.tick, "why": why})
+                if self._takeover_left == 0:
+                    self._take_over_if_needed()
                 if self._takeover_left:
                     self._takeover_left -= 1
                     return Chunk(self.expert.plan(self.env), source="correction")
@@ -176,6 +181,21 @@ class _Driver:
                 self.policy_chunks += 1
                 return chunk
         return Chunk(self.expert.plan(self.env), source="expert")
+
+    def _take_over_if_needed(self) -> bool:
+        why = needs_help(self.env)
+        if why is not None:
+            self._takeover_left = TAKEOVER_CHUNKS
+            self.corrections.append({"tick": self.env.tick, "why": why})
+        return why is not None
+
+    def interrupt(self, observation: dict[str, Any]) -> Chunk | None:
+        """A corrector watching every tick takes over mid-chunk (the policy's chunk is dropped)."""
+        if not self.hil or self._playing == "correction" or not self._take_over_if_needed():
+            return None
+        self._takeover_left -= 1
+        self._playing = "correction"
+        return Chunk(self.expert.plan(self.env), source="correction")
 
 
 class _Labels(Subscriber):

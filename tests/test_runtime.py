@@ -133,3 +133,19 @@ def test_pacing_sleeps_to_the_control_period():
 def test_the_agent_protocol_is_what_the_executor_enforces():
     agent = ChunkAgent(Numbered(2), horizon=2)
     assert isinstance(agent.executor, ChunkExecutor) and agent.chunk is None
+
+
+def test_a_policy_can_interrupt_its_chunk_and_the_cut_steps_are_counted():
+    class Interrupting(Numbered):
+        def interrupt(self, observation):
+            if len(observation) == 2 and len(self.planned_from) == 1:  # two steps into the first chunk
+                return Chunk([("takeover", i) for i in range(3)], result="corrector")
+            return None
+
+    env, log = Counter(length=6), Log()
+    agent = ChunkAgent(Interrupting(3), horizon=3)
+    result = Runtime(env, agent, [log]).run_episode()
+    assert env.applied == [(0, 0), (0, 1), ("takeover", 0), ("takeover", 1), ("takeover", 2), (1, 0)]
+    assert agent.executor.chunks_aborted == 2 and result.dropped_steps == 2  # the cut chunk, the last
+    ticks = [e for e in log.events if e[0] == "tick"]
+    assert ticks[2][5:7] == (True, "corrector")  # a new chunk, from the corrector
