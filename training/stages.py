@@ -110,6 +110,10 @@ class EpisodeSignals:
         """Read them from an `episodes.dataset.Episode`: state/action columns and one tactile view
         (default the first), decoded frame by frame; contact = more than `changed_fraction` of the
         pixels changed by more than `changed_level` from frame 0 (n0-check's baseline test)."""
+        for name, column in (("state", episode.state), ("action", episode.actions)):
+            if column is None:
+                raise ValueError(f"episode {episode.index}: the dataset has no {name} column (the feature "
+                                 f"map names none); ALTER's signals need the end-effector {name}")
         state = np.asarray(episode.state, np.float64)
         action = np.asarray(episode.actions, np.float64)
         views = list(episode.dataset.feature_map.tactile)
