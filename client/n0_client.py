@@ -33,7 +33,7 @@ import itertools
 import logging
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -139,7 +139,8 @@ def _check_views(kind: str, views: Mapping[str, Any] | None) -> dict[str, Any]:
 class N0Client:
     """Client of one `n0-serve` server, holding one session.
 
-    address: ZeroMQ endpoint, e.g. "tcp://127.0.0.1:5556".
+    address: ZeroMQ endpoint, e.g. "tcp://127.0.0.1:5556", or a list of them (an `n0-fleet`'s front
+        doors): requests go to one; after a timeout the next attempt goes to the next one.
     session: the session name (default: a random one per client).
     timeout_s: how long one attempt waits for its reply.
     retries: how many times a request is re-sent on a fresh socket after a timeout.
@@ -155,12 +156,15 @@ class N0Client:
         `Unreachable` is raised; None skips that check.
     """
 
-    def __init__(self, address: str, session: str | None = None, timeout_s: float = 5.0,
+    def __init__(self, address: str | Sequence[str], session: str | None = None, timeout_s: float = 5.0,
                  retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
                  curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None,
                  wire: str = "auto", connect_timeout_s: float | None = 3.0) -> None:
-        if not isinstance(address, str) or "://" not in address:
-            raise ValueError(f"address: expected a ZeroMQ endpoint like 'tcp://host:port', got {address!r}")
+        addresses = [address] if isinstance(address, str) else list(address) \
+            if isinstance(address, (list, tuple)) else [address]
+        if not addresses or not all(isinstance(a, str) and "://" in a for a in addresses):
+            raise ValueError(f"address: expected a ZeroMQ endpoint like 'tcp://host:port' or a list of them, "
+                             f"got {address!r}")
         if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
             raise ValueError(f"timeout_s: expected a positive number of seconds, got {timeout_s!r}")
         if not (isinstance(retries, int) and retries >= 0):
@@ -176,7 +180,8 @@ class N0Client:
         if wire not in ("auto", *protocol.WIRE_MODES):
             raise ValueError(f"wire: expected 'auto' or one of {protocol.WIRE_MODES}, got {wire!r}")
         self.wire_preference = wire
-        self.address = address
+        self.addresses = tuple(addresses)
+        self._address_index = 0
         self.session = session or f"n0-{uuid.uuid4().hex[:16]}"
         self.timeout_s = float(timeout_s)
         self.retries = retries
@@ -196,6 +201,7 @@ class N0Client:
         self._episode_reset: dict[str, Any] | None = None  # the arguments of the last reset
         self._session_known = False  # the server has (or had) this session through this client
         self._predicts_since_reset = 0
+        self._episode: str | None = None  # the server's id of the episode this client's reset began
         self._session_uncertain = False  # a reconnect happened since the server last confirmed it
         # Counters for monitoring.
         self.reconnects = 0
@@ -205,9 +211,20 @@ class N0Client:
     def companion(self, session: str | None = None) -> N0Client:
         """A new client of the same server with the same settings and its own session (default: a
         random one), e.g. for warm-up or probe requests that must not touch this client's session."""
-        return N0Client(self.address, session, self.timeout_s, self.retries, self.robot,
+        return N0Client(list(self.addresses), session, self.timeout_s, self.retries, self.robot,
                         envelope=self.envelope, curve=self._curve, wire=self.wire_preference,
                         connect_timeout_s=self.connect_timeout_s)
+
+    @property
+    def address(self) -> str:
+        """The endpoint requests go to now (one of `addresses`)."""
+        return self.addresses[self._address_index]
+
+    def _fail_over(self) -> None:
+        """The next attempt goes to the next address (where there are several)."""
+        if len(self.addresses) > 1:
+            self._address_index = (self._address_index + 1) % len(self.addresses)
+            logger.warning("failing over to %s", self.address)
 
     # -- socket management ----------------------------------------------------------------------
 
@@ -279,6 +296,7 @@ class N0Client:
             # unknown until the next reset.
             self._session_uncertain = self._session_known
             if attempt <= self.retries:
+                self._fail_over()
                 reconnected = True
                 self.reconnects += 1
                 logger.warning("%s: no reply from %s within %.3g s, reconnecting (retry %d of %d)",
@@ -286,20 +304,23 @@ class N0Client:
         raise Timeout(cmd, self.retries + 1, self.timeout_s, self.address)
 
     def _first_contact(self, cmd: str) -> None:
-        """Ping once with the short connect timeout; raise `Unreachable` when nothing answers."""
-        if self._socket is None:
-            self._socket = self._open_socket()
-        request_id = next(self._ids)
-        body = protocol.encode_body({**protocol.ping_request(), "id": request_id}, "msgpack")
+        """Ping once with the short connect timeout (each address in turn, where there are several);
+        raise `Unreachable` when nothing answers."""
         # Never slower than the whole reconnect budget would have been.
         wait_s = min(self.connect_timeout_s, (self.retries + 1) * self.timeout_s)
-        deadline = time.monotonic() + wait_s
-        if self._send_frames(self._socket, body, deadline) and \
-                self._await_reply(cmd, self._socket, request_id, deadline) is not None:
-            self._answered = True
-            return
-        self._drop_socket()
-        raise Unreachable(cmd, self.address, wait_s)
+        for _ in self.addresses:
+            if self._socket is None:
+                self._socket = self._open_socket()
+            request_id = next(self._ids)
+            body = protocol.encode_body({**protocol.ping_request(), "id": request_id}, "msgpack")
+            deadline = time.monotonic() + wait_s
+            if self._send_frames(self._socket, body, deadline) and \
+                    self._await_reply(cmd, self._socket, request_id, deadline) is not None:
+                self._answered = True
+                return
+            self._drop_socket()
+            self._fail_over()
+        raise Unreachable(cmd, ", ".join(self.addresses), wait_s)
 
     def _await_reply(self, cmd: str, sock: zmq.Socket, request_id: int,
                      deadline: float) -> tuple[dict[str, Any], float] | None:
@@ -387,6 +408,7 @@ class N0Client:
         body = self._call(protocol.reset_request(self.session, **args)).body
         self._session_known = True
         self._session_uncertain = False
+        self._episode = body.get("episode")
         return body
 
     def predict(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
@@ -404,21 +426,29 @@ class N0Client:
         payload = self._predict_payload(images, tactile, state, prompt, noise, probe)
         prepare_ms = (time.perf_counter() - started) * 1e3
         attempts, reconnected, session_reset = 0, False, False
-        if self._session_uncertain:
+        if self._session_uncertain and self._episode is None:
             # An earlier call had to reconnect: the session may be gone; start it again first.
+            # (With episode ids, this call's reply tells instead: see below.)
             attempts += self._restore_session("a previous request had to reconnect")
             session_reset = True
         reply = self._call(payload)
         attempts += reply.attempts
         reconnected = reply.reconnected
         lost = reply.body.get("implicit_reset") is True and self._session_known
-        if (reply.reconnected and self._session_known) or lost:
+        # A server that names the episode (`episode`, fixed at each reset) says whether the session
+        # is still the one this client reset: then a re-sent request needs no restore.
+        episode = reply.body.get("episode")
+        confirmed = self._episode is not None and episode == self._episode
+        # ... and a different id means a copy lost on the way reset it meanwhile (a restarted server).
+        changed = self._episode is not None and episode is not None and episode != self._episode
+        if (reply.reconnected and self._session_known and not confirmed) or lost or changed:
             # Either the server answered from a fresh session (it restarted, or ours expired), or
             # the request had to be re-sent on a new socket: then the protocol cannot tell a slow
             # server from a restarted one, nor whether a lost copy already re-captured the
             # baselines. Re-issue the episode's reset (same robot, prompt, tactile views) and ask
             # again, so the chunk comes from a session in a known state.
-            why = "the server did not know the session" if lost else "the request had to be re-sent"
+            why = "the server did not know the session" if lost or changed \
+                else "the request had to be re-sent"
             attempts += self._restore_session(why)
             session_reset = True
             reply = self._call(payload)
@@ -426,6 +456,8 @@ class N0Client:
             reconnected = True if reconnected else reply.reconnected
             if reply.reconnected:
                 self._session_uncertain = True  # restored once per call; the next call restores again
+        if self._episode is not None and reply.body.get("episode") == self._episode:
+            self._session_uncertain = False
         result = self._predict_result(reply, prepare_ms, started, attempts, reconnected, session_reset)
         self._session_known = True
         self._predicts_since_reset += 1
@@ -440,6 +472,7 @@ class N0Client:
         reply = self._call(protocol.reset_request(self.session, **args))
         self._session_known = True
         self._session_uncertain = False  # a reset that got through, even re-sent, is a known state
+        self._episode = reply.body.get("episode")
         return reply.attempts
 
     def _predict_payload(self, images: Mapping[str, Any], tactile: Mapping[str, Any] | None, state: Any,
@@ -494,7 +527,8 @@ class N0Client:
         server_timing = body.get("timing", {})
         if not isinstance(server_timing, dict):
             raise MalformedReply("predict", f"expected a map, got {server_timing!r}", "timing")
-        known = {"status", "id", "actions", "step", "baseline_captured", "implicit_reset", "timing", "probe"}
+        known = {"status", "id", "actions", "step", "baseline_captured", "implicit_reset", "episode",
+                 "timing", "probe"}
         actions = np.array(actions, dtype=np.float32)  # own, writable copy
         overhead_ms = prepare_ms + reply.decode_ms + (time.perf_counter() - check_start) * 1e3
         timing = {**{k: float(v) for k, v in server_timing.items() if isinstance(v, (int, float))},

@@ -59,6 +59,7 @@ class Job:
     step: int = 0
     captured: list[str] = field(default_factory=list)
     implicit_reset: bool = False
+    episode: str = ""  # the session's episode id (the reply carries it)
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
@@ -262,20 +263,10 @@ class Batcher:
                 "infer_ms": infer_ms,
                 "total_ms": (time.perf_counter() - job.received) * 1000.0,
             }
-            fields: dict[str, Any] = {
-                "session": job.session,
-                "actions": outcome.actions,
-                "step": job.step,
-                "baseline_captured": job.captured,
-                "implicit_reset": job.implicit_reset,
-                "timing": timing,
-                "batch": rows,
-            }
-            if outcome.probe is not None:
-                fields["probe"] = outcome.probe
-            reply = ok_reply(job.request.id, **fields)
-            if job.request.reference:
-                reply = to_reference_reply(reply, job.request.state, self.action_convention)
+            reply = predict_reply(job.request, job.session, outcome, step=job.step, captured=job.captured,
+                                  implicit_reset=job.implicit_reset, episode=job.episode, timing=timing,
+                                  rows=rows,
+                                  action_convention=self.action_convention)
             if self._on_result is not None:  # before the reply: a `close` that follows it comes later
                 self._on_result(job, outcome, timing)
             self._send(sock, job, reply, None)
@@ -299,6 +290,30 @@ class Batcher:
                     counts[key] = left
                 else:
                     counts.pop(key, None)
+
+
+def predict_reply(request: PredictRequest, session: str, outcome: Outcome, *, step: int, captured: list[str],
+                  implicit_reset: bool, episode: str, timing: dict[str, float], rows: int,
+                  action_convention: str = DEFAULT_CONVENTION, **extra: Any) -> dict[str, Any]:
+    """The reply to one answered predict (protocol v1, or the reference format when it asked in it);
+    `extra`: further top-level fields (a fleet names the replica)."""
+    fields: dict[str, Any] = {
+        "session": session,
+        "actions": outcome.actions,
+        "step": step,
+        "baseline_captured": captured,
+        "implicit_reset": implicit_reset,
+        "episode": episode,
+        "timing": timing,
+        "batch": rows,
+        **extra,
+    }
+    if outcome.probe is not None:
+        fields["probe"] = outcome.probe
+    reply = ok_reply(request.id, **fields)
+    if request.reference:
+        reply = to_reference_reply(reply, request.state, action_convention)
+    return reply
 
 
 def _request_id(job: Job) -> Any:

@@ -37,6 +37,23 @@ def build_parser() -> argparse.ArgumentParser:
     """`n0-serve`'s options: what to serve and how to load it, then every ServerConfig field."""
     p = argparse.ArgumentParser(prog="n0-serve", description=__doc__, epilog=EPILOG,
                                 formatter_class=_Formatter)
+    add_model_options(p)
+    add_options(p, ServerConfig)
+    p.add_argument("--rerun", metavar="SPEC",
+                   help="log what the policy saw and planned to Rerun: spawn, save:DIR (one .rrd per "
+                        "session) or connect:URL (default: off)")
+    p.add_argument("--curve-secret-key", metavar="FILE",
+                   help="turn on CURVE encryption with this server key pair (NAME.key_secret, made by "
+                        "n0-keys); needs --authorized-keys")
+    p.add_argument("--authorized-keys", metavar="DIR",
+                   help="directory of client public keys (*.key) allowed to connect under CURVE")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="logging threshold")
+    return p
+
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """What to serve and how to load it: n0-serve's options, and n0-fleet's."""
     source = p.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", metavar="DIR",
                         help="checkpoint folder: this project's, an openpi conversion, a LeRobot pi05 or a "
@@ -58,18 +75,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU")
-    add_options(p, ServerConfig)
-    p.add_argument("--rerun", metavar="SPEC",
-                   help="log what the policy saw and planned to Rerun: spawn, save:DIR (one .rrd per "
-                        "session) or connect:URL (default: off)")
-    p.add_argument("--curve-secret-key", metavar="FILE",
-                   help="turn on CURVE encryption with this server key pair (NAME.key_secret, made by "
-                        "n0-keys); needs --authorized-keys")
-    p.add_argument("--authorized-keys", metavar="DIR",
-                   help="directory of client public keys (*.key) allowed to connect under CURVE")
-    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-                   help="logging threshold")
-    return p
 
 
 def positive_int(text: str) -> int:

@@ -21,6 +21,7 @@ predict of the same session is queued cannot change what that predict was comput
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -49,8 +50,12 @@ class Session:
     baselines: dict[str, np.ndarray] = field(default_factory=dict)  # view -> preprocessed frame
     frame_shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)  # view -> raw HxWx3
     step: int = 0  # predicts answered since the last reset
+    episode: str = ""  # a new id at every reset (explicit or implicit): replies carry it
     was_reset: bool = False
     last_seen: float = 0.0
+    # Bumped by a fleet replica whenever the reset or the baselines change, so that a replica can
+    # tell its copy of a session from a newer one in Redis (server.fleet); n0-serve leaves it.
+    generation: int = 0
 
     def reset(self, robot: str | None, prompt: str | None, views: Sequence[str] | None) -> None:
         self.robot, self.prompt = robot, prompt
@@ -58,6 +63,7 @@ class Session:
         self.views = self.declared_views
         self.baselines, self.frame_shapes = {}, {}
         self.step = 0
+        self.episode = uuid.uuid4().hex[:16]
         self.was_reset = True
 
     def tactile_differences(self, frames: dict[str, np.ndarray], model_views: Sequence[str],

@@ -30,7 +30,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zmq
@@ -60,9 +60,11 @@ from client.protocol import (
 )
 from server.batching import Batcher, Job
 from server.cli import ServerConfig
-from server.policy import Frames, Policy
 from server.readers import Message, RequestReaders
 from server.sessions import SessionStore
+
+if TYPE_CHECKING:  # the model stays out of this module (a fleet's front door imports it)
+    from server.policy import Frames, Policy
 
 log = logging.getLogger(__name__)
 
@@ -458,7 +460,7 @@ class Server:
             assert isinstance(request, ResetRequest)
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
-            return ok_reply(request.id, session=name)
+            return ok_reply(request.id, session=name, episode=session.episode)
         if request.cmd == "close":  # on_close runs as the reply leaves
             return ok_reply(request.id, session=name, closed=self.sessions.close(name))
         assert isinstance(request, PredictRequest) and frames is not None
@@ -493,7 +495,7 @@ class Server:
         job = Job(envelope=message.envelope, session=name, received=message.received, request=request,
                   observation=observation, seq=message.seq, nbytes=nbytes, step=session.step,
                   captured=list(observation.tactile.captured) if observation.tactile else [],
-                  implicit_reset=implicit, decode_ms=decode_ms, wire=wire,
+                  implicit_reset=implicit, episode=session.episode, decode_ms=decode_ms, wire=wire,
                   preprocess_ms=(time.perf_counter() - started) * 1000.0)
         session.step += 1
         self.batcher.submit(job)

@@ -321,3 +321,69 @@ def test_server_killed_and_restarted_mid_episode():
         first.kill()
         for proc in restarted:
             proc.stop()
+
+
+def _episode_server(episodes: list[str], drop_first_predict: bool):
+    """A fake server: resets answer the next id of `episodes`; predicts answer with the current one
+    (or, after a reset, the one a lost copy would have made: see the tests)."""
+    state = {"episode": None, "predicts": 0, "resets": 0}
+
+    def respond(request, n):
+        if request["cmd"] == "ping":
+            return [_ok(request, time=1.0)]
+        if request["cmd"] == "reset":
+            state["episode"] = episodes[state["resets"]]
+            state["resets"] += 1
+            return [_ok(request, session=request.get("session"), episode=state["episode"])]
+        state["predicts"] += 1
+        if drop_first_predict and state["predicts"] == 1:
+            return []  # lost: the client times out and sends it again on a new socket
+        return [_ok(request, actions=np.zeros((H, 32), np.float32), step=state["predicts"] - 1,
+                    baseline_captured=[], implicit_reset=False, episode=state["episode"],
+                    timing={"total_ms": 1.0})]
+
+    return respond, state
+
+
+def test_a_resent_predict_confirmed_by_its_episode_id_needs_no_restore():
+    respond, state = _episode_server(["e1"], drop_first_predict=True)
+    router = Router(respond)
+    try:
+        with N0Client(router.address, session="arm", timeout_s=0.3, retries=2) as client:
+            client.reset(prompt="insert the peg")
+            result = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert result.reconnected and not result.session_reset and state["resets"] == 1
+            again = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert not again.session_reset and state["resets"] == 1
+    finally:
+        router.close()
+
+
+def test_a_changed_episode_id_means_the_session_was_reset_elsewhere_and_is_restored():
+    respond, state = _episode_server(["e1", "e2"], drop_first_predict=False)
+    router = Router(respond)
+    try:
+        with N0Client(router.address, session="arm", timeout_s=2.0, retries=0) as client:
+            client.reset(prompt="insert the peg")
+            state["episode"] = "by-a-lost-copy"  # e.g. a restarted server implicitly reset it
+            result = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert result.session_reset and state["resets"] == 2
+            assert "episode" not in result.extra
+    finally:
+        router.close()
+
+
+def test_a_list_of_addresses_fails_over_to_the_next_one():
+    silent = Router(lambda request, n: [])
+    live = Router(lambda request, n: [_ok(request, time=7.0)])
+    try:
+        client = N0Client([silent.address, live.address], timeout_s=0.3, retries=2, connect_timeout_s=0.5)
+        assert client.ping()["time"] == 7.0 and client.address == live.address
+        client.close()
+        with pytest.raises(Timeout, match=r"nothing answers at tcp://\S+, tcp://\S+ within"):
+            N0Client([silent.address, silent.address], timeout_s=0.3, connect_timeout_s=0.3).ping()
+        with pytest.raises(ValueError, match="address"):
+            N0Client([])
+    finally:
+        silent.close()
+        live.close()

@@ -117,3 +117,12 @@ def test_the_wire_names_have_one_home():
     assert platforms.DUAL_ARM_CAMERAS == protocol.CAMERAS and features.CAMERAS is protocol.CAMERAS
     assert set(grasp.CAMERAS) <= set(protocol.CAMERAS)
     assert set(grasp.TACTILE_VIEWS) <= set(protocol.TACTILE_VIEWS)
+
+
+def test_a_fleet_front_door_loads_no_model():
+    """A front door only routes: it imports neither torch nor the model (nor Ray until it starts)."""
+    probe = ("import sys; import server.front_door, server.fleet; "
+             "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'model', 'ray', 'redis'}))")
+    out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.strip() == "[]", out.stdout

@@ -1,0 +1,549 @@
+"""`n0-fleet`: one model on several Ray Serve replicas behind ZeroMQ front doors (docs/scaling.md).
+
+    n0-fleet --checkpoint DIR --replicas 2 --front-doors 2 --bind tcp://0.0.0.0:5556 \\
+             --redis redis://127.0.0.1:6379/0 [--ray-address HOST:PORT]
+
+Ray Serve runs the replicas (`PolicyReplica`: one model, its sessions, its batching), checks their
+health and restarts them. Every request of a session goes to the replica that holds it: the front
+doors (`server.front_door`) pass the session name to Ray's consistent-hash router
+(`ray.serve.experimental.consistent_hash_router.ConsistentHashRouter`), so any number of doors
+agree on where a session lives. A session's state (robot, prompt, views, tactile baselines, step)
+is also written to Redis, with the session TTL, whenever it changes, so a replica that is handed a
+session it does not hold (its replica died, or the ring changed) reads it back and the episode goes
+on; without Redis, or with Redis down, that session starts again with `implicit_reset`.
+
+Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`); nothing else imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
+from client.codec import Limits, packb, unpackb
+from client.protocol import (
+    INTERNAL,
+    PredictRequest,
+    ProtocolError,
+    Request,
+    ResetRequest,
+    error_reply,
+    ok_reply,
+)
+from server.cli import ServerConfig, default_source, positive_float, positive_int
+
+log = logging.getLogger(__name__)
+
+APP_NAME = "n0-fleet"
+DEPLOYMENT = "PolicyReplica"
+ROUTER_CLASS = "ray.serve.experimental.consistent_hash_router.ConsistentHashRouter"
+PLACEMENT = "consistent hash of the session name (Ray Serve ConsistentHashRouter, experimental)"
+REDIS_RETRY_S = 5.0  # after a failure, Redis is not asked again for this long (no request waits on it)
+
+
+@dataclass
+class FleetConfig:
+    """The fleet's own settings; `n0-fleet` derives its options from these and `ServerConfig`'s."""
+
+    replicas: int = option(2, "Ray Serve replicas of the model (one GPU each where the cluster has GPUs)",
+                           type=positive_int)
+    front_doors: int = option(1, "ZeroMQ front doors; door i binds --bind's port + i (port 0: a free one "
+                              "each). Each is its own process; clients take the list of addresses",
+                              type=positive_int)
+    ray_address: str | None = option(None, "an existing Ray cluster (HOST:PORT or 'auto'); default: start "
+                                     "a local one")
+    redis: str | None = option(None, "Redis URL where sessions' baselines outlive their replica, e.g. "
+                               "redis://127.0.0.1:6379/0 (default: none; a re-homed session then starts "
+                               "again with implicit_reset)")
+    gpus_per_replica: float | None = option(None, "GPUs each replica takes (default: 1 when the cluster "
+                                            "has GPUs, else 0 and the replica runs on CPU)",
+                                            type=float)
+    cpus_per_replica: float = option(1.0, "CPUs Ray reserves for each replica", type=positive_float)
+    max_ongoing_requests: int = option(64, "requests Ray lets one replica hold at once (sessions waiting "
+                                       "for a batch included)", type=positive_int)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sessions in Redis
+
+
+class SessionMirror:
+    """Sessions' state in Redis, for the replica that takes a session over.
+
+    One hash per session (`n0:session:NAME`: `state`, the packed session; `gen`, its generation;
+    `step`), expiring with the session TTL. `gen` changes whenever the baselines or the reset do,
+    so a replica can tell its own copy of a session from a newer one written by another replica.
+    Any Redis failure is logged, makes `available` false and is not retried for `REDIS_RETRY_S`;
+    the caller then goes on as if Redis held nothing."""
+
+    def __init__(self, url: str, ttl_s: float, timeout_s: float = 0.5) -> None:
+        import redis.asyncio as aioredis
+
+        self.url = url
+        self.ttl_s = max(1, round(ttl_s))
+        self.client = aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+        self.available = True
+        self.failures = 0
+        self._retry_at = 0.0
+
+    @staticmethod
+    def key(name: str) -> str:
+        return f"n0:session:{name}"
+
+    async def _run(self, what: str, coro_fn: Any) -> Any:
+        """Run one Redis call; None (and `available` false) when Redis cannot be reached."""
+        import redis
+
+        if not self.available and time.monotonic() < self._retry_at:
+            return None
+        try:
+            result = await coro_fn()
+        except (redis.RedisError, OSError) as exc:
+            self.failures += 1
+            if self.available:
+                log.warning("Redis at %s failed (%s: %s): sessions re-homed while it is down start again "
+                            "with implicit_reset", self.url, type(exc).__name__, exc)
+            self.available = False
+            self._retry_at = time.monotonic() + REDIS_RETRY_S
+            return None
+        if not self.available:
+            log.warning("Redis at %s answers again (%s)", self.url, what)
+            self.available = True
+        return result
+
+    async def save(self, session: Any) -> None:
+        state = {
+            "robot": session.robot, "prompt": session.prompt,
+            "declared_views": list(session.declared_views) if session.declared_views is not None else None,
+            "views": list(session.views) if session.views is not None else None,
+            "baselines": dict(session.baselines),
+            "frame_shapes": {v: list(s) for v, s in session.frame_shapes.items()},
+            "was_reset": session.was_reset, "episode": session.episode,
+        }
+        blob = packb(state)
+
+        async def write() -> None:
+            async with self.client.pipeline(transaction=True) as pipe:
+                pipe.hset(self.key(session.name), mapping={"state": blob, "gen": session.generation,
+                                                          "step": session.step})
+                pipe.expire(self.key(session.name), self.ttl_s)
+                await pipe.execute()
+
+        await self._run("save", write)
+
+    async def version(self, name: str) -> tuple[int, int] | None:
+        """(generation, step) of the stored session, refreshing its TTL; None when absent."""
+        async def read() -> Any:
+            async with self.client.pipeline(transaction=False) as pipe:
+                pipe.hmget(self.key(name), "gen", "step")
+                pipe.expire(self.key(name), self.ttl_s)
+                return await pipe.execute()
+
+        result = await self._run("version", read)
+        if not result or result[0][0] is None:
+            return None
+        return int(result[0][0]), int(result[0][1] or 0)
+
+    async def load(self, name: str) -> dict[str, Any] | None:
+        """The stored session: its fields, `generation` and `step` (None when absent)."""
+        result = await self._run("load", lambda: self.client.hgetall(self.key(name)))
+        if not result or b"state" not in result:
+            return None
+        state = unpackb(result[b"state"], Limits(max_message_bytes=1 << 30))
+        state["generation"] = int(result.get(b"gen", 0))
+        state["step"] = int(result.get(b"step", 0))
+        return state
+
+    async def set_step(self, name: str, step: int) -> None:
+        await self._run("step", lambda: self.client.hset(self.key(name), "step", step))
+
+    async def delete(self, name: str) -> None:
+        await self._run("delete", lambda: self.client.delete(self.key(name)))
+
+    def describe(self) -> dict[str, Any]:
+        return {"url": self.url, "available": self.available, "failures": self.failures}
+
+
+def restore_session(session: Any, state: dict[str, Any]) -> None:
+    """Put a session read from Redis into a replica's (fresh or stale) `Session`."""
+    session.robot, session.prompt = state["robot"], state["prompt"]
+    session.declared_views = tuple(state["declared_views"]) if state["declared_views"] is not None else None
+    session.views = tuple(state["views"]) if state["views"] is not None else None
+    session.baselines = {v: np.asarray(a, np.float32) for v, a in state["baselines"].items()}
+    session.frame_shapes = {v: tuple(s) for v, s in state["frame_shapes"].items()}
+    session.was_reset, session.episode = bool(state["was_reset"]), str(state["episode"])
+    session.generation, session.step = state["generation"], state["step"]
+
+
+# ---------------------------------------------------------------------------------------------
+# One replica
+
+
+class PolicyReplica:
+    """One model, its sessions and its batching: `n0-serve`'s work, asked by the front doors.
+
+    Ray runs `handle` on the replica's event loop; the costly half of preprocessing runs on
+    `readers` threads and inference on one more, so the loop stays free to take requests of other
+    sessions while a batch runs. Predicts of different sessions are batched by Ray's `serve.batch`
+    (up to `max_batch` requests, waiting `batch_wait_ms` for the first one's companions); requests of
+    one session are handled one at a time, in the order the front door sends them."""
+
+    def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any],
+                 redis_url: str | None) -> None:
+        from ray import serve
+
+        from server.policy import Policy
+        from server.sessions import SessionStore
+
+        self.config = ServerConfig(**server)
+        self.policy = Policy.load(source, **load)
+        self.sessions = SessionStore(self.config.max_sessions, self.config.session_ttl_s)
+        self.mirror = SessionMirror(redis_url, self.config.session_ttl_s) if redis_url else None
+        context = serve.get_replica_context()
+        self.replica_id = context.replica_id.unique_id
+        self.pid = os.getpid()
+        # A different noise stream per replica (seeded like n0-serve's; the id keeps restarts apart).
+        salt = int.from_bytes(self.replica_id.encode()[:8], "little")
+        self._rng = np.random.default_rng([self.config.seed, salt])
+        self._readers = ThreadPoolExecutor(self.config.readers, thread_name_prefix="reader")
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="inference")
+        self._locks: dict[str, asyncio.Lock] = {}
+        self._background: set[asyncio.Future] = set()
+        self._next_expiry = 0.0
+        self.rehomed = 0  # sessions read back from Redis
+        self.implicit_resets = 0
+        # Ray's batching, per replica: concurrent `_batch(observation)` calls become one `_infer` call.
+        self._batch = serve.batch(max_batch_size=self.config.max_batch,
+                                  batch_wait_timeout_s=self.config.batch_wait_ms / 1000.0)(self._infer)
+        log.info("replica %s (pid %d) serving %s on %s", self.replica_id, self.pid, self.policy.name,
+                 self.policy.device)
+
+    # ---- what the front doors call -------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        return {
+            **self.policy.describe(),
+            "sessions": len(self.sessions),
+            "max_sessions": self.config.max_sessions,
+            "max_batch": self.config.max_batch,
+            "batch_wait_ms": self.config.batch_wait_ms,
+            "probe": self.config.probe,
+            "replica": {"id": self.replica_id, "pid": self.pid, "device": self.policy.device,
+                        "rehomed_sessions": self.rehomed, "implicit_resets": self.implicit_resets},
+            "session_store": self.mirror.describe() if self.mirror is not None
+            else {"url": None, "available": False},
+        }
+
+    async def handle(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:
+        """The reply to one reset, predict or close of session `name`."""
+        self._expire()
+        lock = self._locks.get(name)
+        if lock is None:
+            lock = self._locks[name] = asyncio.Lock()
+        try:
+            async with lock:
+                return await self._dispatch(name, request, decode_ms)
+        except ProtocolError as exc:
+            return exc.reply(request.id)
+        except Exception as exc:  # one request's bug must not take the replica down
+            log.exception("request failed")
+            return error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request.id)
+        finally:
+            if not lock.locked() and self._locks.get(name) is lock:
+                del self._locks[name]
+
+    # ---- one request ---------------------------------------------------------------------------
+    async def _dispatch(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:
+        if request.cmd == "reset":
+            assert isinstance(request, ResetRequest)
+            session = self.sessions.open(name)
+            session.reset(request.robot, request.prompt, request.tactile_views)
+            session.generation += 1
+            if self.mirror is not None:
+                await self.mirror.save(session)
+            return ok_reply(request.id, session=name, episode=session.episode)
+        if request.cmd == "close":
+            closed = self.sessions.close(name)
+            if self.mirror is not None:
+                await self.mirror.delete(name)
+            return ok_reply(request.id, session=name, closed=closed)
+        assert isinstance(request, PredictRequest)
+        return await self._predict(name, request, decode_ms)
+
+    async def _session(self, name: str) -> tuple[Any, bool]:
+        """The session to run a predict on, read back from Redis where this replica's copy is
+        missing or older; (session, created here)."""
+        local = self.sessions.get(name)
+        if self.mirror is not None:
+            if local is None:
+                state = await self.mirror.load(name)
+            else:
+                version = await self.mirror.version(name)
+                if version is None:  # Redis lost it (restarted, or was down at capture): write it again
+                    if local.was_reset:
+                        await self.mirror.save(local)
+                    state = None
+                elif version[0] != local.generation:  # another replica reset or captured since
+                    state = await self.mirror.load(name)
+                else:
+                    state = None
+                    local.step = max(local.step, version[1])
+            if state is not None:
+                session = self.sessions.open(name)
+                restore_session(session, state)
+                self.rehomed += 1
+                log.info("session %r taken over from Redis (generation %d, step %d)", name,
+                         session.generation, session.step)
+                return session, local is None
+        created = local is None
+        return self.sessions.open(name), created
+
+    async def _predict(self, name: str, request: PredictRequest, decode_ms: float) -> dict[str, Any]:
+        from server.batching import predict_reply
+
+        received = time.perf_counter()
+        loop = asyncio.get_running_loop()
+        frames_task = loop.run_in_executor(self._readers, self.policy.frames, request)
+        session, created = await self._session(name)
+        frames = await frames_task
+        implicit = not session.was_reset
+        if implicit:
+            session.reset(None, None, None)
+            self.implicit_resets += 1
+        started = time.perf_counter()
+        noise = self._rng.standard_normal((self.policy.spec.action_horizon, self.policy.spec.action_dim)) \
+            .astype(np.float32)
+        if request.probe is None and self.config.probe is not None:
+            request.probe = self.config.probe
+        try:
+            observation = self.policy.prepare(request, session, noise, frames)
+        except ProtocolError:  # a refused request changes no session
+            if created:
+                self.sessions.close(name)
+            elif implicit:
+                session.was_reset = False
+            raise
+        captured = list(observation.tactile.captured) if observation.tactile else []
+        step = session.step
+        session.step += 1
+        if captured or implicit:
+            session.generation += 1
+            if self.mirror is not None:  # before the reply: a replica lost after it loses no baseline
+                await self.mirror.save(session)
+        elif self.mirror is not None:
+            task = asyncio.ensure_future(self.mirror.set_step(name, session.step))  # nobody waits on it
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
+        preprocess_ms = (time.perf_counter() - started) * 1000.0
+        outcome, batch_started, infer_ms, rows = await self._batch(observation)
+        timing = {"decode_ms": decode_ms, "queue_ms": (batch_started - started) * 1000.0,
+                  "preprocess_ms": preprocess_ms, "infer_ms": infer_ms,
+                  "total_ms": (time.perf_counter() - received) * 1000.0 + decode_ms}
+        return predict_reply(request, name, outcome, step=step, captured=captured, implicit_reset=implicit,
+                             episode=session.episode,
+                             timing=timing, rows=rows, action_convention=self.policy.deploy.action_convention,
+                             replica=self.replica_id)
+
+    async def _infer(self, observations: list[Any]) -> list[tuple[Any, float, float, int]]:
+        started = time.perf_counter()
+        try:
+            outcomes = await asyncio.get_running_loop().run_in_executor(
+                self._worker, self.policy.infer, observations)
+        except Exception as exc:
+            log.exception("inference failed for a batch of %d", len(observations))
+            raise ProtocolError(INTERNAL, f"inference failed: {type(exc).__name__}: {exc}") from None
+        infer_ms = (time.perf_counter() - started) * 1000.0
+        rows = sum(o.rows for o in observations)
+        return [(outcome, started, infer_ms, rows) for outcome in outcomes]
+
+    def _expire(self) -> None:
+        now = time.monotonic()
+        if now < self._next_expiry:
+            return
+        self._next_expiry = now + 1.0
+        for name in self.sessions.expire():
+            log.info("session %r expired after %.0f s idle", name, self.config.session_ttl_s)
+
+
+# ---------------------------------------------------------------------------------------------
+# The application and the launcher
+
+
+def build_app(source: str, load: dict[str, Any], server: ServerConfig, fleet: FleetConfig,
+              gpus: float) -> Any:
+    """The Ray Serve application: `fleet.replicas` replicas of `source` behind the consistent-hash router."""
+    from ray import serve
+    from ray.serve.config import RequestRouterConfig
+
+    deployment = serve.deployment(
+        PolicyReplica, name=DEPLOYMENT, num_replicas=fleet.replicas,
+        ray_actor_options={"num_cpus": fleet.cpus_per_replica, "num_gpus": gpus},
+        max_ongoing_requests=fleet.max_ongoing_requests,
+        health_check_period_s=2.0, health_check_timeout_s=30.0, graceful_shutdown_timeout_s=5.0,
+        request_router_config=RequestRouterConfig(
+            request_router_class=ROUTER_CLASS,
+            # One fallback: when the session's replica has died (or is full), the next one on the
+            # ring takes the request, and reads the session back from Redis.
+            request_router_kwargs={"num_virtual_nodes": 100, "num_fallback_replicas": 1}),
+        logging_config={"enable_access_log": False, "log_level": "INFO"},
+    )
+    return deployment.bind(source, load, asdict(server), fleet.redis)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """`n0-fleet`'s options: n0-serve's model options and ServerConfig fields, then FleetConfig's."""
+    from server.cli import add_model_options
+
+    p = argparse.ArgumentParser(prog="n0-fleet", description=__doc__.split("\n\n")[0],
+                                formatter_class=HelpFormatter,
+                                epilog="docs/scaling.md: topology, failure handling, KubeRay.")
+    add_model_options(p)
+    add_options(p, ServerConfig)
+    add_options(p, FleetConfig)
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="logging threshold")
+    return p
+
+
+def door_address(bind: str, index: int) -> str:
+    """Door `index`'s endpoint: `bind` with its port moved up by `index` (port 0 stays 0)."""
+    head, _, port = bind.rpartition(":")
+    if not port.isdigit() or int(port) == 0:
+        return bind
+    return f"{head}:{int(port) + index}"
+
+
+class _Door:
+    """A front-door process, restarted when it dies."""
+
+    def __init__(self, argv: list[str], bind: str) -> None:
+        self.argv, self.bind = argv, bind
+        self.proc: subprocess.Popen | None = None
+        self.address: str | None = None
+
+    def start(self, timeout_s: float = 120.0) -> str:
+        self.proc = subprocess.Popen([*self.argv, "--bind", self.address or self.bind],
+                                     stdout=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"front door exited with status {self.proc.wait()} before listening")
+            if line.startswith("n0-fleet front door listening on "):
+                self.address = line.split(" on ", 1)[1].split()[0]
+                threading.Thread(target=self._drain, daemon=True).start()
+                return self.address
+        raise RuntimeError("front door did not start within its timeout")
+
+    def _drain(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for _ in self.proc.stdout:
+            pass
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    require_server_extra(parser.prog)
+    try:
+        import ray
+        from ray import serve
+    except ImportError:
+        fail(parser.prog, "Ray Serve is not installed: pip install -e '.[fleet]'")
+    server = ServerConfig(**options_from(args, ServerConfig))
+    fleet = FleetConfig(**options_from(args, FleetConfig))
+    source = args.checkpoint or args.preset or default_source()
+    load = {"device": args.device, "dtype": args.dtype, "seed": args.seed, "tokenizer": args.tokenizer,
+            "action_convention": args.action_convention, "action_space": args.action_space}
+    if fleet.redis:
+        _check_redis(parser.prog, fleet.redis)
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    ray.init(address=fleet.ray_address, include_dashboard=False, log_to_driver=True,
+             logging_level=logging.WARNING)
+    gpus = fleet.gpus_per_replica
+    if gpus is None:
+        gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+    if gpus == 0 and args.device == "auto":
+        load["device"] = "cpu"
+    gcs = ray.get_runtime_context().gcs_address
+    log.info("Ray cluster at %s: %s", gcs, ray.cluster_resources())
+    serve.start(http_options={"location": "NoServer"})
+    started = time.monotonic()
+    serve.run(build_app(source, load, server, fleet, gpus), name=APP_NAME, route_prefix=None)
+    log.info("%d replica(s) of %s ready in %.1f s", fleet.replicas, source, time.monotonic() - started)
+    door_argv = [sys.executable, "-m", "server.front_door", "--ray-address", gcs,
+                 "--replicas", str(fleet.replicas), "--log-level", args.log_level,
+                 *[f"--{f.replace('_', '-')}={v}" for f, v in asdict(server).items()
+                   if f in ("max_message_mb", "max_pending_per_connection", "max_queue_mb", "readers")]]
+    if fleet.redis:
+        door_argv += ["--redis", fleet.redis]
+    doors = [_Door(door_argv, door_address(server.bind, i)) for i in range(fleet.front_doors)]
+    for door in doors:
+        address = door.start()
+        print(f"n0-fleet front door pid {door.proc.pid} listening on {address}", flush=True)
+    print(f"n0-fleet ready: {fleet.replicas} replica(s), ray {gcs}", flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    while not stop.wait(0.5):
+        for door in doors:
+            if door.proc is not None and door.proc.poll() is not None:
+                log.warning("front door %s exited with status %s; restarting it", door.address,
+                            door.proc.returncode)
+                try:
+                    door.start()
+                    print(f"n0-fleet front door pid {door.proc.pid} restarted on {door.address}", flush=True)
+                except RuntimeError as exc:
+                    log.error("front door %s could not be restarted: %s", door.address, exc)
+    log.info("stopping: front doors, then the replicas")
+    for door in doors:
+        if door.proc is not None and door.proc.poll() is None:
+            door.proc.terminate()
+    for door in doors:
+        if door.proc is not None:
+            try:
+                door.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                door.proc.kill()
+    serve.shutdown()
+    ray.shutdown()
+    return 0
+
+
+def _check_redis(prog: str, url: str) -> None:
+    """Refuse a malformed URL at start; an unreachable Redis is only a warning (the fleet serves on)."""
+    import redis
+
+    try:
+        client = redis.Redis.from_url(url, socket_timeout=1.0, socket_connect_timeout=1.0)
+    except ValueError as exc:
+        fail(prog, f"--redis {url}: {exc}")
+    try:
+        client.ping()
+    except (redis.RedisError, OSError) as exc:
+        log.warning("Redis at %s does not answer (%s); serving on, with implicit resets on re-homing",
+                    url, exc)
+
+
+
+if __name__ == "__main__":
+    # Run from the importable module, so that Ray's workers find PolicyReplica in server.fleet.
+    from server.fleet import main as fleet_main
+
+    sys.exit(fleet_main())

@@ -1,0 +1,271 @@
+"""n0-fleet for real: a local Ray cluster with 2 CPU replicas of the bundled model, 2 front doors,
+and a Redis server, all started here; replicas, a front door and Redis are killed mid-episode.
+
+The tests run in file order and share one fleet: the last one stops Redis."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client.local_server import call
+from client.n0_client import N0Client
+
+pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
+pytest.importorskip("redis", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 300
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Redis:
+    def __init__(self) -> None:
+        binary = shutil.which("redis-server")
+        if binary is None:
+            pytest.fail("redis-server is not installed (Debian: apt-get install redis-server; .ci/run does)")
+        self.port = _free_port()
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.proc = subprocess.Popen([binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+                                      "--appendonly", "no"], stdout=subprocess.DEVNULL)
+        import redis
+
+        client = redis.Redis(port=self.port)
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                client.ping()
+                break
+            except redis.ConnectionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+class Fleet:
+    """`n0-fleet` as a process: its front doors' addresses and pids, its log."""
+
+    def __init__(self, *args: str) -> None:
+        self.err_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"n0-fleet-{os.getpid()}.log"
+        self.err = open(self.err_path, "w")  # noqa: SIM115
+        self.proc = subprocess.Popen([sys.executable, "-m", "server.fleet", *args], cwd=REPO,
+                                     stdout=subprocess.PIPE, stderr=self.err, text=True,
+                                     env={**os.environ, "RAY_DEDUP_LOGS": "0"}, start_new_session=True)
+        self.doors: list[tuple[int, str]] = []
+        self.lines: list[str] = []
+        deadline = time.monotonic() + START_TIMEOUT_S
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                log = self.err_path.read_text()[-4000:]
+                raise RuntimeError(f"n0-fleet exited ({self.proc.wait()}):\n{log}")
+            self.lines.append(line)
+            if line.startswith("n0-fleet front door pid"):
+                words = line.split()
+                self.doors.append((int(words[4]), words[-1]))
+            if line.startswith("n0-fleet ready"):
+                break
+        else:
+            raise RuntimeError("n0-fleet did not start in time")
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def addresses(self) -> list[str]:
+        return [address for _, address in self.doors]
+
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(90)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+        self.err.close()
+
+
+@pytest.fixture(scope="module")
+def redis_server():
+    server = Redis()
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def fleet(redis_server):
+    f = Fleet("--replicas", "2", "--front-doors", "2", "--bind", "tcp://127.0.0.1:0", "--redis",
+              redis_server.url, "--cpus-per-replica", "0.5", "--batch-wait-ms", "30",
+              "--log-interval-s", "3600")
+    yield f
+    f.stop()
+
+
+class Robot:
+    """One session's episode: fixed camera frames, tactile frames at rest or in contact, fixed noise."""
+
+    def __init__(self, addresses: list[str] | str, session: str, **kwargs) -> None:
+        self.client = N0Client(addresses, session=session, timeout_s=kwargs.pop("timeout_s", 60.0), **kwargs)
+        self.spec = self.client.describe()
+        rng = np.random.default_rng(abs(hash(session)) % 2**32)
+        self.images = {cam: rng.integers(0, 255, (96, 96, 3), dtype=np.uint8) for cam in self.spec.cameras}
+        self.noise = rng.standard_normal((self.spec.action_horizon, self.spec.action_dim)).astype(np.float32)
+        self.state = np.zeros(self.spec.state_dim, np.float32)
+
+    def tactile(self, contact: bool) -> dict[str, np.ndarray]:
+        frame = np.full((64, 64, 3), 90, np.uint8)
+        if contact:
+            frame[16:48, 16:48] = 220
+        return {view: frame for view in self.spec.tactile_views}
+
+    def predict(self, contact: bool):
+        return self.client.predict(self.images, self.tactile(contact), self.state, noise=self.noise)
+
+    def info(self) -> dict:
+        """`info` from the replica holding the session (an `info` naming a session goes there)."""
+        return call(self.client.address, {"cmd": "info", "session": self.client.session}, 60.0)
+
+    def replica(self) -> dict:
+        return self.info()["replica"]
+
+
+def _wait_for_replicas(address: str, running: int = 2, timeout_s: float = START_TIMEOUT_S) -> None:
+    client = N0Client(address, timeout_s=60.0)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if client.info()["fleet"]["replica_states"].get("RUNNING", 0) >= running:
+            return
+        time.sleep(1.0)
+    raise AssertionError(f"fewer than {running} replicas running after {timeout_s} s")
+
+
+def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
+    info = N0Client(fleet.addresses[0]).info()
+    assert info["fleet"]["replicas"] == 2 and "consistent hash" in info["fleet"]["placement"]
+    assert info["replica"]["device"] == "cpu" and info["session_store"]["available"] is True
+    homes = {}
+    for i in range(8):
+        name = f"affinity-{i}"
+        seen = set()
+        for address in fleet.addresses:  # the same session through each door
+            robot = Robot(address, name)
+            robot.client.reset(prompt="pick up the ball")
+            for contact in (False, True):
+                result = robot.predict(contact)
+                assert result.implicit_reset is False
+                seen.add(result.extra["replica"])
+        assert len(seen) == 1, f"{name} was served by {seen}"
+        homes[name] = seen.pop()
+    assert len(set(homes.values())) == 2, f"8 sessions all on one replica: {homes}"
+
+
+def test_sessions_on_one_replica_share_a_forward_pass(fleet):
+    robots = [Robot(fleet.addresses[i % 2], f"batch-{i}") for i in range(8)]
+    for robot in robots:
+        robot.client.reset(prompt="pick up the ball")
+        robot.predict(False)
+    batches: list[int] = []
+    errors: list[BaseException] = []
+
+    def run(robot: Robot) -> None:
+        try:
+            for _ in range(3):
+                batches.append(robot.predict(True).extra.get("batch", 0) or 0)
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(r,)) for r in robots]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    assert max(batches) > 1, f"no two sessions shared a batch: {batches}"
+
+
+def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
+    robot = Robot(fleet.addresses, "kill-replica")
+    bystander = Robot(fleet.addresses, "kill-bystander")
+    for r in (robot, bystander):
+        r.client.reset(prompt="pick up the ball")
+        assert r.predict(False).baseline_captured  # the baseline, captured at rest
+    before = robot.predict(True)  # in contact: the difference against that baseline
+    home = robot.replica()
+    assert home["id"] == before.extra["replica"]
+    os.kill(home["pid"], signal.SIGKILL)
+    after = robot.predict(True)
+    assert after.extra["replica"] != home["id"]
+    assert after.implicit_reset is False and after.baseline_captured == () and after.session_reset is False
+    assert after.step == before.step + 1
+    assert after.attempts == 1 and not after.reconnected  # one request, one reply
+    # The same observation against the same baseline with the same noise: the same chunk.
+    np.testing.assert_allclose(after.actions, before.actions, atol=1e-5)
+    still = bystander.predict(True)
+    assert still.implicit_reset is False and still.baseline_captured == ()
+    _wait_for_replicas(fleet.addresses[0])
+
+
+def test_a_killed_front_door_sends_its_robots_to_another(fleet):
+    pid, address = fleet.doors[0]
+    robot = Robot([address, fleet.addresses[1]], "kill-door", timeout_s=3.0, retries=3)
+    robot.client.reset(prompt="pick up the ball")
+    robot.predict(False)
+    before = robot.predict(True)
+    os.kill(pid, signal.SIGKILL)
+    after = robot.predict(True)
+    assert after.reconnected and robot.client.address == fleet.addresses[1]
+    assert after.implicit_reset is False and after.baseline_captured == ()
+    np.testing.assert_allclose(after.actions, before.actions, atol=1e-5)
+    deadline = time.monotonic() + 120
+    while not any("restarted on" in line for line in fleet.lines):  # the launcher brings the door back
+        assert time.monotonic() < deadline, "the killed front door was not restarted"
+        time.sleep(0.5)
+    assert N0Client(address).ping()["status"] == "ok"
+
+
+def test_without_redis_the_fleet_serves_on_with_implicit_resets(fleet, redis_server):
+    _wait_for_replicas(fleet.addresses[0])
+    robot = Robot(fleet.addresses, "no-redis")
+    robot.client.reset(prompt="pick up the ball")
+    robot.predict(False)
+    redis_server.stop()
+    result = robot.predict(True)  # served: the replica still holds the session
+    assert result.implicit_reset is False and result.baseline_captured == ()
+    info = robot.info()
+    assert info["session_store"]["available"] is False
+    home = info["replica"]
+    os.kill(home["pid"], signal.SIGKILL)
+    moved = robot.client.predict(robot.images, robot.tactile(True), robot.state, noise=robot.noise)
+    assert moved.extra["replica"] != home["id"]
+    # Nobody holds the baseline any more: the server says so, and the client restores the episode.
+    assert moved.session_reset or moved.implicit_reset
+    assert "Redis at" in fleet.stderr() and "implicit_reset" in fleet.stderr()
