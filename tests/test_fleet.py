@@ -8,122 +8,34 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from client.local_server import call
 from client.n0_client import N0Client
+from server.fleet import START_TIMEOUT_S, FleetProcess, RedisProcess
 
 pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
 pytest.importorskip("redis", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parent.parent
-START_TIMEOUT_S = 300
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Redis:
-    def __init__(self) -> None:
-        binary = shutil.which("redis-server")
-        if binary is None:
-            pytest.fail("redis-server is not installed (Debian: apt-get install redis-server; .ci/run does)")
-        self.port = _free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.proc = subprocess.Popen([binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-                                      "--appendonly", "no"], stdout=subprocess.DEVNULL)
-        import redis
-
-        client = redis.Redis(port=self.port)
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                client.ping()
-                break
-            except redis.ConnectionError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.1)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
-class Fleet:
-    """`n0-fleet` as a process: its front doors' addresses and pids, its log."""
-
-    def __init__(self, *args: str) -> None:
-        self.err_path = Path(os.environ.get("TMPDIR", "/tmp")) / f"n0-fleet-{os.getpid()}.log"
-        self.err = open(self.err_path, "w")  # noqa: SIM115
-        self.proc = subprocess.Popen([sys.executable, "-m", "server.fleet", *args], cwd=REPO,
-                                     stdout=subprocess.PIPE, stderr=self.err, text=True,
-                                     env={**os.environ, "RAY_DEDUP_LOGS": "0"}, start_new_session=True)
-        self.doors: list[tuple[int, str]] = []
-        self.lines: list[str] = []
-        deadline = time.monotonic() + START_TIMEOUT_S
-        assert self.proc.stdout is not None
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                log = self.err_path.read_text()[-4000:]
-                raise RuntimeError(f"n0-fleet exited ({self.proc.wait()}):\n{log}")
-            self.lines.append(line)
-            if line.startswith("n0-fleet front door pid"):
-                words = line.split()
-                self.doors.append((int(words[4]), words[-1]))
-            if line.startswith("n0-fleet ready"):
-                break
-        else:
-            raise RuntimeError("n0-fleet did not start in time")
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-
-    @property
-    def addresses(self) -> list[str]:
-        return [address for _, address in self.doors]
-
-    def stderr(self) -> str:
-        return self.err_path.read_text()
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(90)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-        self.err.close()
-
 
 @pytest.fixture(scope="module")
 def redis_server():
-    server = Redis()
+    if shutil.which("redis-server") is None:
+        pytest.fail("redis-server is not installed (Debian: apt-get install redis-server; .ci/run does)")
+    server = RedisProcess()
     yield server
     server.stop()
 
 
 @pytest.fixture(scope="module")
 def fleet(redis_server):
-    f = Fleet("--replicas", "2", "--front-doors", "2", "--bind", "tcp://127.0.0.1:0", "--redis",
+    f = FleetProcess("--replicas", "2", "--front-doors", "2", "--bind", "tcp://127.0.0.1:0", "--redis",
               redis_server.url, "--cpus-per-replica", "0.5", "--batch-wait-ms", "30",
               "--log-interval-s", "3600")
     yield f
@@ -268,4 +180,4 @@ def test_without_redis_the_fleet_serves_on_with_implicit_resets(fleet, redis_ser
     assert moved.extra["replica"] != home["id"]
     # Nobody holds the baseline any more: the server says so, and the client restores the episode.
     assert moved.session_reset or moved.implicit_reset
-    assert "Redis at" in fleet.stderr() and "implicit_reset" in fleet.stderr()
+    assert "Redis at" in fleet.log() and "implicit_reset" in fleet.log()

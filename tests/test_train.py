@@ -168,6 +168,29 @@ def test_chunk_weight_repeats_the_frames_that_carry_a_recorded_chunk(env):
         TrainingData(env.ds, env.pre, ROBOT, chunk_weight=0)
 
 
+def test_a_target_per_dataset_takes_each_datasets_own(env, tmp_path):
+    """--target recorded,executed: the statistics of the union are each dataset's own targets
+    together (a demonstration set's labels, a deployment's executed actions)."""
+    from training.cli import targets_for
+
+    labelled = open_dataset(write_synthetic_dataset(tmp_path / "labelled", episodes=2, length=24,
+                                                    baseline_s=0.2, chunk_horizon=H, chunk_every=3))
+    plain = open_dataset(write_synthetic_dataset(tmp_path / "plain", episodes=2, length=24, baseline_s=0.2))
+    recorded = compute_norm_stats(labelled, H, target="recorded")["actions"]
+    executed = compute_norm_stats(plain, H, target="executed")["actions"]
+    both = compute_norm_stats([labelled, plain], H, target="recorded,executed")["actions"]
+    n_rec, n_exe = 2 * 8 * H, 2 * sum(min(H, 24 - t) for t in range(24))  # actions each contributes
+    expected = (recorded.mean * n_rec + executed.mean * n_exe) / (n_rec + n_exe)
+    np.testing.assert_allclose(both.mean, expected, atol=1e-5)
+    all_executed = compute_norm_stats([labelled, plain], H, target="executed")["actions"]
+    assert not np.allclose(both.mean, all_executed.mean)
+    assert targets_for("recorded", 3) == ["recorded"] * 3
+    with pytest.raises(ValueError, match=r"2 targets given .* for 3 --data"):
+        targets_for("recorded,executed", 3)
+    with pytest.raises(ValueError, match="target: expected one of"):
+        compute_norm_stats([labelled, plain], H, target="recorded,labels")
+
+
 def test_chunk_weight_refuses_episodes_recorded_without_their_chunks(env, tmp_path):
     from episodes.dataset import DatasetError
 

@@ -22,6 +22,29 @@ RECON_MODES = ("magnitude", "signed")
 # What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
 # (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
 TARGETS = ("executed", "recorded")
+
+
+def check_targets(text: str) -> str:
+    """`--target`: one of TARGETS, or a comma-separated list of them."""
+    for target in text.split(","):
+        if target not in TARGETS:
+            raise argparse.ArgumentTypeError(f"expected {' or '.join(TARGETS)} (or a comma-separated list, "
+                                             f"one per --data), got {target!r}")
+    return text
+
+
+def targets_for(target: str, datasets: int) -> list[str]:
+    """The target of each of `datasets` datasets from `--target` (one value, or one per dataset)."""
+    targets = target.split(",")
+    if len(targets) == 1:
+        return targets * datasets
+    if len(targets) != datasets:
+        raise ValueError(f"target: {len(targets)} targets given ({target!r}) for {datasets} --data; give "
+                         "one, or one per --data")
+    for t in targets:
+        if t not in TARGETS:
+            raise ValueError(f"target: expected one of {TARGETS} each, got {t!r}")
+    return targets
 ADVANTAGE_DROPOUT = 0.3  # ALTER: the share of samples trained without their advantage tag
 
 
@@ -96,8 +119,10 @@ class TrainConfig:
     chunk_weight: int = option(1, "repeat the frames carrying a recorded action.chunk this many times per "
                                "epoch")
     target: str = option("executed", "action target: the actions executed after each frame, or the chunk "
-                         "recorded on it (action.chunk; only frames carrying one are trained on)",
-                         choices=TARGETS)
+                         "recorded on it (action.chunk; only frames carrying one are trained on); one for "
+                         "every --data, or a comma-separated list, one per --data in order (e.g. "
+                         "recorded,executed: demonstrations' labels, a deployment's own actions)",
+                         type=lambda text: check_targets(text))
     advantage: bool = option(False, "ALTER: advantage-conditioned training from each dataset's labels "
                              "(meta/n0_advantage.parquet, from n0-alter label): every sample's prompt ends "
                              "with 'Advantage: positive' or 'Advantage: negative'; the checkpoint then asks "

@@ -39,7 +39,7 @@ from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
 from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
-from training.cli import ADVANTAGE_DROPOUT, RECON_MODES, TARGETS
+from training.cli import ADVANTAGE_DROPOUT, RECON_MODES, TARGETS, targets_for
 
 
 # ------------------------------------------------------------------------------ frame cache
@@ -175,21 +175,21 @@ def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDa
                        horizon: int, convention: str = DEFAULT_CONVENTION,
                        episodes: Sequence[int] | Sequence[Sequence[int]] | None = None,
                        max_frames: int | None = None, seed: int = 0,
-                       target: str = "executed") -> dict[str, NormStats]:
+                       target: str | Sequence[str] = "executed") -> dict[str, NormStats]:
     """{"state", "actions"} statistics, actions taken in the chunk-relative representation.
 
     Every chunk start τ contributes its H relative actions (padding steps excluded) and its state;
     with target "recorded" the chunk starts are the frames carrying a recorded chunk, and that chunk
     (in ``convention``) is what they contribute. `max_frames` subsamples chunk starts (seeded) to
     bound memory on large datasets. Given several datasets (then `episodes` is one list per dataset,
-    or None), the statistics are those of their union.
+    or None), the statistics are those of their union; `target` is then one for all, or a list or
+    comma-separated string with one per dataset.
     """
     check_convention(convention)
-    if target not in TARGETS:
-        raise ValueError(f"target: expected one of {TARGETS}, got {target!r}")
     several = isinstance(dataset, (list, tuple))
     datasets = [d if isinstance(d, LeRobotDataset) else open_dataset(d)
                 for d in (dataset if several else [dataset])]
+    targets = targets_for(target if isinstance(target, str) else ",".join(target), len(datasets))
     if episodes is None:
         chosen = [list(d.episodes) for d in datasets]
     elif several:
@@ -198,16 +198,22 @@ def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDa
             raise ValueError(f"episodes: expected one list per dataset ({len(datasets)}), got {len(chosen)}")
     else:
         chosen = [list(episodes)]  # type: ignore[arg-type]
-    numeric, recorded, sources = [], [], []
-    for ds, eps in zip(datasets, chosen, strict=True):
-        if target == "recorded":
+    numeric, recorded, sources, kinds = [], [], [], []
+    for ds, eps, kind in zip(datasets, chosen, targets, strict=True):
+        if kind == "recorded":
             sources += [recorded_chunk_convention(ds)] * len(eps)
             recorded += [recorded_chunks(ds.episode(e), horizon) for e in eps]
+        else:
+            sources += [None] * len(eps)
+            recorded += [None] * len(eps)
+        kinds += [kind] * len(eps)
         numeric += [_episode_numeric(ds, e) for e in eps]
-    if target == "recorded":
-        starts = [(k, int(t)) for k, (_, frames) in enumerate(recorded) for t in frames]
-    else:
-        starts = [(k, t) for k, (state, _) in enumerate(numeric) for t in range(len(state))]
+    starts = []
+    for k, (state, _) in enumerate(numeric):
+        if kinds[k] == "recorded":
+            starts += [(k, int(t)) for t in recorded[k][1]]
+        else:
+            starts += [(k, t) for t in range(len(state))]
     if not starts:
         raise DatasetError(f"{', '.join(str(d.root) for d in datasets)}: no frames to compute action "
                            f"statistics from (target {target!r})")
@@ -218,7 +224,7 @@ def compute_norm_stats(dataset: LeRobotDataset | str | Path | Sequence[LeRobotDa
     rel = []
     for k, t in starts:
         state, actions = numeric[k]
-        if target == "recorded":
+        if kinds[k] == "recorded":
             rel.append(convert_chunk(recorded[k][0][t], state[t], sources[k], convention))
         else:
             chunk, is_pad = relative_chunk(actions, state, t, horizon, convention)

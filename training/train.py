@@ -44,7 +44,7 @@ from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
-from training.cli import STAGES, TrainConfig
+from training.cli import STAGES, TrainConfig, targets_for
 from training.data import TrainingData, compute_norm_stats, split_episodes
 from training.losses import LossSettings, TrainStep, future_target, latent_of, prefix_of, to_device
 
@@ -390,7 +390,8 @@ def train(cfg: TrainConfig) -> Path:
     model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
                             tactile_backbone=cfg.tactile_backbone)
     corpus = _open_corpus(cfg, model)
-    parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=cfg.target)
+    targets = targets_for(cfg.target, len(corpus.datasets))
+    parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=targets[i])
              for i in range(len(corpus.datasets))]
     data = _prepared(parts, main, cfg.cache_dir)
     loader, sampler = _loader(data, cfg, world, device)
@@ -407,7 +408,8 @@ def train(cfg: TrainConfig) -> Path:
         frames = sum(ep.length for part in parts for ep in part.episodes)
         weighting = (f", {len(data)} samples an epoch (chunk frames x{cfg.chunk_weight})"
                      if cfg.chunk_weight > 1 else
-                     f", {len(data)} with a recorded chunk (the targets)" if cfg.target == "recorded" else "")
+                     f", {len(data)} samples (recorded chunks, or frames, per --target {cfg.target})"
+                     if "recorded" in targets else "")
         episodes = sum(len(part.episodes) for part in parts)
         print(f"stage {cfg.stage}: {sum(p.numel() for p in params):,} trainable parameters, {frames} frames"
               f"{weighting} ({episodes} episodes of {len(parts)} dataset(s)), robot {corpus.robot!r}, "
