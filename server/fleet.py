@@ -21,6 +21,7 @@ import argparse
 import asyncio
 import logging
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -178,6 +179,12 @@ class SessionMirror:
         return {"url": self.url, "available": self.available, "failures": self.failures}
 
 
+def new_generation(session: Any) -> None:
+    """Mark a change of the session's reset or baselines. Random, not counted: two replicas that
+    each made a session of one name (Redis lost it in between) must not agree by chance."""
+    session.generation = random.getrandbits(62)
+
+
 def restore_session(session: Any, state: dict[str, Any]) -> None:
     """Put a session read from Redis into a replica's (fresh or stale) `Session`."""
     session.robot, session.prompt = state["robot"], state["prompt"]
@@ -271,7 +278,7 @@ class PolicyReplica:
             assert isinstance(request, ResetRequest)
             session = self.sessions.open(name)
             session.reset(request.robot, request.prompt, request.tactile_views)
-            session.generation += 1
+            new_generation(session)
             if self.mirror is not None:
                 await self.mirror.save(session)
             return ok_reply(request.id, session=name, episode=session.episode)
@@ -340,7 +347,7 @@ class PolicyReplica:
         step = session.step
         session.step += 1
         if captured or implicit:
-            session.generation += 1
+            new_generation(session)
             if self.mirror is not None:  # before the reply: a replica lost after it loses no baseline
                 await self.mirror.save(session)
         elif self.mirror is not None:

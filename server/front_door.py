@@ -143,14 +143,13 @@ class FrontDoor:
         nbytes = sum(len(f) for f in body)
         conn = self._connections.get(peer)
         outstanding = len(conn.replies) if conn is not None else 0
-        refusal = None
+        refusal = None  # a message over max_message_bytes is answered too_large in its turn (_answer)
         if outstanding >= 2 * self.max_pending:
             refusal = (f"this connection has {outstanding} replies not yet sent (limit "
                        f"{2 * self.max_pending}); read them before sending more")
-        elif nbytes > self.limits.max_message_bytes:
-            refusal = None  # answered too_large in order, below
-        elif self._nbytes + nbytes > self.max_queue_bytes or \
-                (conn is not None and conn.nbytes + nbytes > self.max_queue_bytes // 4):
+        elif nbytes <= self.limits.max_message_bytes and (
+                self._nbytes + nbytes > self.max_queue_bytes or
+                (conn is not None and conn.nbytes + nbytes > self.max_queue_bytes // 4)):
             refusal = (f"the front door holds {self._nbytes >> 20} MiB of requests (limit "
                        f"{self.max_queue_bytes >> 20} MiB, a quarter per connection)")
         if refusal is not None:
@@ -236,11 +235,15 @@ class FrontDoor:
 
     async def _call(self, session: str, request: Any, decode_ms: float) -> dict[str, Any]:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
+        from ray.serve.exceptions import BackPressureError
 
         for attempt in range(1, REPLICA_ATTEMPTS + 1):
             try:
                 replica = self.handle.options(session_id=session)
                 return await replica.handle.remote(session, request, decode_ms)
+            except BackPressureError:
+                raise ProtocolError(OVERLOADED, "the session's replica holds as many requests as it may "
+                                    "(--max-ongoing-requests); try again") from None
             except (RayActorError, ActorDiedError, ActorUnavailableError) as exc:
                 if attempt == REPLICA_ATTEMPTS:
                     raise ProtocolError(NOT_READY, f"no replica could take the request after {attempt} "

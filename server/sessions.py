@@ -53,7 +53,7 @@ class Session:
     episode: str = ""  # a new id at every reset (explicit or implicit): replies carry it
     was_reset: bool = False
     last_seen: float = 0.0
-    # Bumped by a fleet replica whenever the reset or the baselines change, so that a replica can
+    # Changed by a fleet replica whenever the reset or the baselines change, so that a replica can
     # tell its copy of a session from a newer one in Redis (server.fleet); n0-serve leaves it.
     generation: int = 0
 

@@ -13,10 +13,14 @@ import time
 
 import numpy as np
 import pytest
+import zmq
 
 from client.local_server import call
 from client.n0_client import N0Client
 from server.fleet import START_TIMEOUT_S, FleetProcess, RedisProcess
+from tests.attacks import ATTACKS, Bystander
+
+BY_NAME = {a.name: a for a in ATTACKS}
 
 pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
 pytest.importorskip("redis", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
@@ -122,6 +126,47 @@ def test_sessions_on_one_replica_share_a_forward_pass(fleet):
         t.join(120)
     assert not errors, errors
     assert max(batches) > 1, f"no two sessions shared a batch: {batches}"
+
+
+@pytest.fixture(scope="module")
+def bystander(fleet):
+    b = Bystander(zmq.Context.instance(), fleet.addresses[0])
+    b.calibrate()
+    return b
+
+
+@pytest.mark.parametrize(("name", "codes", "says"), [
+    ("heavy-images", {"ok": 3}, None),
+    ("nil-lists", {"bad_request": 2}, "unexpected field 'junk'"),
+    ("nested-list-image", {"bad_request": 1}, "items in its maps and lists"),
+    ("million-frames", {"too_large": 1}, "more than 256 array frames"),
+    ("implicit-session", {"bad_request": 1}, "are the server's own"),
+])
+def test_a_front_door_keeps_the_transports_bounds(fleet, bystander, name, codes, says):
+    """The attacks of tests/test_hostile.py through a front door, a bystander session beside each."""
+    bystander.start()
+    try:
+        seen = BY_NAME[name].run(zmq.Context.instance(), fleet.addresses[0])
+    finally:
+        bystander.stop()
+    assert seen["codes"] == codes and (says is None or says in seen["messages"][0]), seen
+    assert bystander.refused == [] and bystander.predicts, bystander.refused
+    assert bystander.max_action_diff < 1e-4, bystander.max_action_diff
+    # The door's loop only reads and routes: decoding runs on its readers, inference elsewhere.
+    assert max(bystander.pings) < (5.0 if name == "million-frames" else 1.0), max(bystander.pings)
+
+
+def test_a_flood_of_predicts_through_a_door_is_refused_to_the_flooder_alone(fleet, bystander):
+    bystander.start()
+    try:
+        seen = BY_NAME["predict-flood"].run(zmq.Context.instance(), fleet.addresses[0])
+    finally:
+        bystander.stop()
+    assert seen["replies"] == 2_000
+    assert seen["codes"].get("overloaded", 0) > 0 and seen["codes"].get("ok", 0) > 0
+    assert bystander.refused == [] and bystander.predicts
+    assert BY_NAME["pipelined-order"].run(zmq.Context.instance(), fleet.addresses[0]) == \
+        {"rounds": 5, "in_order": 5}
 
 
 def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
