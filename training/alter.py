@@ -241,6 +241,10 @@ def label_command(args: argparse.Namespace) -> int:
         n = int(np.sum(stage == k))
         share = float(positive[stage == k].mean()) if n else float("nan")
         print(f"  {name:12s} {n:7d} frames  positive {share:.2f}  threshold {q[k]:.4f}")
+    print("per dataset:")
+    for ds, scores in zip(datasets, per_dataset, strict=True):
+        frames = np.concatenate([label_of(s, q) for s in scores]) if scores else np.zeros(0, bool)
+        print(f"  {ds.root}: {len(scores)} episodes, {frames.size} frames, positive {frames.mean():.2f}")
     return 0
 
 
@@ -289,7 +293,7 @@ def plot_command(args: argparse.Namespace) -> int:
         t = np.arange(length)
         curves[index] = score_pairs(model, obs, 0, index, t, np.zeros(length, int))
     image = _progress_figure(curves, edges, {i: str(ds.episode_meta(i).get("outcome", "?")) for i in curves},
-                             title=f"predicted progress, {ds.root.name}")
+                             title=f"predicted progress, {_dataset_name(ds.root)}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if args.rerun:
@@ -312,6 +316,11 @@ def plot_command(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------
+
+
+def _dataset_name(root: Path) -> str:
+    """A dataset's name for a title: its folder, with the parent's where the folder is a split."""
+    return f"{root.parent.name}/{root.name}" if root.name in ("train", "holdout") else root.name
 
 
 def _progress_figure(curves: dict[int, np.ndarray], edges: np.ndarray, outcomes: dict[int, str],
