@@ -259,9 +259,16 @@ class FrontDoor:
         session = request.session or f"info-{uuid.uuid4().hex}"
         replica = await self.handle.options(session_id=session).info.remote()
         states = await asyncio.get_running_loop().run_in_executor(None, replica_states)
+        # Every replica's own description: random names land on every replica of the ring soon.
+        asks = [self.handle.options(session_id=f"info-{uuid.uuid4().hex}").info.remote()
+                for _ in range(4 * self.replicas)]
+        probes = await asyncio.gather(*asks, return_exceptions=True)
+        seen = {p["replica"]["id"]: {**p["replica"], "sessions": p["sessions"]}
+                for p in (replica, *probes) if isinstance(p, dict)}
         return ok_reply(request.id, protocol=PROTOCOL_VERSION, wire_modes=list(WIRE_MODES),
                         max_message_bytes=self.limits.max_message_bytes, **replica,
                         fleet={"replicas": self.replicas, "replica_states": states, "placement": PLACEMENT,
+                               "replicas_seen": sorted(seen.values(), key=lambda r: r["id"]),
                                "front_door": self.address, "retried_requests": self.retried})
 
     # ---- out ---------------------------------------------------------------------------------

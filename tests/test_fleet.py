@@ -88,6 +88,7 @@ def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
     info = N0Client(fleet.addresses[0]).info()
     assert info["fleet"]["replicas"] == 2 and "consistent hash" in info["fleet"]["placement"]
     assert info["replica"]["device"] == "cpu" and info["session_store"]["available"] is True
+    assert [r["device"] for r in info["fleet"]["replicas_seen"]] == ["cpu", "cpu"]
     homes = {}
     for i in range(8):
         name = f"affinity-{i}"

@@ -345,7 +345,8 @@ def _progress_figure(curves: dict[int, np.ndarray], edges: np.ndarray, outcomes:
         y = int(y_of(v))
         cv2.line(image, (left, y), (width - right, y), (120, 120, 120), 1)
         cv2.putText(image, f"{v:.0f}", (left - 20, y + 4), font, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
-    colours = [(200, 80, 40), (40, 140, 40), (40, 60, 200), (160, 40, 160), (20, 160, 170)]
+    colours = [(200, 80, 40), (40, 140, 40), (40, 60, 200), (160, 40, 160), (20, 160, 170), (120, 120, 120),
+               (230, 160, 0), (0, 0, 0)]
     for k, (index, curve) in enumerate(curves.items()):
         colour = colours[k % len(colours)]
         x = left + np.arange(curve.size) * (width - left - right) / max(1, longest - 1)
