@@ -8,9 +8,11 @@ Three figures, each from processes started here in this run (Ray and Redis inclu
      tactile views), against `n0-serve` and then against `n0-fleet --replicas 1` with Redis; the
      fleet minus the single server, median and p99 of the round trip.
   2. throughput: `--clients` robots (one session each, each waiting for its reply before sending the
-     next) for `--seconds`, against fleets of 1 and 2 replicas.
+     next) for `--seconds`, against the single `n0-serve` and fleets of 1 and 2 replicas.
   3. re-homing: on the 2-replica fleet, kill the replica holding a session mid-episode; the time of
      that session's next predict, which another replica answers from the session read back from Redis.
+Every model process computes with one intra-op thread (OMP_NUM_THREADS=1, what Ray gives a replica
+of one CPU), so the single server and the replicas compare like for like.
 """
 
 from __future__ import annotations
@@ -106,6 +108,7 @@ def main() -> int:
     p.add_argument("--clients", type=int, default=8)
     p.add_argument("--seconds", type=float, default=20.0)
     args = p.parse_args()
+    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by n0-serve, n0-fleet and its Ray workers
     what = (["--preset", args.preset] if args.preset else
             ["--checkpoint", args.checkpoint] if args.checkpoint else [])
     common = [*what, "--batch-wait-ms", "2", "--log-interval-s", "3600", "--log-level", "WARNING"]
@@ -114,6 +117,7 @@ def main() -> int:
     try:
         with start_server(*common) as single:
             base = round_trips(single.address, args.requests, args.warmup)
+            alone = throughput([single.address], args.clients, args.seconds)
             single.stop()
         fleet = FleetProcess(*common, "--replicas", "1", "--redis", redis.url, "--bind", "tcp://127.0.0.1:0")
         try:
@@ -137,6 +141,7 @@ def main() -> int:
     print(f"  added by the fleet   median {np.median(fleet_rt) - np.median(base):+7.2f} ms  "
           f"p99 {np.percentile(fleet_rt, 99) - np.percentile(base, 99):+7.2f} ms")
     print(f"throughput, {args.clients} clients for {args.seconds:.0f} s:")
+    print(f"  n0-serve    {alone[0]:7.1f} predicts/s (median batch {alone[1]:.0f})")
     print(f"  1 replica   {one[0]:7.1f} predicts/s (median batch {one[1]:.0f})")
     print(f"  2 replicas  {two[0]:7.1f} predicts/s (median batch {two[1]:.0f}), x{two[0] / one[0]:.2f}")
     print(f"re-homing: the first predict after its replica was killed took {rehome_s:.2f} s "

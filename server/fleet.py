@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
@@ -197,6 +198,67 @@ def restore_session(session: Any, state: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Batching inside a replica
+
+
+class Batches:
+    """Predicts of different sessions in one forward pass, the batch taken when the model is free.
+
+    As `server.batching` does for `n0-serve`: the oldest waiting observation waits at most
+    `wait_s` from its arrival for companions, and a batch takes every waiting observation up to
+    `max_rows` rows (a probe takes two). Under load the oldest has already waited through the
+    running batch, so the next one leaves full at once. (Ray's `serve.batch` forms its batches as
+    requests arrive, not when the model is free: behind a running batch it queued batches of one,
+    measured in docs/benchmarks.md, "Fleet".)"""
+
+    def __init__(self, infer: Any, max_rows: int, wait_s: float) -> None:
+        self._infer = infer  # async: list of observations -> list of results
+        self.max_rows, self.wait_s = max_rows, wait_s
+        self._waiting: deque[tuple[Any, asyncio.Future, float]] = deque()
+        self._arrived = asyncio.Event()
+        self._worker: asyncio.Task | None = None
+
+    async def run(self, observation: Any) -> Any:
+        future = asyncio.get_running_loop().create_future()
+        self._waiting.append((observation, future, time.monotonic()))
+        self._arrived.set()
+        if self._worker is None or self._worker.done():
+            self._worker = asyncio.ensure_future(self._work())
+        return await future
+
+    def _rows(self) -> int:
+        return sum(observation.rows for observation, _, _ in self._waiting)
+
+    async def _work(self) -> None:
+        while self._waiting:
+            deadline = self._waiting[0][2] + self.wait_s
+            while self._rows() < self.max_rows and (left := deadline - time.monotonic()) > 0:
+                self._arrived.clear()
+                try:
+                    await asyncio.wait_for(self._arrived.wait(), left)
+                except asyncio.TimeoutError:
+                    break
+            batch, rows = [], 0
+            while self._waiting and (not batch or rows + self._waiting[0][0].rows <= self.max_rows):
+                item = self._waiting.popleft()
+                batch.append(item)
+                rows += item[0].rows
+            batch = [item for item in batch if not item[1].cancelled()]
+            if not batch:
+                continue
+            try:
+                results = await self._infer([observation for observation, _, _ in batch])
+            except Exception as exc:  # every waiting request gets the failure, none hangs
+                for _, future, _ in batch:
+                    if not future.done():
+                        future.set_exception(exc)
+                continue
+            for (_, future, _), result in zip(batch, results, strict=True):
+                if not future.done():
+                    future.set_result(result)
+
+
+# ---------------------------------------------------------------------------------------------
 # One replica
 
 
@@ -205,9 +267,8 @@ class PolicyReplica:
 
     Ray runs `handle` on the replica's event loop; the costly half of preprocessing runs on
     `readers` threads and inference on one more, so the loop stays free to take requests of other
-    sessions while a batch runs. Predicts of different sessions are batched by Ray's `serve.batch`
-    (up to `max_batch` requests, waiting `batch_wait_ms` for the first one's companions); requests of
-    one session are handled one at a time, in the order the front door sends them."""
+    sessions while a batch runs. Predicts of different sessions share a forward pass (`Batches`);
+    requests of one session are handled one at a time, in the order the front door sends them."""
 
     def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any],
                  redis_url: str | None) -> None:
@@ -233,9 +294,7 @@ class PolicyReplica:
         self._next_expiry = 0.0
         self.rehomed = 0  # sessions read back from Redis
         self.implicit_resets = 0
-        # Ray's batching, per replica: concurrent `_batch(observation)` calls become one `_infer` call.
-        self._batch = serve.batch(max_batch_size=self.config.max_batch,
-                                  batch_wait_timeout_s=self.config.batch_wait_ms / 1000.0)(self._infer)
+        self._batches = Batches(self._infer, self.config.max_batch, self.config.batch_wait_ms / 1000.0)
         log.info("replica %s (pid %d) serving %s on %s", self.replica_id, self.pid, self.policy.name,
                  self.policy.device)
 
@@ -355,7 +414,7 @@ class PolicyReplica:
             self._background.add(task)
             task.add_done_callback(self._background.discard)
         preprocess_ms = (time.perf_counter() - started) * 1000.0
-        outcome, batch_started, infer_ms, rows = await self._batch(observation)
+        outcome, batch_started, infer_ms, rows = await self._batches.run(observation)
         timing = {"decode_ms": decode_ms, "queue_ms": (batch_started - started) * 1000.0,
                   "preprocess_ms": preprocess_ms, "infer_ms": infer_ms,
                   "total_ms": (time.perf_counter() - received) * 1000.0 + decode_ms}

@@ -22,14 +22,42 @@ from tests.attacks import ATTACKS, Bystander
 
 BY_NAME = {a.name: a for a in ATTACKS}
 
-pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
-pytest.importorskip("redis", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
 
 pytestmark = pytest.mark.slow
 
 
+def test_a_batch_is_taken_when_the_model_is_free():
+    """Behind a running batch, everything that arrived meanwhile leaves together (up to max_rows)."""
+    import asyncio
+
+    from server.fleet import Batches
+
+    sizes: list[int] = []
+
+    async def infer(observations):
+        sizes.append(sum(o.rows for o in observations))
+        await asyncio.sleep(0.05)
+        return [o.rows for o in observations]
+
+    class Obs:
+        def __init__(self, rows: int) -> None:
+            self.rows = rows
+
+    async def main():
+        batches = Batches(infer, max_rows=4, wait_s=0.0)
+        first = asyncio.ensure_future(batches.run(Obs(1)))
+        await asyncio.sleep(0.01)  # the first batch runs; five arrive behind it, one a probe (2 rows)
+        rest = [asyncio.ensure_future(batches.run(Obs(r))) for r in (1, 2, 1, 1, 1)]
+        return await asyncio.gather(first, *rest)
+
+    assert asyncio.run(main()) == [1, 1, 2, 1, 1, 1]
+    assert sizes == [1, 4, 2]  # 1 + 2 + 1 fill four rows; the last two go next
+
+
 @pytest.fixture(scope="module")
 def redis_server():
+    pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
+    pytest.importorskip("redis", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
     if shutil.which("redis-server") is None:
         pytest.fail("redis-server is not installed (Debian: apt-get install redis-server; .ci/run does)")
     server = RedisProcess()
@@ -148,6 +176,9 @@ def test_a_front_door_keeps_the_transports_bounds(fleet, bystander, name, codes,
     bystander.start()
     try:
         seen = BY_NAME[name].run(zmq.Context.instance(), fleet.addresses[0])
+        deadline = time.monotonic() + 60  # a short attack may end before the bystander's first reply
+        while not bystander.predicts and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         bystander.stop()
     assert seen["codes"] == codes and (says is None or says in seen["messages"][0]), seen
