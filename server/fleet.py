@@ -12,7 +12,8 @@ is also written to Redis, with the session TTL, whenever it changes, so a replic
 session it does not hold (its replica died, or the ring changed) reads it back and the episode goes
 on; without Redis, or with Redis down, that session starts again with `implicit_reset`.
 
-Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`); nothing else imports this module.
+Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`), imported only once a fleet starts;
+besides `n0-fleet`, only the front doors import this module.
 """
 
 from __future__ import annotations
@@ -385,23 +386,10 @@ class PolicyReplica:
         frames_task = loop.run_in_executor(self._readers, self.policy.frames, request)
         session, created = await self._session(name)
         frames = await frames_task
-        implicit = not session.was_reset
-        if implicit:
-            session.reset(None, None, None)
-            self.implicit_resets += 1
         started = time.perf_counter()
-        noise = self._rng.standard_normal((self.policy.spec.action_horizon, self.policy.spec.action_dim)) \
-            .astype(np.float32)
-        if request.probe is None and self.config.probe is not None:
-            request.probe = self.config.probe
-        try:
-            observation = self.policy.prepare(request, session, noise, frames)
-        except ProtocolError:  # a refused request changes no session
-            if created:
-                self.sessions.close(name)
-            elif implicit:
-                session.was_reset = False
-            raise
+        observation, implicit = self.policy.prepare_predict(request, self.sessions, name, created, self._rng,
+                                                            self.config.probe, frames)
+        self.implicit_resets += implicit
         captured = list(observation.tactile.captured) if observation.tactile else []
         step = session.step
         session.step += 1

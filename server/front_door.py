@@ -51,7 +51,7 @@ from client.protocol import (
     wire_of,
 )
 from server.fleet import APP_NAME, DEPLOYMENT, PLACEMENT
-from server.transport import INLINE_BYTES, RCVHWM, identity_session, split_envelope
+from server.transport import INLINE_BYTES, RCVHWM, identity_session, receive_bounded, split_envelope
 
 log = logging.getLogger(__name__)
 
@@ -119,22 +119,11 @@ class FrontDoor:
 
     # ---- in ----------------------------------------------------------------------------------
     def _receive(self) -> list[Any] | None:
-        """One message, frame by frame, as `server.transport.Server._receive` reads it."""
-        first = self._sync.recv(zmq.NOBLOCK, copy=False)
-        frames, dropped, more = [first], 0, first.more
-        keep = self.limits.max_frames + 3
-        while more:
-            frame = self._sync.recv(copy=False)
-            more = frame.more
-            if len(frames) < keep:
-                frames.append(frame)
-            else:
-                dropped += 1
-        if not dropped:
+        """One message, within the transport's bounds (`server.transport.receive_bounded`)."""
+        frames, refusal = receive_bounded(self._sync, self.limits)
+        if refusal is None:
             return frames
-        envelope, body = split_envelope(frames)
-        self._send([*envelope, *encode_body(error_reply(
-            TOO_LARGE, f"message has more than {self.limits.max_frames} array frames"), wire_of(body))])
+        self._send(refusal)
         return None
 
     def _admit(self, frames: list[Any]) -> None:

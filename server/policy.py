@@ -17,11 +17,11 @@ import numpy as np
 import torch
 
 import model
-from client.protocol import ModelSpec, PredictRequest, bad_request
+from client.protocol import ModelSpec, PredictRequest, ProtocolError, bad_request
 from kinematics.relative import check_convention
 from model.checkpoint import resolve_dtype
 from model.preprocess import Preprocessor
-from server.sessions import Session, TactileDifferences
+from server.sessions import Session, SessionStore, TactileDifferences
 
 log = logging.getLogger(__name__)
 
@@ -173,6 +173,29 @@ class Policy:
         noise = request.noise if request.noise is not None else noise
         return ModelInputs(images=frames.images, tokens=tokens, token_mask=token_mask, tactile=tactile,
                            noise=noise, robot=robot, prompt=prompt, probe=request.probe)
+
+    def prepare_predict(self, request: PredictRequest, sessions: SessionStore, name: str, created: bool,
+                        rng: np.random.Generator, probe: str | None,
+                        frames: Frames) -> tuple[ModelInputs, bool]:
+        """A predict on session `name` of `sessions` (`created`: by this request): a session never
+        reset is reset here (implicitly), the noise drawn from `rng` unless the request brings its
+        own, `probe` the default probe. A refused request leaves the store as it was (the session
+        it created is dropped again). Returns (the model inputs, whether the reset was implicit)."""
+        session = sessions.open(name)
+        implicit = not session.was_reset
+        if implicit:
+            session.reset(None, None, None)
+        noise = rng.standard_normal((self.spec.action_horizon, self.spec.action_dim)).astype(np.float32)
+        if request.probe is None and probe is not None:
+            request.probe = probe
+        try:
+            return self.prepare(request, session, noise, frames), implicit
+        except ProtocolError:
+            if created:
+                sessions.close(name)
+            elif implicit:
+                session.was_reset = False
+            raise
 
     # ---- inference worker --------------------------------------------------------------------
     def infer(self, batch: list[ModelInputs]) -> list[Outcome]:

@@ -129,6 +129,29 @@ def split_envelope(frames: list[Any]) -> tuple[list[bytes], list[Any]]:
     return [_bytes(frames[0])], frames[1:]
 
 
+def receive_bounded(sock: zmq.Socket, limits: Limits) -> tuple[list[zmq.Frame], list[Any] | None]:
+    """One message whose first frame is ready, read frame by frame: frames past the most a request
+    can hold (routing identity, delimiter, header and `max_frames` array frames) are read and
+    dropped one at a time, empty ones included. (frames, None), or (the frames kept, the
+    `too_large` reply to send) when frames were dropped."""
+    first = sock.recv(zmq.NOBLOCK, copy=False)
+    frames, dropped, more = [first], 0, first.more
+    keep = limits.max_frames + 3
+    while more:  # a multipart message arrives whole: its frames are all there
+        frame = sock.recv(copy=False)
+        more = frame.more
+        if len(frames) < keep:
+            frames.append(frame)
+        else:
+            dropped += 1
+    if not dropped:
+        return frames, None
+    envelope, body = split_envelope(frames)
+    reply = error_reply(TOO_LARGE, f"message has more than {limits.max_frames} array frames "
+                        f"({len(frames) + dropped - len(envelope) - 1} after the header)")
+    return frames, [*envelope, *encode_body(reply, wire_of(body))]
+
+
 def _bytes(frame: Any) -> bytes:
     return frame.bytes if isinstance(frame, zmq.Frame) else frame
 
@@ -289,22 +312,10 @@ class Server:
         ones included, so a message of a million frames never becomes a million objects here; its
         sender gets one `too_large`. None when the message was refused. (libzmq itself holds a
         multipart message until its last frame: docs/security.md.)"""
-        first = self.router.recv(zmq.NOBLOCK, copy=False)
-        frames, dropped, more = [first], 0, first.more
-        keep = self.limits.max_frames + 3
-        while more:  # a multipart message arrives whole: its frames are all there
-            frame = self.router.recv(copy=False)
-            more = frame.more
-            if len(frames) < keep:
-                frames.append(frame)
-            else:
-                dropped += 1
-        if not dropped:
+        frames, refusal = receive_bounded(self.router, self.limits)
+        if refusal is None:
             return frames
-        envelope, body = split_envelope(frames)
-        reply = error_reply(TOO_LARGE, f"message has more than {self.limits.max_frames} array frames "
-                            f"({len(frames) + dropped - len(envelope) - 1} after the header)")
-        self.router.send_multipart([*envelope, *encode_body(reply, wire_of(body))], copy=False)
+        self.router.send_multipart(refusal, copy=False)
         self.stats.record_reply("?", 0.0, TOO_LARGE)
         return None
 
@@ -473,23 +484,10 @@ class Server:
         if full is not None:
             raise ProtocolError(OVERLOADED, full)
         created = name not in self.sessions
-        session = self.sessions.open(name)
-        implicit = not session.was_reset
-        if implicit:
-            session.reset(None, None, None)
         started = time.perf_counter()
-        noise = self._rng.standard_normal((self.policy.spec.action_horizon, self.policy.spec.action_dim)) \
-            .astype(np.float32)
-        try:
-            if request.probe is None and self.config.probe is not None:
-                request.probe = self.config.probe
-            observation = self.policy.prepare(request, session, noise, frames)
-        except ProtocolError:  # a refused request changes no session
-            if created:
-                self.sessions.close(name)
-            elif implicit:
-                session.was_reset = False
-            raise
+        observation, implicit = self.policy.prepare_predict(request, self.sessions, name, created, self._rng,
+                                                            self.config.probe, frames)
+        session = self.sessions.open(name)
         if not self._keep_frames:  # the raw frames are done with: the queue holds the model's inputs
             request.images, request.tactile = {}, {}
         job = Job(envelope=message.envelope, session=name, received=message.received, request=request,
