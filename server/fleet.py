@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import os
 import random
@@ -29,7 +30,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -199,6 +200,36 @@ def restore_session(session: Any, state: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# Requests of one session, one at a time
+
+
+class SessionLocks:
+    """One asyncio lock per session name, held while a request of that session runs; a name's
+    lock is dropped when nobody holds or waits for it (so idle sessions cost nothing)."""
+
+    def __init__(self) -> None:
+        self._locks: dict[str, tuple[asyncio.Lock, int]] = {}  # name -> (lock, holders and waiters)
+
+    @contextlib.asynccontextmanager
+    async def hold(self, name: str) -> AsyncIterator[None]:
+        lock, users = self._locks.get(name, (None, 0))
+        lock = lock or asyncio.Lock()
+        self._locks[name] = (lock, users + 1)
+        try:
+            async with lock:
+                yield
+        finally:
+            lock, users = self._locks[name]
+            if users == 1:
+                del self._locks[name]
+            else:
+                self._locks[name] = (lock, users - 1)
+
+    def __len__(self) -> int:
+        return len(self._locks)
+
+
+# ---------------------------------------------------------------------------------------------
 # Batching inside a replica
 
 
@@ -290,7 +321,7 @@ class PolicyReplica:
         self._rng = np.random.default_rng([self.config.seed, salt])
         self._readers = ThreadPoolExecutor(self.config.readers, thread_name_prefix="reader")
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="inference")
-        self._locks: dict[str, asyncio.Lock] = {}
+        self._locks = SessionLocks()
         self._background: set[asyncio.Future] = set()
         self._next_expiry = 0.0
         self.rehomed = 0  # sessions read back from Redis
@@ -317,20 +348,14 @@ class PolicyReplica:
     async def handle(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:
         """The reply to one reset, predict or close of session `name`."""
         self._expire()
-        lock = self._locks.get(name)
-        if lock is None:
-            lock = self._locks[name] = asyncio.Lock()
         try:
-            async with lock:
+            async with self._locks.hold(name):
                 return await self._dispatch(name, request, decode_ms)
         except ProtocolError as exc:
             return exc.reply(request.id)
         except Exception as exc:  # one request's bug must not take the replica down
             log.exception("request failed")
             return error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request.id)
-        finally:
-            if not lock.locked() and self._locks.get(name) is lock:
-                del self._locks[name]
 
     # ---- one request ---------------------------------------------------------------------------
     async def _dispatch(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:

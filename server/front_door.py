@@ -50,7 +50,7 @@ from client.protocol import (
     request_id_of,
     wire_of,
 )
-from server.fleet import APP_NAME, DEPLOYMENT, PLACEMENT
+from server.fleet import APP_NAME, DEPLOYMENT, PLACEMENT, SessionLocks
 from server.transport import INLINE_BYTES, RCVHWM, identity_session, receive_bounded, split_envelope
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,7 @@ class FrontDoor:
         self._sync = zmq.Socket.shadow(self.router.underlying)
         self._readers = ThreadPoolExecutor(readers, thread_name_prefix="reader")
         self._connections: dict[bytes, _Connection] = {}
-        self._sessions: dict[str, asyncio.Lock] = {}
+        self._sessions = SessionLocks()
         self._nbytes = 0
         self._tasks: set[asyncio.Task] = set()
         self.retried = 0
@@ -212,15 +212,8 @@ class FrontDoor:
 
     async def _forward(self, session: str, request: Any, decode_ms: float) -> dict[str, Any]:
         """The session's replica's reply; requests of one session go one at a time, in order."""
-        lock = self._sessions.get(session)
-        if lock is None:
-            lock = self._sessions[session] = asyncio.Lock()
-        try:
-            async with lock:
-                return await self._call(session, request, decode_ms)
-        finally:
-            if not lock.locked() and self._sessions.get(session) is lock:
-                del self._sessions[session]
+        async with self._sessions.hold(session):
+            return await self._call(session, request, decode_ms)
 
     async def _call(self, session: str, request: Any, decode_ms: float) -> dict[str, Any]:
         from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError

@@ -54,6 +54,30 @@ def test_a_batch_is_taken_when_the_model_is_free():
     assert sizes == [1, 4, 2]  # 1 + 2 + 1 fill four rows; the last two go next
 
 
+def test_requests_of_one_session_run_one_at_a_time_in_order():
+    import asyncio
+
+    from server.fleet import SessionLocks
+
+    locks = SessionLocks()
+    events: list[str] = []
+
+    async def request(name: str, tag: str) -> None:
+        async with locks.hold(name):
+            events.append(f"{tag}+")
+            await asyncio.sleep(0.01)
+            events.append(f"{tag}-")
+
+    async def main() -> int:
+        await asyncio.gather(request("a", "a1"), request("a", "a2"), request("b", "b1"), request("a", "a3"))
+        return len(locks)
+
+    assert asyncio.run(main()) == 0  # nothing kept once nobody holds or waits
+    a = [e for e in events if e.startswith("a")]
+    assert a == ["a1+", "a1-", "a2+", "a2-", "a3+", "a3-"]  # one at a time, in arrival order
+    assert events.index("b1+") < events.index("a1-")  # another session does not wait
+
+
 @pytest.fixture(scope="module")
 def redis_server():
     pytest.importorskip("ray.serve", reason="the fleet needs the fleet extra: pip install -e '.[fleet]'")
