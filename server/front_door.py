@@ -93,6 +93,12 @@ class FrontDoor:
         self._nbytes = 0
         self._tasks: set[asyncio.Task] = set()
         self.retried = 0
+        # Ray's exceptions, resolved once (Ray is loaded by the time a door is built, not at import).
+        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
+        from ray.serve.exceptions import BackPressureError
+
+        self._replica_lost = (RayActorError, ActorDiedError, ActorUnavailableError)
+        self._back_pressure = BackPressureError
         self._stop = asyncio.Event()
 
     def stop(self) -> None:
@@ -216,17 +222,14 @@ class FrontDoor:
             return await self._call(session, request, decode_ms)
 
     async def _call(self, session: str, request: Any, decode_ms: float) -> dict[str, Any]:
-        from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError
-        from ray.serve.exceptions import BackPressureError
-
         for attempt in range(1, REPLICA_ATTEMPTS + 1):
             try:
                 replica = self.handle.options(session_id=session)
                 return await replica.handle.remote(session, request, decode_ms)
-            except BackPressureError:
+            except self._back_pressure:
                 raise ProtocolError(OVERLOADED, "the session's replica holds as many requests as it may "
                                     "(--max-ongoing-requests); try again") from None
-            except (RayActorError, ActorDiedError, ActorUnavailableError) as exc:
+            except self._replica_lost as exc:
                 if attempt == REPLICA_ATTEMPTS:
                     raise ProtocolError(NOT_READY, f"no replica could take the request after {attempt} "
                                         f"attempts ({type(exc).__name__}); try again") from None
