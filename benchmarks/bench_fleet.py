@@ -27,7 +27,7 @@ import numpy as np
 
 from client.local_server import call, start_server
 from client.n0_client import N0Client
-from server.fleet import FleetProcess, RedisProcess
+from tests.fleet_harness import FleetProcess, RedisProcess
 
 
 class Robot:

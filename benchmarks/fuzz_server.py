@@ -44,7 +44,9 @@ from tests.fuzzing import hostile_messages, valid_predict
 
 
 def attack_table() -> None:
-    server = start_server("--preset", "tiny", "--log-interval-s", "3600")
+    # Connection bounds low enough for the idle-connections and slowloris attacks to meet them.
+    server = start_server("--preset", "tiny", "--log-interval-s", "3600", "--max-connections", "32",
+                          "--idle-timeout-s", "3")
     ctx = zmq.Context.instance()
     pid = server.proc.pid
     try:
@@ -82,9 +84,25 @@ def attack_table() -> None:
                 raise SystemExit(f"FAIL: the server died under {attack.name}")
         print("actions: 'identical', or the largest |difference| (a batch-mate changes the kernels' "
               "rounding)")
+        fairness(ctx, server.address, bystander, base_predict)
     finally:
         server.kill()
     rerun_attacks()
+
+
+def fairness(ctx: zmq.Context, address: str, bystander: Bystander, base_predict: float) -> None:
+    """The bystander's predict round trip while N connections pipeline 16 costly predicts each."""
+    from tests.attacks import costly_connections
+
+    print("\nfair readers: N connections x 16 predicts of a 4096x4096 PNG; bystander predict round trip")
+    print(f"{'N':>3s} {'median':>9s} {'p99':>9s} {'ratio':>7s}  attacker saw")
+    for n in (1, 4, 16):
+        bystander.start()
+        seen = costly_connections(ctx, address, connections=n)
+        bystander.stop()
+        rtt = np.asarray(bystander.predicts)
+        median, p99 = np.median(rtt), np.percentile(rtt, 99)
+        print(f"{n:3d} {median * 1e3:7.1f}ms {p99 * 1e3:7.1f}ms {median / base_predict:6.2f}x  {_seen(seen)}")
 
 
 def _seen(seen: dict) -> str:

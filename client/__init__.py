@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from client.codec import DecodeError, Limits, MessageTooLarge, decode_image, encode_image, packb, unpackb
     from client.executor import ChunkExecutor
-    from client.n0_client import N0Client, PredictResult, ServerError, Timeout, Unreachable
+    from client.n0_client import N0Client, PredictResult, ServerError, SessionLost, Timeout, Unreachable
     from client.platforms import PlatformConfig, get_platform
     from client.protocol import (
         ERROR_CODES,
@@ -41,7 +41,7 @@ _MODULES = {
     "client.codec": ("DecodeError", "Limits", "MessageTooLarge", "decode_image", "encode_image", "packb",
                      "unpackb"),
     "client.executor": ("ChunkExecutor",),
-    "client.n0_client": ("N0Client", "PredictResult", "ServerError", "Timeout", "Unreachable"),
+    "client.n0_client": ("N0Client", "PredictResult", "ServerError", "SessionLost", "Timeout", "Unreachable"),
     "client.platforms": ("PlatformConfig", "get_platform"),
     "client.protocol": ("ERROR_CODES", "PROTOCOL_VERSION", "ModelSpec", "ProtocolError", "check_reply",
                         "close_request", "info_request", "ping_request", "predict_request", "reset_request"),
@@ -70,6 +70,7 @@ __all__ = [
     "Runtime",
     "SafetyViolation",
     "ServerError",
+    "SessionLost",
     "Subscriber",
     "Timeout",
     "Unreachable",

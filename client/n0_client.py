@@ -75,6 +75,19 @@ class Unreachable(Timeout):
                            f"running there (and, with CURVE, are the keys right)?")
 
 
+class SessionLost(N0ClientError):
+    """The server lost this client's session mid-episode (`on_session_lost="raise"`): its tactile
+    baselines are gone. Re-capturing them now could take a frame in contact as the zero-contact
+    reference; the control loop decides (e.g. open the gripper, then `reset()`). `reason` is the
+    server's `implicit_reset_reason` where it gave one."""
+
+    def __init__(self, session: str, address: str, reason: str) -> None:
+        super().__init__(f"predict: the server at {address} lost session {session!r} mid-episode ({reason}); "
+                         "call reset() when the tactile sensors are out of contact")
+        self.session = session
+        self.reason = reason
+
+
 class MalformedReply(N0ClientError):
     """A reply that is not what the protocol promises (undecodable, missing or malformed field)."""
 
@@ -154,12 +167,17 @@ class N0Client:
         (see client.security).
     connect_timeout_s: how long the first contact (a ping before the first request) waits before
         `Unreachable` is raised; None skips that check.
+    on_session_lost: what a predict does when the server lost the session mid-episode: "restore"
+        (re-issue the episode's reset and ask again: the baseline is captured from the current frames,
+        and the result says so) or "raise" (`SessionLost`, with the server's reason: the control loop
+        releases contact first, then resets).
     """
 
     def __init__(self, address: str | Sequence[str], session: str | None = None, timeout_s: float = 5.0,
                  retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
                  curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None,
-                 wire: str = "auto", connect_timeout_s: float | None = 3.0) -> None:
+                 wire: str = "auto", connect_timeout_s: float | None = 3.0,
+                 on_session_lost: str = "restore") -> None:
         addresses = [address] if isinstance(address, str) else list(address) \
             if isinstance(address, (list, tuple)) else [address]
         if not addresses or not all(isinstance(a, str) and "://" in a for a in addresses):
@@ -177,6 +195,9 @@ class N0Client:
                              f"{connect_timeout_s!r}")
         if envelope not in ENVELOPES:
             raise ValueError(f"envelope: expected one of {ENVELOPES}, got {envelope!r}")
+        if on_session_lost not in ("restore", "raise"):
+            raise ValueError(f"on_session_lost: expected 'restore' or 'raise', got {on_session_lost!r}")
+        self.on_session_lost = on_session_lost
         if wire not in ("auto", *protocol.WIRE_MODES):
             raise ValueError(f"wire: expected 'auto' or one of {protocol.WIRE_MODES}, got {wire!r}")
         self.wire_preference = wire
@@ -449,6 +470,9 @@ class N0Client:
             # again, so the chunk comes from a session in a known state.
             why = "the server did not know the session" if lost or changed \
                 else "the request had to be re-sent"
+            if (lost or changed) and self.on_session_lost == "raise":
+                raise SessionLost(self.session, self.address,
+                                  str(reply.body.get("implicit_reset_reason") or why))
             attempts += self._restore_session(why)
             session_reset = True
             reply = self._call(payload)

@@ -58,6 +58,9 @@ PROBE_MODES = ("zero_contact", "null")
 
 MAX_SESSION_LEN = 256
 MAX_ID_LEN = 256
+MAX_PROMPT_LEN = 2000  # characters: far past any task prompt, and cheap to tokenize
+MAX_ROBOT_LEN = 128
+_STRING_BOUNDS = {"prompt": MAX_PROMPT_LEN, "robot": MAX_ROBOT_LEN}
 
 _COMMON_FIELDS = ("cmd", "id", "session")
 IMPLICIT_SESSION_PREFIX = "zmq:"  # sessions named after a connection's routing identity
@@ -293,7 +296,8 @@ def parse_request(msg: Any, spec: ModelSpec, limits: Limits = DEFAULT_LIMITS) ->
     allowed = _COMMON_FIELDS + _FIELDS[cmd]
     for key in msg:
         if key not in allowed:
-            raise bad_request(f"unexpected field {key[:64]!r} in {cmd}, expected only {list(allowed)}", key)
+            raise bad_request(f"unexpected field {key[:64]!r} in {cmd}, expected only {list(allowed)}",
+                              key[:64])
     request_id = msg.get("id")
     if not _valid_id(request_id):
         raise bad_request(f"id: expected a string (at most {MAX_ID_LEN} characters) or an integer, "
@@ -339,9 +343,29 @@ def _predict(msg: dict, spec: ModelSpec, limits: Limits, common: dict) -> Predic
     elif not isinstance(probe, str) or probe not in PROBE_MODES:  # (an array has no plain `in`)
         raise bad_request(f"probe: expected a bool or one of {list(PROBE_MODES)}, got {_describe(probe)}",
                           "probe")
-    return PredictRequest(**common, images=images, tactile=tactile, state=_state(msg["state"], spec),
+    state = _state(msg["state"], spec)
+    if common["reference"]:
+        _check_reference_state(state, spec)
+    return PredictRequest(**common, images=images, tactile=tactile, state=state,
                           prompt=_optional_str(msg, "prompt"), robot=_robot(msg, spec), noise=noise,
                           probe=probe)
+
+
+def _check_reference_state(state: np.ndarray, spec: ModelSpec) -> None:
+    """A reference-format reply is made absolute from the request's state (`to_reference_reply`):
+    refuse a state that convention cannot compose with (a degenerate rotation), before any work."""
+    from kinematics.relative import to_absolute
+
+    padded = np.zeros(spec.action_dim, np.float64)
+    padded[: len(state)] = state
+    identity = np.zeros((1, spec.action_dim), np.float64)
+    identity[0, 3:9] = identity[0, 13:19] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)  # identity rot6d, both slots
+    try:
+        to_absolute(identity, padded, spec.action_convention)
+    except ValueError as exc:
+        raise bad_request(f"state: {exc} (a reference-format reply is absolute: the checkpoint's "
+                          f"convention {spec.action_convention} composes the chunk with this state)",
+                          "state") from None
 
 
 def _check_decoding_budget(msg: dict, limits: Limits) -> None:
@@ -369,7 +393,7 @@ def _frames(value: Any, name: str, expected: Sequence[str], what: str, limits: L
         raise bad_request(f"{name}: expected a map {{{what}: HxWx3 uint8}}, got {_kind(value)}", name)
     frames = {}
     for key, frame in value.items():
-        path = f"{name}.{key}"
+        path = f"{name}.{key[:64]}"  # a field names the key, shortened: a reply never echoes 1 MiB
         if key not in expected:
             raise bad_request(f"unknown {what} {key[:64]!r}, expected one of {list(expected)}", path)
         frames[key] = _frame(frame, path, f"{what} {key!r}", limits)
@@ -421,8 +445,13 @@ def _state(value: Any, spec: ModelSpec) -> np.ndarray:
 
 def _optional_str(msg: dict, key: str) -> str | None:
     value = msg.get(key)
-    if value is not None and not isinstance(value, str):
+    if value is None:
+        return None
+    if not isinstance(value, str):
         raise bad_request(f"{key}: expected a string, got {_kind(value)}", key)
+    bound = _STRING_BOUNDS[key]
+    if len(value) > bound:
+        raise bad_request(f"{key}: {len(value)} characters, at most {bound} accepted", key)
     return value
 
 
@@ -540,10 +569,10 @@ def from_reference(msg: Mapping[str, Any], spec: ModelSpec) -> dict[str, Any]:
             tactile[view] = _reference_frame(value, key)
         elif isinstance(key, str) and key.startswith("observation/"):
             expected = [*cameras, *tactile_keys]
-            raise bad_request(f"unknown observation key {key[:64]!r}, expected one of {expected}", key)
+            raise bad_request(f"unknown observation key {key[:64]!r}, expected one of {expected}", key[:64])
         else:
             raise bad_request(f"unexpected field {str(key)[:64]!r} in a reference-format request, "
-                              f"expected only {[*_REFERENCE_FIELDS, 'observation/...']}", str(key))
+                              f"expected only {[*_REFERENCE_FIELDS, 'observation/...']}", str(key)[:64])
     if images or tactile or out["cmd"] == "predict":
         out["images"] = images
         out["tactile"] = tactile

@@ -1,13 +1,13 @@
 """The inference worker: one thread owns the model and batches predicts of different sessions.
 
-The transport thread `submit()`s jobs; the worker takes the oldest job, waits up to
-`batch_wait_s` (counted from that job's arrival) for jobs of other sessions, runs them as one
-forward pass of at most `max_batch` rows, and sends each reply back over an inproc PAIR socket
-that the transport thread forwards to the ROUTER (only the thread that owns a socket touches it).
+The service core `submit()`s jobs; the worker takes the oldest job, waits up to `batch_wait_s`
+(counted from that job's arrival) for jobs of other sessions, runs them as one forward pass of at
+most `max_batch` rows, has each reply made (`finish`, the core's) and hands it on (`deliver`, the
+shell's). n0-serve and every fleet replica batch with this one class.
 
 Requests of one session run in arrival order: a batch takes only each session's oldest queued
-job, so a session's later job waits for the next batch. Replies carry their connection's sequence
-number; the transport releases each connection's replies in arrival order (server.transport).
+job, so a session's later job waits for the next batch. A worker that dies anyway (a bug past
+every handler) is replaced by `watch()`, and the predicts it held are answered `internal`.
 
 Bounds: at most `max_queue` predicts and `max_bytes` of their inputs are queued, and one connection
 may hold at most a quarter of the bytes (its count is bounded by the transport); `why_full` says
@@ -26,20 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-import zmq
-
-from client.protocol import (
-    INTERNAL,
-    NOT_READY,
-    OVERLOADED,
-    PredictRequest,
-    ProtocolError,
-    encode_body,
-    error_reply,
-    ok_reply,
-    to_reference_reply,
-)
-from kinematics.relative import DEFAULT_CONVENTION
+from client.protocol import INTERNAL, NOT_READY, OVERLOADED, PredictRequest, ProtocolError, error_reply
 
 if TYPE_CHECKING:  # the worker only passes these through; the model stays out of this module
     from server.policy import ModelInputs, Outcome
@@ -47,7 +34,7 @@ if TYPE_CHECKING:  # the worker only passes these through; the model stays out o
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity
 class Job:
     envelope: list[bytes]  # routing frames the reply goes back with
     session: str
@@ -59,12 +46,14 @@ class Job:
     step: int = 0
     captured: list[str] = field(default_factory=list)
     implicit_reset: bool = False
+    implicit_reason: str | None = None  # why, when implicit_reset (the reply says it)
     episode: str = ""  # the session's episode id (the reply carries it)
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     enqueued: float = 0.0
     wire: str = "msgpack"  # the request's wire mode, which the reply uses
     arrival: int = 0  # the batcher's arrival number
+    reply_to: Any = None  # where the shell sends the reply (n0-serve: the message; a replica: a future)
 
     @property
     def rows(self) -> int:
@@ -77,20 +66,21 @@ class Job:
 
 
 class Batcher:
-    """Queue + inference worker thread; replies leave through `reply_address` (inproc PAIR)."""
+    """The inference queue and its worker thread, the one batching policy of every server: n0-serve
+    and each fleet replica run one. `finish(job, outcome, timing, rows)` makes a job's reply (the
+    service core's ladder around it); `deliver(job, reply)` hands the reply on (any thread may
+    receive it: the transport's outbox, or a replica's event loop)."""
 
-    def __init__(self, infer: Callable[[list[ModelInputs]], list[Outcome]], ctx: zmq.Context,
-                 reply_address: str, max_batch: int = 8, batch_wait_s: float = 0.002, max_queue: int = 256,
-                 max_bytes: int = 1 << 30,
-                 on_batch: Callable[[int], None] | None = None,
-                 on_reply: Callable[[str, float, str | None], None] | None = None,
-                 on_result: Callable[[Job, Outcome, dict[str, float]], None] | None = None,
-                 action_convention: str = DEFAULT_CONVENTION) -> None:
+    def __init__(self, infer: Callable[[list[ModelInputs]], list[Outcome]],
+                 finish: Callable[[Job, Outcome, dict[str, float], int], dict[str, Any]],
+                 deliver: Callable[[Job, dict[str, Any]], None], max_batch: int = 8,
+                 batch_wait_s: float = 0.002, max_queue: int = 256, max_bytes: int = 1 << 30,
+                 on_batch: Callable[[int], None] | None = None) -> None:
         if max_batch < 1:
             raise ValueError("max_batch must be at least 1")
         self._infer = infer
-        self._ctx = ctx
-        self._reply_address = reply_address
+        self._finish = finish
+        self._deliver = deliver
         self.max_batch = max_batch
         self.batch_wait_s = batch_wait_s
         self.max_queue = max_queue
@@ -98,9 +88,6 @@ class Batcher:
         self._bytes = 0
         self._bytes_by_peer: dict[bytes, int] = {}
         self._on_batch = on_batch or (lambda rows: None)
-        self._on_reply = on_reply or (lambda cmd, ms, code: None)
-        self._on_result = on_result
-        self.action_convention = action_convention  # applied to reference-format replies
         # The queue: each session's jobs in arrival order, and a heap of the sessions' first jobs by
         # arrival, so taking a batch costs O(log n) a job, whatever is queued.
         self._by_session: dict[str, deque[Job]] = {}
@@ -109,11 +96,16 @@ class Batcher:
         self._count = 0
         self._arrivals = itertools.count()
         self._pending_by_peer: dict[bytes, int] = {}
+        self._running: list[Job] = []  # the batch the worker holds (answered by the watchdog if it dies)
         self._cond = threading.Condition()
         self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="inference-worker", daemon=True)
+        self.restarts = 0
+        self._thread = self._new_thread()
 
-    # ---- transport thread ------------------------------------------------------------------
+    def _new_thread(self) -> threading.Thread:
+        return threading.Thread(target=self._run, name="inference-worker", daemon=True)
+
+    # ---- callers ---------------------------------------------------------------------------
     def start(self) -> None:
         self._thread.start()
 
@@ -173,31 +165,43 @@ class Batcher:
             self._cond.notify()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
+        with self._cond:
+            left = sorted((job for jobs in self._by_session.values() for job in jobs),
+                          key=lambda job: job.arrival)
+            self._by_session, self._heads, self._head_rows, self._count = {}, [], 0, 0
+        for job in left:
+            self._answer(job, error_reply(NOT_READY, "the server is shutting down; request not run",
+                                          request_id=job.request.id))
 
     @property
     def alive(self) -> bool:
         return self._thread.is_alive()
 
+    def watch(self) -> bool:
+        """The watchdog (call periodically): a worker that died anyway is replaced, and the batch it
+        held is answered `internal`. True when it restarted one."""
+        with self._cond:
+            if self._stopping or self._thread.is_alive() or not self._thread.ident:
+                return False
+            lost, self._running = self._running, []
+            self.restarts += 1
+            self._thread = self._new_thread()
+            self._thread.start()
+        log.error("the inference worker died; restarted it (restart %d), answering the %d predict(s) it held",
+                  self.restarts, len(lost))
+        for job in lost:
+            self._answer(job, error_reply(INTERNAL, "the inference worker failed while running this "
+                                          "predict (a server bug; see its log); it was restarted",
+                                          request_id=job.request.id))
+        return True
+
     # ---- worker thread ---------------------------------------------------------------------
     def _run(self) -> None:
-        sock = self._ctx.socket(zmq.PAIR)
-        sock.setsockopt(zmq.LINGER, 1000)
-        sock.connect(self._reply_address)
-        try:
-            while True:
-                batch = self._next_batch()
-                if batch is None:
-                    break
-                self._process(sock, batch)
-            with self._cond:
-                left = sorted((job for jobs in self._by_session.values() for job in jobs),
-                              key=lambda job: job.arrival)
-                self._by_session, self._heads, self._head_rows, self._count = {}, [], 0, 0
-            for job in left:
-                self._send(sock, job, error_reply(NOT_READY, "the server is shutting down; request not run",
-                                                  request_id=_request_id(job)), NOT_READY)
-        finally:
-            sock.close()
+        while True:
+            batch = self._next_batch()
+            if batch is None:
+                return
+            self._process(batch)
 
     def _next_batch(self) -> list[Job] | None:
         with self._cond:
@@ -212,7 +216,9 @@ class Batcher:
                 if remaining <= 0:
                     break
                 self._cond.wait(remaining)
-            return self._take_batch()
+            batch = self._take_batch()
+            self._running = list(batch)
+            return batch
 
     def _take_batch(self) -> list[Job]:
         """Sessions' first jobs, oldest first, within max_batch rows (always at least one): a
@@ -242,15 +248,15 @@ class Batcher:
             heapq.heappush(self._heads, head)
         return batch
 
-    def _process(self, sock: zmq.Socket, batch: list[Job]) -> None:
+    def _process(self, batch: list[Job]) -> None:
         started = time.perf_counter()
         try:
             outcomes = self._infer([job.observation for job in batch])
         except Exception as exc:  # one failed forward must not take the server down; every job is answered
             log.exception("inference failed for a batch of %d", len(batch))
             for job in batch:
-                self._send(sock, job, error_reply(INTERNAL, f"inference failed: {type(exc).__name__}: {exc}",
-                                                  request_id=_request_id(job)), INTERNAL)
+                self._answer(job, error_reply(INTERNAL, f"inference failed: {type(exc).__name__}: {exc}",
+                                              request_id=job.request.id))
             return
         infer_ms = (time.perf_counter() - started) * 1000.0
         rows = sum(job.rows for job in batch)
@@ -263,59 +269,17 @@ class Batcher:
                 "infer_ms": infer_ms,
                 "total_ms": (time.perf_counter() - job.received) * 1000.0,
             }
-            reply = predict_reply(job.request, job.session, outcome, step=job.step, captured=job.captured,
-                                  implicit_reset=job.implicit_reset, episode=job.episode, timing=timing,
-                                  rows=rows,
-                                  action_convention=self.action_convention)
-            if self._on_result is not None:  # before the reply: a `close` that follows it comes later
-                self._on_result(job, outcome, timing)
-            self._send(sock, job, reply, None)
+            self._answer(job, self._finish(job, outcome, timing, rows))
 
-    def _send(self, sock: zmq.Socket, job: Job, reply: dict[str, Any], code: str | None) -> None:
-        try:
-            body = encode_body(reply, job.wire)
-        except (TypeError, ValueError) as exc:  # a reply we cannot encode is our bug: say so
-            log.exception("cannot encode a reply")
-            code = INTERNAL
-            body = encode_body(error_reply(INTERNAL, f"reply could not be encoded: {exc}",
-                                           request_id=_request_id(job)), job.wire)
-        sock.send_multipart([job.seq.to_bytes(8, "little"), *job.envelope, *body], copy=False)
-        self._on_reply("predict", (time.perf_counter() - job.received) * 1000.0, code)
+    def _answer(self, job: Job, reply: dict[str, Any]) -> None:
         with self._cond:
+            if job in self._running:
+                self._running.remove(job)
             self._bytes -= job.nbytes
             for counts, by in ((self._pending_by_peer, 1), (self._bytes_by_peer, job.nbytes)):
-                key = job.peer
-                left = counts.get(key, by) - by
+                left = counts.get(job.peer, by) - by
                 if left > 0:
-                    counts[key] = left
+                    counts[job.peer] = left
                 else:
-                    counts.pop(key, None)
-
-
-def predict_reply(request: PredictRequest, session: str, outcome: Outcome, *, step: int, captured: list[str],
-                  implicit_reset: bool, episode: str, timing: dict[str, float], rows: int,
-                  action_convention: str = DEFAULT_CONVENTION, **extra: Any) -> dict[str, Any]:
-    """The reply to one answered predict (protocol v1, or the reference format when it asked in it);
-    `extra`: further top-level fields (a fleet names the replica)."""
-    fields: dict[str, Any] = {
-        "session": session,
-        "actions": outcome.actions,
-        "step": step,
-        "baseline_captured": captured,
-        "implicit_reset": implicit_reset,
-        "episode": episode,
-        "timing": timing,
-        "batch": rows,
-        **extra,
-    }
-    if outcome.probe is not None:
-        fields["probe"] = outcome.probe
-    reply = ok_reply(request.id, **fields)
-    if request.reference:
-        reply = to_reference_reply(reply, request.state, action_convention)
-    return reply
-
-
-def _request_id(job: Job) -> Any:
-    return job.request.id
-
+                    counts.pop(job.peer, None)
+        self._deliver(job, reply)

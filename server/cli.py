@@ -9,14 +9,13 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zmq
 
-from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
-from client.protocol import PROBE_MODES
+from client.cli import HelpFormatter, add_options, fail, options_from, require_server_extra
+from server.config import ServerConfig
 
 log = logging.getLogger(__name__)
 
@@ -75,73 +74,6 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU")
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
-
-
-def positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
-    return value
-
-
-@dataclass
-class ServerConfig:
-    """The transport's settings; `n0-serve` derives its options from these fields."""
-
-    bind: str = option("tcp://127.0.0.1:5556",
-                       "ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one")
-    max_batch: int = option(8, "most rows in one forward pass (predicts of different sessions; a "
-                            "probe takes two)", type=positive_int)
-    batch_wait_ms: float = option(2.0, "how long the oldest queued predict waits for others to join "
-                                  "its batch", type=non_negative_float)
-    session_ttl_s: float = option(600.0, "forget a session idle for this long", type=positive_float)
-    max_sessions: int = option(64, "most sessions held; a new one beyond it is refused 'overloaded'",
-                               type=positive_int)
-    max_message_mb: float = option(64.0, "largest request accepted, in MiB; larger ones get 'too_large' "
-                                   "(up to twice this; beyond that ZeroMQ drops them and disconnects the "
-                                   "peer)", type=positive_float)
-    max_queue: int = option(256, "most predicts queued for inference; beyond it 'overloaded'",
-                            type=positive_int)
-    max_pending_per_connection: int = option(
-        16, "most requests one connection may have waiting for their replies (being read, queued or "
-        "running); beyond it that connection's requests are refused 'overloaded', nobody else's",
-        type=positive_int)
-    max_queue_mb: float = option(1024.0, "memory that requests waiting to be read and predicts queued for "
-                                 "inference may hold, in MiB (one connection: a quarter of it); beyond "
-                                 "it 'overloaded'", type=positive_float)
-    readers: int = option(2, "threads that decode and preprocess requests, off the thread that owns the "
-                          "socket (so no request can hold up ping, info or other connections)",
-                          type=positive_int)
-    seed: int = option(0, "seed of preset weights and of the server's noise stream")
-    log_interval_s: float = option(60.0, "period of the summary log line (requests/s, latency, "
-                                   "sessions, batch sizes)", type=positive_float)
-    probe: str | None = option(None, "run the touch-removed counterfactual beside every predict (same "
-                               "noise, same batch): zero_contact (every view at its baseline; the default "
-                               "when the flag has no value) or null (no tactile: the learned null token). "
-                               "Requests may also ask with their own `probe` field (default: off)",
-                               nargs="?", const="zero_contact", choices=PROBE_MODES)
-
-    @property
-    def max_message_bytes(self) -> int:
-        return int(self.max_message_mb * (1 << 20))
-
-    @property
-    def max_queue_bytes(self) -> int:
-        return int(self.max_queue_mb * (1 << 20))
 
 
 def default_source() -> str:
@@ -205,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         server = Server(policy, config, ctx, on_result=on_result,
                         extra_info=(lambda: {"rerun": inspector.stats()}) if inspector is not None else None,
                         on_close=inspector.close_session if inspector is not None else None,
-                        before_bind=before_bind)
+                        before_bind=before_bind, curve=bool(args.curve_secret_key))
     except zmq.ZMQError as exc:
         fail(parser.prog, f"cannot bind {args.bind}: {exc}")
     except (OSError, ValueError) as exc:  # e.g. a CURVE key file that is missing or malformed

@@ -3,7 +3,7 @@
     n0-fleet --checkpoint DIR --replicas 2 --front-doors 2 --bind tcp://0.0.0.0:5556 \\
              --redis redis://127.0.0.1:6379/0 [--ray-address HOST:PORT]
 
-Ray Serve runs the replicas (`PolicyReplica`: one model, its sessions, its batching), checks their
+Ray Serve runs the replicas (`server.replica.PolicyReplica`: n0-serve's service core), checks their
 health and restarts them. Every request of a session goes to the replica that holds it: the front
 doors (`server.front_door`) pass the session name to Ray's consistent-hash router
 (`ray.serve.experimental.consistent_hash_router.ConsistentHashRouter`), so any number of doors
@@ -19,36 +19,20 @@ besides `n0-fleet`, only the front doors import this module.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
 import logging
 import os
-import random
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import AsyncIterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict
 from typing import Any
 
-import numpy as np
-
-from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
-from client.codec import Limits, packb, unpackb
-from client.protocol import (
-    INTERNAL,
-    PredictRequest,
-    ProtocolError,
-    Request,
-    ResetRequest,
-    error_reply,
-    ok_reply,
-)
-from server.cli import ServerConfig, default_source, positive_float, positive_int
+from client.cli import HelpFormatter, add_options, fail, options_from, require_server_extra
+from server.cli import default_source
+from server.config import WIRE_FIELDS, FleetConfig, ServerConfig
 
 log = logging.getLogger(__name__)
 
@@ -56,405 +40,6 @@ APP_NAME = "n0-fleet"
 DEPLOYMENT = "PolicyReplica"
 ROUTER_CLASS = "ray.serve.experimental.consistent_hash_router.ConsistentHashRouter"
 PLACEMENT = "consistent hash of the session name (Ray Serve ConsistentHashRouter, experimental)"
-REDIS_RETRY_S = 5.0  # after a failure, Redis is not asked again for this long (no request waits on it)
-
-
-@dataclass
-class FleetConfig:
-    """The fleet's own settings; `n0-fleet` derives its options from these and `ServerConfig`'s."""
-
-    replicas: int = option(2, "Ray Serve replicas of the model (one GPU each where the cluster has GPUs)",
-                           type=positive_int)
-    front_doors: int = option(1, "ZeroMQ front doors; door i binds --bind's port + i (port 0: a free one "
-                              "each). Each is its own process; clients take the list of addresses",
-                              type=positive_int)
-    ray_address: str | None = option(None, "an existing Ray cluster (HOST:PORT or 'auto'); default: start "
-                                     "a local one")
-    redis: str | None = option(None, "Redis URL where sessions' baselines outlive their replica, e.g. "
-                               "redis://127.0.0.1:6379/0 (default: none; a re-homed session then starts "
-                               "again with implicit_reset)")
-    gpus_per_replica: float | None = option(None, "GPUs each replica takes (default: 1 when the cluster "
-                                            "has GPUs, else 0 and the replica runs on CPU)",
-                                            type=float)
-    cpus_per_replica: float = option(1.0, "CPUs Ray reserves for each replica", type=positive_float)
-    max_ongoing_requests: int = option(64, "requests Ray lets one replica hold at once (sessions waiting "
-                                       "for a batch included)", type=positive_int)
-
-
-# ---------------------------------------------------------------------------------------------
-# Sessions in Redis
-
-
-class SessionMirror:
-    """Sessions' state in Redis, for the replica that takes a session over.
-
-    One hash per session (`n0:session:NAME`: `state`, the packed session; `gen`, its generation;
-    `step`), expiring with the session TTL. `gen` changes whenever the baselines or the reset do,
-    so a replica can tell its own copy of a session from a newer one written by another replica.
-    Any Redis failure is logged, makes `available` false and is not retried for `REDIS_RETRY_S`;
-    the caller then goes on as if Redis held nothing."""
-
-    def __init__(self, url: str, ttl_s: float, timeout_s: float = 0.5) -> None:
-        import redis.asyncio as aioredis
-
-        self.url = url
-        self.ttl_s = max(1, round(ttl_s))
-        self.client = aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
-        self.available = True
-        self.failures = 0
-        self._retry_at = 0.0
-
-    @staticmethod
-    def key(name: str) -> str:
-        return f"n0:session:{name}"
-
-    async def _run(self, what: str, coro_fn: Any) -> Any:
-        """Run one Redis call; None (and `available` false) when Redis cannot be reached."""
-        import redis
-
-        if not self.available and time.monotonic() < self._retry_at:
-            return None
-        try:
-            result = await coro_fn()
-        except (redis.RedisError, OSError) as exc:
-            self.failures += 1
-            if self.available:
-                log.warning("Redis at %s failed (%s: %s): sessions re-homed while it is down start again "
-                            "with implicit_reset", self.url, type(exc).__name__, exc)
-            self.available = False
-            self._retry_at = time.monotonic() + REDIS_RETRY_S
-            return None
-        if not self.available:
-            log.warning("Redis at %s answers again (%s)", self.url, what)
-            self.available = True
-        return result
-
-    async def save(self, session: Any) -> None:
-        state = {
-            "robot": session.robot, "prompt": session.prompt,
-            "declared_views": list(session.declared_views) if session.declared_views is not None else None,
-            "views": list(session.views) if session.views is not None else None,
-            "baselines": dict(session.baselines),
-            "frame_shapes": {v: list(s) for v, s in session.frame_shapes.items()},
-            "was_reset": session.was_reset, "episode": session.episode,
-        }
-        blob = packb(state)
-
-        async def write() -> None:
-            async with self.client.pipeline(transaction=True) as pipe:
-                pipe.hset(self.key(session.name), mapping={"state": blob, "gen": session.generation,
-                                                          "step": session.step})
-                pipe.expire(self.key(session.name), self.ttl_s)
-                await pipe.execute()
-
-        await self._run("save", write)
-
-    async def version(self, name: str) -> tuple[int, int] | None:
-        """(generation, step) of the stored session, refreshing its TTL; None when absent."""
-        async def read() -> Any:
-            async with self.client.pipeline(transaction=False) as pipe:
-                pipe.hmget(self.key(name), "gen", "step")
-                pipe.expire(self.key(name), self.ttl_s)
-                return await pipe.execute()
-
-        result = await self._run("version", read)
-        if not result or result[0][0] is None:
-            return None
-        return int(result[0][0]), int(result[0][1] or 0)
-
-    async def load(self, name: str) -> dict[str, Any] | None:
-        """The stored session: its fields, `generation` and `step` (None when absent)."""
-        result = await self._run("load", lambda: self.client.hgetall(self.key(name)))
-        if not result or b"state" not in result:
-            return None
-        state = unpackb(result[b"state"], Limits(max_message_bytes=1 << 30))
-        state["generation"] = int(result.get(b"gen", 0))
-        state["step"] = int(result.get(b"step", 0))
-        return state
-
-    async def set_step(self, name: str, step: int) -> None:
-        await self._run("step", lambda: self.client.hset(self.key(name), "step", step))
-
-    async def delete(self, name: str) -> None:
-        await self._run("delete", lambda: self.client.delete(self.key(name)))
-
-    def describe(self) -> dict[str, Any]:
-        return {"url": self.url, "available": self.available, "failures": self.failures}
-
-
-def new_generation(session: Any) -> None:
-    """Mark a change of the session's reset or baselines. Random, not counted: two replicas that
-    each made a session of one name (Redis lost it in between) must not agree by chance."""
-    session.generation = random.getrandbits(62)
-
-
-def restore_session(session: Any, state: dict[str, Any]) -> None:
-    """Put a session read from Redis into a replica's (fresh or stale) `Session`."""
-    session.robot, session.prompt = state["robot"], state["prompt"]
-    session.declared_views = tuple(state["declared_views"]) if state["declared_views"] is not None else None
-    session.views = tuple(state["views"]) if state["views"] is not None else None
-    session.baselines = {v: np.asarray(a, np.float32) for v, a in state["baselines"].items()}
-    session.frame_shapes = {v: tuple(s) for v, s in state["frame_shapes"].items()}
-    session.was_reset, session.episode = bool(state["was_reset"]), str(state["episode"])
-    session.generation, session.step = state["generation"], state["step"]
-
-
-# ---------------------------------------------------------------------------------------------
-# Requests of one session, one at a time
-
-
-class SessionLocks:
-    """One asyncio lock per session name, held while a request of that session runs; a name's
-    lock is dropped when nobody holds or waits for it (so idle sessions cost nothing)."""
-
-    def __init__(self) -> None:
-        self._locks: dict[str, tuple[asyncio.Lock, int]] = {}  # name -> (lock, holders and waiters)
-
-    @contextlib.asynccontextmanager
-    async def hold(self, name: str) -> AsyncIterator[None]:
-        lock, users = self._locks.get(name, (None, 0))
-        lock = lock or asyncio.Lock()
-        self._locks[name] = (lock, users + 1)
-        try:
-            async with lock:
-                yield
-        finally:
-            lock, users = self._locks[name]
-            if users == 1:
-                del self._locks[name]
-            else:
-                self._locks[name] = (lock, users - 1)
-
-    def __len__(self) -> int:
-        return len(self._locks)
-
-
-# ---------------------------------------------------------------------------------------------
-# Batching inside a replica
-
-
-class Batches:
-    """Predicts of different sessions in one forward pass, the batch taken when the model is free.
-
-    As `server.batching` does for `n0-serve`: the oldest waiting observation waits at most
-    `wait_s` from its arrival for companions, and a batch takes every waiting observation up to
-    `max_rows` rows (a probe takes two). Under load the oldest has already waited through the
-    running batch, so the next one leaves full at once. (Ray's `serve.batch` forms its batches as
-    requests arrive, not when the model is free: behind a running batch it queued batches of one,
-    measured in docs/benchmarks.md, "Fleet".)"""
-
-    def __init__(self, infer: Any, max_rows: int, wait_s: float) -> None:
-        self._infer = infer  # async: list of observations -> list of results
-        self.max_rows, self.wait_s = max_rows, wait_s
-        self._waiting: deque[tuple[Any, asyncio.Future, float]] = deque()
-        self._arrived = asyncio.Event()
-        self._worker: asyncio.Task | None = None
-
-    async def run(self, observation: Any) -> Any:
-        future = asyncio.get_running_loop().create_future()
-        self._waiting.append((observation, future, time.monotonic()))
-        self._arrived.set()
-        if self._worker is None or self._worker.done():
-            self._worker = asyncio.ensure_future(self._work())
-        return await future
-
-    def _rows(self) -> int:
-        return sum(observation.rows for observation, _, _ in self._waiting)
-
-    async def _work(self) -> None:
-        while self._waiting:
-            deadline = self._waiting[0][2] + self.wait_s
-            while self._rows() < self.max_rows and (left := deadline - time.monotonic()) > 0:
-                self._arrived.clear()
-                try:
-                    await asyncio.wait_for(self._arrived.wait(), left)
-                except asyncio.TimeoutError:
-                    break
-            batch, rows = [], 0
-            while self._waiting and (not batch or rows + self._waiting[0][0].rows <= self.max_rows):
-                item = self._waiting.popleft()
-                batch.append(item)
-                rows += item[0].rows
-            batch = [item for item in batch if not item[1].cancelled()]
-            if not batch:
-                continue
-            try:
-                results = await self._infer([observation for observation, _, _ in batch])
-            except Exception as exc:  # every waiting request gets the failure, none hangs
-                for _, future, _ in batch:
-                    if not future.done():
-                        future.set_exception(exc)
-                continue
-            for (_, future, _), result in zip(batch, results, strict=True):
-                if not future.done():
-                    future.set_result(result)
-
-
-# ---------------------------------------------------------------------------------------------
-# One replica
-
-
-class PolicyReplica:
-    """One model, its sessions and its batching: `n0-serve`'s work, asked by the front doors.
-
-    Ray runs `handle` on the replica's event loop; the costly half of preprocessing runs on
-    `readers` threads and inference on one more, so the loop stays free to take requests of other
-    sessions while a batch runs. Predicts of different sessions share a forward pass (`Batches`);
-    requests of one session are handled one at a time, in the order the front door sends them."""
-
-    def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any],
-                 redis_url: str | None) -> None:
-        from ray import serve
-
-        from server.policy import Policy
-        from server.sessions import SessionStore
-
-        self.config = ServerConfig(**server)
-        self.policy = Policy.load(source, **load)
-        self.sessions = SessionStore(self.config.max_sessions, self.config.session_ttl_s)
-        self.mirror = SessionMirror(redis_url, self.config.session_ttl_s) if redis_url else None
-        context = serve.get_replica_context()
-        self.replica_id = context.replica_id.unique_id
-        self.pid = os.getpid()
-        # A different noise stream per replica (seeded like n0-serve's; the id keeps restarts apart).
-        salt = int.from_bytes(self.replica_id.encode()[:8], "little")
-        self._rng = np.random.default_rng([self.config.seed, salt])
-        self._readers = ThreadPoolExecutor(self.config.readers, thread_name_prefix="reader")
-        self._worker = ThreadPoolExecutor(1, thread_name_prefix="inference")
-        self._locks = SessionLocks()
-        self._background: set[asyncio.Future] = set()
-        self._next_expiry = 0.0
-        self.rehomed = 0  # sessions read back from Redis
-        self.implicit_resets = 0
-        self._batches = Batches(self._infer, self.config.max_batch, self.config.batch_wait_ms / 1000.0)
-        log.info("replica %s (pid %d) serving %s on %s", self.replica_id, self.pid, self.policy.name,
-                 self.policy.device)
-
-    # ---- what the front doors call -------------------------------------------------------------
-    def info(self) -> dict[str, Any]:
-        return {
-            **self.policy.describe(),
-            "sessions": len(self.sessions),
-            "max_sessions": self.config.max_sessions,
-            "max_batch": self.config.max_batch,
-            "batch_wait_ms": self.config.batch_wait_ms,
-            "probe": self.config.probe,
-            "replica": {"id": self.replica_id, "pid": self.pid, "device": self.policy.device,
-                        "rehomed_sessions": self.rehomed, "implicit_resets": self.implicit_resets},
-            "session_store": self.mirror.describe() if self.mirror is not None
-            else {"url": None, "available": False},
-        }
-
-    async def handle(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:
-        """The reply to one reset, predict or close of session `name`."""
-        self._expire()
-        try:
-            async with self._locks.hold(name):
-                return await self._dispatch(name, request, decode_ms)
-        except ProtocolError as exc:
-            return exc.reply(request.id)
-        except Exception as exc:  # one request's bug must not take the replica down
-            log.exception("request failed")
-            return error_reply(INTERNAL, f"{type(exc).__name__}: {exc}", request_id=request.id)
-
-    # ---- one request ---------------------------------------------------------------------------
-    async def _dispatch(self, name: str, request: Request, decode_ms: float) -> dict[str, Any]:
-        if request.cmd == "reset":
-            assert isinstance(request, ResetRequest)
-            session = self.sessions.open(name)
-            session.reset(request.robot, request.prompt, request.tactile_views)
-            new_generation(session)
-            if self.mirror is not None:
-                await self.mirror.save(session)
-            return ok_reply(request.id, session=name, episode=session.episode)
-        if request.cmd == "close":
-            closed = self.sessions.close(name)
-            if self.mirror is not None:
-                await self.mirror.delete(name)
-            return ok_reply(request.id, session=name, closed=closed)
-        assert isinstance(request, PredictRequest)
-        return await self._predict(name, request, decode_ms)
-
-    async def _session(self, name: str) -> tuple[Any, bool]:
-        """The session to run a predict on, read back from Redis where this replica's copy is
-        missing or older; (session, created here)."""
-        local = self.sessions.get(name)
-        if self.mirror is not None:
-            if local is None:
-                state = await self.mirror.load(name)
-            else:
-                version = await self.mirror.version(name)
-                if version is None:  # Redis lost it (restarted, or was down at capture): write it again
-                    if local.was_reset:
-                        await self.mirror.save(local)
-                    state = None
-                elif version[0] != local.generation:  # another replica reset or captured since
-                    state = await self.mirror.load(name)
-                else:
-                    state = None
-                    local.step = max(local.step, version[1])
-            if state is not None:
-                session = self.sessions.open(name)
-                restore_session(session, state)
-                self.rehomed += 1
-                log.info("session %r taken over from Redis (generation %d, step %d)", name,
-                         session.generation, session.step)
-                return session, local is None
-        created = local is None
-        return self.sessions.open(name), created
-
-    async def _predict(self, name: str, request: PredictRequest, decode_ms: float) -> dict[str, Any]:
-        from server.batching import predict_reply
-
-        received = time.perf_counter()
-        loop = asyncio.get_running_loop()
-        frames_task = loop.run_in_executor(self._readers, self.policy.frames, request)
-        session, created = await self._session(name)
-        frames = await frames_task
-        started = time.perf_counter()
-        observation, implicit = self.policy.prepare_predict(request, self.sessions, name, created, self._rng,
-                                                            self.config.probe, frames)
-        self.implicit_resets += implicit
-        captured = list(observation.tactile.captured) if observation.tactile else []
-        step = session.step
-        session.step += 1
-        if captured or implicit:
-            new_generation(session)
-            if self.mirror is not None:  # before the reply: a replica lost after it loses no baseline
-                await self.mirror.save(session)
-        elif self.mirror is not None:
-            task = asyncio.ensure_future(self.mirror.set_step(name, session.step))  # nobody waits on it
-            self._background.add(task)
-            task.add_done_callback(self._background.discard)
-        preprocess_ms = (time.perf_counter() - started) * 1000.0
-        outcome, batch_started, infer_ms, rows = await self._batches.run(observation)
-        timing = {"decode_ms": decode_ms, "queue_ms": (batch_started - started) * 1000.0,
-                  "preprocess_ms": preprocess_ms, "infer_ms": infer_ms,
-                  "total_ms": (time.perf_counter() - received) * 1000.0 + decode_ms}
-        return predict_reply(request, name, outcome, step=step, captured=captured, implicit_reset=implicit,
-                             episode=session.episode,
-                             timing=timing, rows=rows, action_convention=self.policy.deploy.action_convention,
-                             replica=self.replica_id)
-
-    async def _infer(self, observations: list[Any]) -> list[tuple[Any, float, float, int]]:
-        started = time.perf_counter()
-        try:
-            outcomes = await asyncio.get_running_loop().run_in_executor(
-                self._worker, self.policy.infer, observations)
-        except Exception as exc:
-            log.exception("inference failed for a batch of %d", len(observations))
-            raise ProtocolError(INTERNAL, f"inference failed: {type(exc).__name__}: {exc}") from None
-        infer_ms = (time.perf_counter() - started) * 1000.0
-        rows = sum(o.rows for o in observations)
-        return [(outcome, started, infer_ms, rows) for outcome in outcomes]
-
-    def _expire(self) -> None:
-        now = time.monotonic()
-        if now < self._next_expiry:
-            return
-        self._next_expiry = now + 1.0
-        for name in self.sessions.expire():
-            log.info("session %r expired after %.0f s idle", name, self.config.session_ttl_s)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,6 +51,8 @@ def build_app(source: str, load: dict[str, Any], server: ServerConfig, fleet: Fl
     """The Ray Serve application: `fleet.replicas` replicas of `source` behind the consistent-hash router."""
     from ray import serve
     from ray.serve.config import RequestRouterConfig
+
+    from server.replica import PolicyReplica
 
     deployment = serve.deployment(
         PolicyReplica, name=DEPLOYMENT, num_replicas=fleet.replicas,
@@ -573,14 +160,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ray import serve
     except ImportError:
         fail(parser.prog, "Ray Serve is not installed: pip install -e '.[fleet]'")
+    if args.checkpoint is not None and not os.path.isdir(args.checkpoint):
+        fail(parser.prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder "
+                          "with config.json and model.safetensors; see docs/model.md)")
     if args.redis:
         _check_redis(parser.prog, args.redis)
-    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    for name, value in RAY_ENVIRONMENT.items():  # a cluster started here; KubeRay's manifests set them too
+        os.environ.setdefault(name, value)
     ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=True,
              logging_level=logging.WARNING)
     source, load, server, fleet, gpus = _plan(args)
     gcs = ray.get_runtime_context().gcs_address
     log.info("Ray cluster at %s: %s", gcs, ray.cluster_resources())
+    missing = _missing_resources(ray.cluster_resources(), fleet, gpus)
+    if missing:
+        ray.shutdown()
+        fail(parser.prog, missing)
     serve.start(http_options={"location": "NoServer"})
     started = time.monotonic()
     serve.run(build_app(source, load, server, fleet, gpus), name=APP_NAME, route_prefix=None)
@@ -588,9 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     door_argv = [sys.executable, "-m", "server.front_door", "--ray-address", gcs,
                  "--replicas", str(fleet.replicas), "--log-level", args.log_level,
                  *[f"--{f.replace('_', '-')}={v}" for f, v in asdict(server).items()
-                   if f in ("max_message_mb", "max_pending_per_connection", "max_queue_mb", "readers")]]
-    if fleet.redis:
-        door_argv += ["--redis", fleet.redis]
+                   if f in WIRE_FIELDS and f != "bind"]]
     doors = [_Door(door_argv, door_address(server.bind, i)) for i in range(fleet.front_doors)]
     for door in doors:
         address = door.start()
@@ -624,6 +217,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+# Replicas at the priority of the rest (Ray starts workers at nice 15: inference is the work here).
+# Not Serve's throughput mode (RAY_SERVE_THROUGHPUT_OPTIMIZED): its gRPC handle calls refuse
+# messages above 4 MiB, and a predict's decoded images are larger (docs/scaling.md).
+RAY_ENVIRONMENT = {"RAY_worker_niceness": "0", "RAY_DEDUP_LOGS": "0"}
+
+
+def _missing_resources(resources: dict[str, float], fleet: FleetConfig, gpus: float) -> str | None:
+    """What the cluster lacks for the replicas asked for, in one line (None when they fit): Ray
+    would otherwise wait for resources that never come."""
+    need_cpu = fleet.replicas * fleet.cpus_per_replica
+    need_gpu = fleet.replicas * gpus
+    have_cpu, have_gpu = resources.get("CPU", 0.0), resources.get("GPU", 0.0)
+    if need_cpu > have_cpu:
+        return (f"--replicas {fleet.replicas} x --cpus-per-replica {fleet.cpus_per_replica:g} needs "
+                f"{need_cpu:g} CPUs; the Ray cluster has {have_cpu:g} (lower either, or add nodes)")
+    if need_gpu > have_gpu:
+        return (f"--replicas {fleet.replicas} x {gpus:g} GPU needs {need_gpu:g} GPUs; the Ray cluster has "
+                f"{have_gpu:g} (lower --replicas or --gpus-per-replica)")
+    return None
+
+
 def _check_redis(prog: str, url: str) -> None:
     """Refuse a malformed URL at start; an unreachable Redis is only a warning (the fleet serves on)."""
     import redis
@@ -640,105 +254,8 @@ def _check_redis(prog: str, url: str) -> None:
 
 
 
-# ---------------------------------------------------------------------------------------------
-# Local processes (tests, benchmarks)
-
-START_TIMEOUT_S = 300.0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class RedisProcess:
-    """A throwaway `redis-server` on a free loopback port, no persistence."""
-
-    def __init__(self, binary: str = "redis-server", timeout_s: float = 20.0) -> None:
-        import redis
-
-        self.port = _free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        self.proc = subprocess.Popen([binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
-                                      "--appendonly", "no"], stdout=subprocess.DEVNULL)
-        client = redis.Redis(port=self.port)
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                client.ping()
-                return
-            except redis.ConnectionError:
-                if time.monotonic() > deadline or self.proc.poll() is not None:
-                    self.stop()
-                    raise RuntimeError(f"redis-server did not start on port {self.port}") from None
-                time.sleep(0.1)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
-class FleetProcess:
-    """`n0-fleet ARGS` as a child process: its front doors' (pid, address), stdout lines, stderr log."""
-
-    def __init__(self, *args: str, log_path: str | None = None) -> None:
-        import tempfile
-
-        self.log_path = log_path or tempfile.mkstemp(prefix="n0-fleet-", suffix=".log")[1]
-        self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "server.fleet", *args], stdout=subprocess.PIPE,
-                                     stderr=self._log, text=True, start_new_session=True,
-                                     env={**os.environ, "RAY_DEDUP_LOGS": "0"})
-        self.doors: list[tuple[int, str]] = []
-        self.lines: list[str] = []
-        deadline = time.monotonic() + START_TIMEOUT_S
-        assert self.proc.stdout is not None
-        while True:
-            line = self.proc.stdout.readline()
-            if not line:
-                status = self.proc.wait()
-                raise RuntimeError(f"n0-fleet exited ({status}):\n{self.log()[-4000:]}")
-            self.lines.append(line)
-            if line.startswith("n0-fleet front door pid"):
-                words = line.split()
-                self.doors.append((int(words[4]), words[-1]))
-            if line.startswith("n0-fleet ready"):
-                break
-            if time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("n0-fleet did not start in time")
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-
-    @property
-    def addresses(self) -> list[str]:
-        return [address for _, address in self.doors]
-
-    def log(self) -> str:
-        with open(self.log_path) as f:
-            return f.read()
-
-    def stop(self, timeout_s: float = 90.0) -> None:
-        """SIGTERM (doors, then replicas and the local Ray cluster stop), SIGKILL to the group if stuck."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-        self._log.close()
-
-
 if __name__ == "__main__":
-    # Run from the importable module, so that Ray's workers find PolicyReplica in server.fleet.
+    # Run from the importable module (not __main__), so that Ray's workers import what it names.
     from server.fleet import main as fleet_main
 
     sys.exit(fleet_main())

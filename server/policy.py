@@ -1,9 +1,9 @@
 """The one place the server touches the model: raw observations -> tensors -> actions.
 
-`Policy.prepare()` (transport thread, in arrival order) turns a validated predict request and
-its session into the `ModelInputs` of preprocessed arrays, differencing the tactile frames
-against the session's baselines. `Policy.infer()` (inference worker) stacks observations into
-one batch, calls `sample_actions` once and unnormalizes each row's chunk.
+`Policy.frames()` (reader threads) preprocesses a request's images; `Policy.tokens()` its prompt
+and state; the service core (`server.service`) puts them together with the session's tactile
+differences into `ModelInputs`. `Policy.infer()` (inference worker) stacks observations into one
+batch, calls `sample_actions` once and unnormalizes each row's chunk. No session logic lives here.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ import numpy as np
 import torch
 
 import model
-from client.protocol import ModelSpec, PredictRequest, ProtocolError, bad_request
+from client.protocol import ModelSpec, PredictRequest, bad_request
 from kinematics.relative import check_convention
 from model.checkpoint import resolve_dtype
 from model.preprocess import Preprocessor
-from server.sessions import Session, SessionStore, TactileDifferences
+from server.sessions import TactileDifferences
 
 log = logging.getLogger(__name__)
 
@@ -153,49 +153,23 @@ class Policy:
         return Frames(images, {view: self.pre.tactile(frame, field=f"tactile.{view}")
                                for view, frame in request.tactile.items()})
 
-    def prepare(self, request: PredictRequest, session: Session, noise: np.ndarray,
-                frames: Frames | None = None) -> ModelInputs:
-        """One request against its session (`frames`: from `frames(request)`, made here when None).
-        Everything that can refuse it runs before the session's tactile baselines change, so a
-        refused request leaves the session as it was."""
-        robot = request.robot if request.robot is not None else session.robot
-        prompt = request.prompt if request.prompt is not None else (session.prompt or "")
+    def tokens(self, prompt: str, state: np.ndarray, robot: str | None) -> tuple[str | None, np.ndarray,
+                                                                                np.ndarray]:
+        """(the robot's norm-stat schema, prompt tokens, their mask): the prompt with the discretized
+        state, for that schema (default: the checkpoint's). Raises `bad_request` naming the field."""
         try:
             robot = self.pre.resolve_robot(robot)
-            tokens, token_mask = self.pre.tokens(prompt, request.state, robot)
+            tokens, token_mask = self.pre.tokens(prompt, state, robot)
         except ValueError as exc:
             raise _preprocess_error(exc) from None
-        frames = frames if frames is not None else self.frames(request)
-        tactile = None
-        if self.tactile_enabled:
-            tactile = session.tactile_differences(request.tactile, self.spec.tactile_views, self.pre.tactile,
-                                                  processed=frames.tactile)
-        noise = request.noise if request.noise is not None else noise
-        return ModelInputs(images=frames.images, tokens=tokens, token_mask=token_mask, tactile=tactile,
-                           noise=noise, robot=robot, prompt=prompt, probe=request.probe)
+        return robot, tokens, token_mask
 
-    def prepare_predict(self, request: PredictRequest, sessions: SessionStore, name: str, created: bool,
-                        rng: np.random.Generator, probe: str | None,
-                        frames: Frames) -> tuple[ModelInputs, bool]:
-        """A predict on session `name` of `sessions` (`created`: by this request): a session never
-        reset is reset here (implicitly), the noise drawn from `rng` unless the request brings its
-        own, `probe` the default probe. A refused request leaves the store as it was (the session
-        it created is dropped again). Returns (the model inputs, whether the reset was implicit)."""
-        session = sessions.open(name)
-        implicit = not session.was_reset
-        if implicit:
-            session.reset(None, None, None)
-        noise = rng.standard_normal((self.spec.action_horizon, self.spec.action_dim)).astype(np.float32)
-        if request.probe is None and probe is not None:
-            request.probe = probe
-        try:
-            return self.prepare(request, session, noise, frames), implicit
-        except ProtocolError:
-            if created:
-                sessions.close(name)
-            elif implicit:
-                session.was_reset = False
-            raise
+    @staticmethod
+    def inputs(frames: Frames, tokens: np.ndarray, token_mask: np.ndarray, tactile: TactileDifferences | None,
+               noise: np.ndarray, robot: str | None, prompt: str, probe: str | None) -> ModelInputs:
+        """One row of a batch, from its parts."""
+        return ModelInputs(images=frames.images, tokens=tokens, token_mask=token_mask, tactile=tactile,
+                           noise=noise, robot=robot, prompt=prompt, probe=probe)
 
     # ---- inference worker --------------------------------------------------------------------
     def infer(self, batch: list[ModelInputs]) -> list[Outcome]:

@@ -1,35 +1,39 @@
 """Request readers: the threads that decode and preprocess requests off the socket thread.
 
-Decoding a request (msgpack, PNG/JPEG, resizing) costs time the attacker chooses, within the codec's
+Decoding a request (msgpack, PNG/JPEG, resizing) costs time the sender chooses, within the codec's
 bounds; on the thread that owns the ROUTER socket it would hold up every `ping` and every other
-connection's replies. So the socket thread keeps only the small messages (control commands) of
-connections with nothing in flight, and hands everything else to a few reader threads:
+connection's replies. So the socket thread only numbers messages and hands them here:
 
 - **per connection in order**: each connection's messages wait in its own FIFO and are read one at
   a time, so its requests are applied, and its replies leave, in the order they arrived;
-- **fair between connections**: readers take the connections with work round-robin, one message
-  each, so a flood from one connection delays another's request by at most one of the flood's;
-- **bounded**: a connection may have `max_per_connection` messages waiting, and the bytes waiting
-  (all connections, and one connection: a quarter of it) are bounded; past a bound the message is
-  refused at once (`overloaded`, saying which bound) and dropped, never buffered.
+- **fair by cost**: readers take the ready connection that has used the least reader CPU (start-time
+  fair queueing over each message's measured thread time), so a connection sending costly messages
+  falls behind one sending cheap ones, and a bystander waits at most for the messages already being
+  read, whatever the number of hostile connections;
+- **a control lane**: a small message (at most `small_bytes`, such as `ping`, `info`, `reset` or
+  `close`) is read by a thread of its own, so control commands never wait behind image decoding; a
+  small message that turns out to be a predict is handed back to the other readers, in its place.
 
-Replies made by a reader go into an outbox the socket thread drains (woken through an inproc
-socket); it releases every connection's replies in arrival order, whoever made them.
+Bounds (what a connection may have waiting) are the connection book's (`server.wire`), applied
+before a message is handed here.
 """
 
 from __future__ import annotations
 
-import contextlib
+import heapq
+import itertools
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import zmq
-
 log = logging.getLogger(__name__)
+
+SMALL_BYTES = 4096
+MIN_COST_S = 1e-5  # a message's cost is at least this (so a flood of free messages is still ordered)
 
 
 @dataclass
@@ -39,36 +43,43 @@ class Message:
     received: float  # perf_counter() on arrival
     nbytes: int
     seq: int = 0  # its place among its connection's requests (replies leave in this order)
+    owner: bytes = b""  # who creates its sessions: its CURVE key (CURVE on), else its connection
+    reply: Callable[..., None] | None = None  # set by the transport: reply(dict, after=None), once
+
+    @property
+    def peer(self) -> bytes:
+        return self.envelope[0]
 
 
 class RequestReaders:
-    """`threads` readers running `handle(message, send)`; `send(peer, seq, frames, after)` puts a
-    reply in the outbox. `admit()` (socket thread) queues a message or says why it is refused."""
+    """`threads` general readers running `handle(message)` and one control reader running
+    `control(message) -> bool` (False: hand the message to the general readers). Both must answer
+    their message (through `message.reply`) or raise; `on_failure(message)` answers one whose
+    handler raised."""
 
-    def __init__(self, handle: Callable[[Message, Callable[..., None]], None], ctx: zmq.Context,
-                 wake_address: str, threads: int = 2, max_per_connection: int = 16,
-                 max_bytes: int = 1 << 30,
-                 on_failure: Callable[[Message, Callable[..., None]], None] | None = None) -> None:
+    def __init__(self, handle: Callable[[Message], None], control: Callable[[Message], bool],
+                 threads: int = 2, small_bytes: int = SMALL_BYTES,
+                 on_failure: Callable[[Message], None] | None = None) -> None:
         if threads < 1:
             raise ValueError("threads must be at least 1")
         self._handle = handle
-        self._on_failure = on_failure  # answers a message whose handler failed (its reply is owed)
-        self._ctx = ctx
-        self._wake_address = wake_address
-        self.max_per_connection = max_per_connection
-        self.max_bytes = max_bytes
-        self.max_connection_bytes = max(1, max_bytes // 4)
+        self._control = control
+        self._on_failure = on_failure
+        self.small_bytes = small_bytes
         self._cond = threading.Condition()
         self._waiting: dict[bytes, deque[Message]] = {}  # per connection, in arrival order
-        self._ready: deque[bytes] = deque()  # connections with a message waiting and no reader on them
-        self._in_flight: dict[bytes, int] = {}  # per connection: waiting + being read
-        self._bytes: dict[bytes, int] = {}
-        self._total_bytes = 0
-        self._outbox: deque[tuple[bytes, int, list[Any], Any]] = deque()
-        self._outbox_lock = threading.Lock()
+        self._busy: set[bytes] = set()  # connections one of whose messages is being read
+        self._control_ready: deque[bytes] = deque()  # connections whose next message is small
+        self._ready: list[tuple[float, int, bytes]] = []  # (start tag, arrival, connection): heap
+        self._finish: dict[bytes, float] = {}  # each connection's finish tag (reader seconds)
+        self._deferred: set[int] = set()  # ids of small messages the control lane handed back
+        self._vtime = 0.0  # start tag of the message most recently taken
+        self._arrivals = itertools.count()
         self._stopping = False
-        self._threads = [threading.Thread(target=self._run, name=f"request-reader-{i}", daemon=True)
-                         for i in range(threads)]
+        self._threads = [threading.Thread(target=self._run, args=(False,), name=f"request-reader-{i}",
+                                          daemon=True) for i in range(threads)]
+        self._threads.append(threading.Thread(target=self._run, args=(True,), name="control-reader",
+                                              daemon=True))
 
     def start(self) -> None:
         for thread in self._threads:
@@ -80,87 +91,97 @@ class RequestReaders:
             self._stopping = True
             left = [m for queue in self._waiting.values() for m in queue]
             self._waiting.clear()
+            self._control_ready.clear()
             self._ready.clear()
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout_s)
         return left
 
-    # ---- socket thread -------------------------------------------------------------------------
     def in_flight(self, peer: bytes) -> int:
-        """Messages of this connection waiting or being read."""
         with self._cond:
-            return self._in_flight.get(peer, 0)
+            return len(self._waiting.get(peer, ())) + (peer in self._busy)
 
-    def admit(self, message: Message) -> str | None:
-        """Queue `message`, or return why it is refused (the `overloaded` reply's message)."""
-        peer = message.envelope[0]
+    # ---- socket thread -------------------------------------------------------------------------
+    def submit(self, message: Message) -> bool:
+        """Queue `message` behind its connection's others; False when stopping (not queued)."""
+        peer = message.peer
         with self._cond:
             if self._stopping:
-                return "the server is shutting down"
-            count = self._in_flight.get(peer, 0)
-            if count >= self.max_per_connection:
-                return (f"this connection has {count} requests waiting to be read (limit "
-                        f"{self.max_per_connection}); read the replies before sending more")
-            held = self._bytes.get(peer, 0)
-            if count and held + message.nbytes > self.max_connection_bytes:
-                return (f"this connection has {held >> 20} MiB of requests waiting to be read (limit "
-                        f"{self.max_connection_bytes >> 20} MiB a connection)")
-            if self._total_bytes and self._total_bytes + message.nbytes > self.max_bytes:
-                return (f"{self._total_bytes >> 20} MiB of requests are waiting to be read (limit "
-                        f"{self.max_bytes >> 20} MiB)")
-            self._in_flight[peer] = count + 1
-            self._bytes[peer] = held + message.nbytes
-            self._total_bytes += message.nbytes
-            queue = self._waiting.setdefault(peer, deque())
+                return False
+            queue = self._waiting.get(peer)
+            if queue is None:
+                queue = self._waiting[peer] = deque()
             queue.append(message)
-            if count == 0:  # no reader on it and nothing waiting: it joins the round
-                self._ready.append(peer)
-            self._cond.notify()
-            return None
+            if len(queue) == 1 and peer not in self._busy:
+                self._make_ready(peer)
+            return True
 
-    def drain_outbox(self) -> list[tuple[bytes, int, list[Any], Any]]:
-        with self._outbox_lock:
-            out = list(self._outbox)
-            self._outbox.clear()
-        return out
+    def _make_ready(self, peer: bytes) -> None:
+        head = self._waiting[peer][0]
+        if head.nbytes <= self.small_bytes and id(head) not in self._deferred:
+            self._control_ready.append(peer)
+        else:
+            start = max(self._vtime, self._finish.get(peer, 0.0))
+            heapq.heappush(self._ready, (start, next(self._arrivals), peer))
+        self._cond.notify_all()
 
     # ---- reader threads ------------------------------------------------------------------------
-    def _run(self) -> None:
-        wake = self._ctx.socket(zmq.PUSH)
-        wake.setsockopt(zmq.LINGER, 0)
-        wake.connect(self._wake_address)
-
-        def send(peer: bytes, seq: int, frames: list[Any], after: Any) -> None:
-            with self._outbox_lock:
-                self._outbox.append((peer, seq, frames, after))
-            with contextlib.suppress(zmq.Again):  # the socket thread has wake-ups queued already
-                wake.send(b"", zmq.NOBLOCK)
-
-        try:
+    def _take(self, control: bool) -> tuple[bytes, Message] | None:
+        with self._cond:
             while True:
-                with self._cond:
-                    while not self._ready and not self._stopping:
-                        self._cond.wait()
-                    if self._stopping:
-                        return
-                    peer = self._ready.popleft()
-                    message = self._waiting[peer].popleft()
-                try:
-                    self._handle(message, send)
-                except Exception:  # the handler answers its own errors; this is a bug, kept to one message
-                    log.exception("a request reader failed")
-                    if self._on_failure is not None:
-                        self._on_failure(message, send)
-                with self._cond:
-                    left = self._in_flight[peer] - 1
-                    self._bytes[peer] -= message.nbytes
-                    self._total_bytes -= message.nbytes
-                    if left:
-                        self._in_flight[peer] = left
-                        self._ready.append(peer)  # its next message, after the other connections'
-                    else:
-                        del self._in_flight[peer], self._bytes[peer], self._waiting[peer]
-                    self._cond.notify()
-        finally:
-            wake.close()
+                if self._stopping:
+                    return None
+                if control and self._control_ready:
+                    peer = self._control_ready.popleft()
+                    break
+                if not control and self._ready:
+                    start, _, peer = heapq.heappop(self._ready)
+                    self._vtime = max(self._vtime, start)
+                    break
+                self._cond.wait()
+            self._busy.add(peer)
+            return peer, self._waiting[peer].popleft()
+
+    def _run(self, control: bool) -> None:
+        while True:
+            taken = self._take(control)
+            if taken is None:
+                return
+            peer, message = taken
+            started = time.thread_time()
+            handed_back = False
+            try:
+                if control:
+                    handed_back = not self._control(message)
+                else:
+                    self._deferred.discard(id(message))
+                    self._handle(message)
+            except Exception:  # the handlers answer their own errors; this is a bug, kept to one message
+                log.exception("a request reader failed")
+                if self._on_failure is not None:
+                    self._on_failure(message)
+            cost = max(time.thread_time() - started, MIN_COST_S)
+            with self._cond:
+                self._busy.discard(peer)
+                if self._stopping:
+                    return
+                queue = self._waiting[peer]
+                if handed_back:  # back at the head of its connection's queue, for a general reader
+                    self._deferred.add(id(message))
+                    queue.appendleft(message)
+                self._finish[peer] = max(self._vtime, self._finish.get(peer, 0.0)) + cost
+                if queue:
+                    self._make_ready(peer)
+                else:
+                    del self._waiting[peer]
+                    if self._finish[peer] <= self._vtime:  # no credit or debt left to remember
+                        del self._finish[peer]
+                self._forget_finished()
+
+    def _forget_finished(self) -> None:
+        """Drop the finish tags of idle connections the virtual clock has passed (bounded state)."""
+        if len(self._finish) > 4 * (len(self._waiting) + 16):
+            done = [p for p, tag in self._finish.items() if tag <= self._vtime and p not in self._waiting]
+            for peer in done:
+                del self._finish[peer]

@@ -53,9 +53,10 @@ class Session:
     episode: str = ""  # a new id at every reset (explicit or implicit): replies carry it
     was_reset: bool = False
     last_seen: float = 0.0
-    # Changed by a fleet replica whenever the reset or the baselines change, so that a replica can
-    # tell its copy of a session from a newer one in Redis (server.fleet); n0-serve leaves it.
-    generation: int = 0
+    # Raised by a fleet replica whenever the reset or the baselines change: Redis takes a write only
+    # above the version it holds (server.mirror); n0-serve leaves it.
+    version: int = 0
+    owner: bytes = b""  # who created it (a connection or a CURVE key): the store bounds each owner's share
 
     def reset(self, robot: str | None, prompt: str | None, views: Sequence[str] | None) -> None:
         self.robot, self.prompt = robot, prompt
@@ -105,15 +106,20 @@ class Session:
 
 
 class SessionStore:
-    """Sessions by name, bounded in number, forgotten after `ttl_s` idle seconds."""
+    """Sessions by name, bounded in number (all of them, and those one owner created), forgotten
+    after `ttl_s` idle seconds. An owner is whoever creates a session: a connection, or the CURVE
+    key it authenticated with; no owner can hold more than `max_per_owner`, so none can fill the table."""
 
-    def __init__(self, max_sessions: int, ttl_s: float, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, max_sessions: int, ttl_s: float, clock: Callable[[], float] = time.monotonic,
+                 max_per_owner: int | None = None):
         if max_sessions < 1:
             raise ValueError("max_sessions must be at least 1")
         self.max_sessions = max_sessions
+        self.max_per_owner = max_per_owner if max_per_owner is not None else max_sessions
         self.ttl_s = ttl_s
         self._clock = clock
         self._sessions: dict[str, Session] = {}
+        self._owned: dict[bytes, int] = {}  # owner -> sessions it created and still holds
 
     def __len__(self) -> int:
         return len(self._sessions)
@@ -124,27 +130,45 @@ class SessionStore:
     def get(self, name: str) -> Session | None:
         return self._sessions.get(name)
 
-    def open(self, name: str) -> Session:
-        """The session called `name`, created when new; `overloaded` when the store is full."""
+    def open(self, name: str, owner: bytes = b"") -> Session:
+        """The session called `name`, created (owned by `owner`) when new; `overloaded` when the
+        store, or the owner's share of it, is full."""
         now = self._clock()
         session = self._sessions.get(name)
         if session is None:
-            if len(self._sessions) >= self.max_sessions:
+            if len(self._sessions) >= self.max_sessions or self._owned.get(owner, 0) >= self.max_per_owner:
                 self.expire()
             if len(self._sessions) >= self.max_sessions:
                 raise ProtocolError(OVERLOADED, f"the server holds its maximum of {self.max_sessions} "
                                     "sessions; close one or wait for idle ones to expire", "session")
-            session = self._sessions[name] = Session(name)
+            held = self._owned.get(owner, 0)
+            if held >= self.max_per_owner:
+                raise ProtocolError(OVERLOADED, f"this connection holds {held} sessions (limit "
+                                    f"{self.max_per_owner} a connection); close one (cmd close) before "
+                                    "opening another", "session")
+            session = self._sessions[name] = Session(name, owner=owner)
+            self._owned[owner] = held + 1
         session.last_seen = now
         return session
 
     def close(self, name: str) -> bool:
-        return self._sessions.pop(name, None) is not None
+        session = self._sessions.pop(name, None)
+        if session is None:
+            return False
+        self._disown(session)
+        return True
+
+    def _disown(self, session: Session) -> None:
+        left = self._owned.get(session.owner, 1) - 1
+        if left > 0:
+            self._owned[session.owner] = left
+        else:
+            self._owned.pop(session.owner, None)
 
     def expire(self) -> list[str]:
         """Drop sessions idle for longer than the TTL; returns their names."""
         cutoff = self._clock() - self.ttl_s
         gone = [name for name, s in self._sessions.items() if s.last_seen < cutoff]
         for name in gone:
-            del self._sessions[name]
+            self._disown(self._sessions.pop(name))
         return gone

@@ -366,6 +366,100 @@ def zmtp_unfinished_multipart(ctx: zmq.Context, address: str, mib: int = 256) ->
     return {"sent_mib": sent, "stopped": None}
 
 
+def long_keys(ctx: zmq.Context, address: str) -> dict[str, Any]:
+    """Two 1.2 MiB predicts whose camera map holds one 1 MiB key over 200,000 empty lists (a path
+    string per item would cost seconds each), and one with 256 KiB keys nested three deep."""
+    key = "k" * (1 << 20)
+    flat = {"cmd": "predict", "session": "attacker-keys", "state": [0.0], "images": {key: [[]] * 200_000}}
+    k = "n" * (1 << 18)
+    nested = {"cmd": "predict", "session": "attacker-keys", "state": [0.0],
+              "images": {k: {k + "a": {k + "b": [[]] * 200_000}}}}
+    return _send_and_collect(ctx, address, [[packb(flat)], [packb(flat)], [packb(nested)]])
+
+
+def session_fill(ctx: zmq.Context, address: str, sessions: int = 64) -> dict[str, Any]:
+    """One connection resets `sessions` sessions of its own naming (1.5 KB in all), then closes them."""
+    resets = [[packb({"cmd": "reset", "session": f"fill{i}"})] for i in range(sessions)]
+    seen = _send_and_collect(ctx, address, resets)
+    closes = [[packb({"cmd": "close", "session": f"fill{i}"})] for i in range(sessions)]
+    _send_and_collect(ctx, address, closes)
+    return seen
+
+
+def costly_connections(ctx: zmq.Context, address: str, connections: int = 16, pipelined: int = 16
+                       ) -> dict[str, Any]:
+    """`connections` connections, each pipelining `pipelined` predicts of one 4096x4096 PNG (the most
+    decoding a camera may ask for): the readers' fairness decides how long a bystander waits."""
+    png = heavy_png()
+    msg = packb({"cmd": "predict", "session": "attacker-costly", "images": {CAMERAS[0]: png},
+                 "state": np.zeros(10, np.float32)})
+    socks = [dealer(ctx, address) for _ in range(connections)]
+    codes: dict[str, int] = {}
+    try:
+        for sock in socks:
+            for _ in range(pipelined):
+                sock.send(msg)
+        for sock in socks:
+            for r in receive(sock, pipelined, timeout_s=600.0):
+                code = r.get("code", "ok") if r.get("status") == "error" else "ok"
+                codes[code] = codes.get(code, 0) + 1
+    finally:
+        for sock in socks:
+            sock.close()
+    return {"replies": sum(codes.values()), "codes": codes}
+
+
+def idle_connections(ctx: zmq.Context, address: str, count: int = 64, hold_s: float = 3.0) -> dict[str, Any]:
+    """`count` TCP connections that never say a word, held open for `hold_s`."""
+    host, port = address.removeprefix("tcp://").rsplit(":", 1)
+    conns = []
+    try:
+        for _ in range(count):
+            conns.append(socket.create_connection((host, int(port)), timeout=10))
+        time.sleep(hold_s)
+        closed = 0
+        for conn in conns:
+            conn.setblocking(False)
+            try:
+                while conn.recv(1 << 16):  # the server's greeting, then the end (or nothing yet)
+                    pass
+                closed += 1
+            except BlockingIOError:
+                pass
+            except OSError:
+                closed += 1
+        return {"opened": len(conns), "closed_by_server": closed}
+    finally:
+        for conn in conns:
+            conn.close()
+
+
+def slowloris(ctx: zmq.Context, address: str, timeout_s: float = 120.0) -> dict[str, Any]:
+    """A raw ZMTP peer that starts a 100 MB frame and trickles it a byte a second: how long until
+    the server closes it (None: not within `timeout_s`)."""
+    host, port = address.removeprefix("tcp://").rsplit(":", 1)
+    conn = socket.create_connection((host, int(port)), timeout=10)
+    started = time.monotonic()
+    try:
+        conn.sendall(zmtp_greeting())
+        conn.recv(64)
+        conn.sendall(b"\x02" + struct.pack(">Q", 100 << 20) + bytes(1 << 16))
+        while time.monotonic() - started < timeout_s:
+            try:
+                conn.sendall(b"\x00")
+                conn.settimeout(1.0)
+                while True:  # heartbeats and the like: read until it closes or goes quiet
+                    if conn.recv(1 << 16) == b"":
+                        return {"closed_after_s": round(time.monotonic() - started, 1)}
+            except TimeoutError:
+                continue
+            except OSError:
+                return {"closed_after_s": round(time.monotonic() - started, 1)}
+        return {"closed_after_s": None}
+    finally:
+        conn.close()
+
+
 ATTACKS = [
     Attack("heavy-images", "3 predicts of two valid 4096x4096 PNGs each (the most one request may decode)",
            heavy_images),
@@ -383,4 +477,13 @@ ATTACKS = [
     Attack("exif", "a 64x48 JPEG with EXIF orientation 6", exif),
     Attack("zmtp-multipart", "a raw ZMTP peer streaming 2 MiB frames of one unfinished multipart message "
            "(256 MiB)", zmtp_unfinished_multipart),
+    Attack("long-keys", "two 1.2 MiB predicts of 200,000 empty lists under a 1 MiB key, one with 256 KiB "
+           "keys three deep", long_keys),
+    Attack("session-fill", "one connection resets 64 sessions of its own naming", session_fill),
+    Attack("costly-connections", "16 connections pipelining 16 predicts of a 4096x4096 PNG each",
+           costly_connections),
+    Attack("idle-connections", "64 TCP connections that never say a word (server: --max-connections 16)",
+           idle_connections),
+    Attack("slowloris", "a ZMTP peer trickling one 100 MB frame a byte a second (--idle-timeout-s 3)",
+           slowloris),
 ]

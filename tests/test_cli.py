@@ -61,6 +61,11 @@ def test_serve_wrong_checkpoint_path_is_one_line(tmp_path):
     assert_one_line_error(proc, "n0-serve", "no such directory", "nowhere")
 
 
+def test_fleet_wrong_checkpoint_path_is_one_line_before_any_cluster(tmp_path):
+    proc = run(entry("server.fleet"), "--checkpoint", str(tmp_path / "nowhere"))
+    assert_one_line_error(proc, "n0-fleet", "no such directory", "nowhere")
+
+
 def test_serve_empty_checkpoint_directory_is_one_line(tmp_path):
     proc = run(entry("server.cli"), "--checkpoint", str(tmp_path))
     assert_one_line_error(proc, "n0-serve", "cannot load", "missing config.json")
@@ -320,7 +325,7 @@ def test_server_logs_the_device_and_dtype_it_chose(default_server):
 
 
 def test_idle_summary_says_no_predicts():
-    from server.transport import ServerStats
+    from server.service import ServerStats
 
     stats = ServerStats()
     assert "no predicts" in stats.summary(sessions=0, queued=0) and "nan" not in stats.summary(0, 0)

@@ -387,3 +387,36 @@ def test_a_list_of_addresses_fails_over_to_the_next_one():
     finally:
         silent.close()
         live.close()
+
+
+def test_a_lost_session_raises_when_the_loop_asks_to_decide_itself():
+    """`on_session_lost="raise"`: a predict whose reply says the server lost the session mid-episode
+    raises `SessionLost` with the server's reason, and re-captures nothing (no reset is sent)."""
+    from client.n0_client import SessionLost
+
+    sent = []
+
+    def respond(request, n):
+        sent.append(request["cmd"])
+        if request["cmd"] == "ping":
+            return [_ok(request, time=1.0)]
+        if request["cmd"] == "reset":
+            return [_ok(request, session=request.get("session"), episode="e1")]
+        return [_ok(request, actions=np.zeros((H, 32), np.float32), step=0,
+                    baseline_captured=["left_wrist_left"], implicit_reset=True,
+                    implicit_reset_reason="the session store cannot be reached", episode="e2",
+                    timing={"total_ms": 1.0})]
+
+    router = Router(respond)
+    try:
+        with N0Client(router.address, session="arm", timeout_s=2.0, retries=0,
+                      on_session_lost="raise") as client:
+            client.reset(prompt="insert the peg")
+            client._session_known = True  # as after a first predict of the episode
+            with pytest.raises(SessionLost) as lost:
+                client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert "cannot be reached" in lost.value.reason and sent.count("reset") == 1
+    finally:
+        router.close()
+    with pytest.raises(ValueError, match="on_session_lost"):
+        N0Client("tcp://127.0.0.1:1", on_session_lost="ignore")

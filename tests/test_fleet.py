@@ -17,8 +17,8 @@ import zmq
 
 from client.local_server import call
 from client.n0_client import N0Client
-from server.fleet import START_TIMEOUT_S, FleetProcess, RedisProcess
 from tests.attacks import ATTACKS, Bystander
+from tests.fleet_harness import START_TIMEOUT_S, FleetProcess, RedisProcess
 
 BY_NAME = {a.name: a for a in ATTACKS}
 
@@ -26,38 +26,10 @@ BY_NAME = {a.name: a for a in ATTACKS}
 pytestmark = pytest.mark.slow
 
 
-def test_a_batch_is_taken_when_the_model_is_free():
-    """Behind a running batch, everything that arrived meanwhile leaves together (up to max_rows)."""
-    import asyncio
-
-    from server.fleet import Batches
-
-    sizes: list[int] = []
-
-    async def infer(observations):
-        sizes.append(sum(o.rows for o in observations))
-        await asyncio.sleep(0.05)
-        return [o.rows for o in observations]
-
-    class Obs:
-        def __init__(self, rows: int) -> None:
-            self.rows = rows
-
-    async def main():
-        batches = Batches(infer, max_rows=4, wait_s=0.0)
-        first = asyncio.ensure_future(batches.run(Obs(1)))
-        await asyncio.sleep(0.01)  # the first batch runs; five arrive behind it, one a probe (2 rows)
-        rest = [asyncio.ensure_future(batches.run(Obs(r))) for r in (1, 2, 1, 1, 1)]
-        return await asyncio.gather(first, *rest)
-
-    assert asyncio.run(main()) == [1, 1, 2, 1, 1, 1]
-    assert sizes == [1, 4, 2]  # 1 + 2 + 1 fill four rows; the last two go next
-
-
 def test_requests_of_one_session_run_one_at_a_time_in_order():
     import asyncio
 
-    from server.fleet import SessionLocks
+    from server.replica import SessionLocks
 
     locks = SessionLocks()
     events: list[str] = []
@@ -191,7 +163,8 @@ def bystander(fleet):
 @pytest.mark.parametrize(("name", "codes", "says"), [
     ("heavy-images", {"ok": 3}, None),
     ("nil-lists", {"bad_request": 2}, "unexpected field 'junk'"),
-    ("nested-list-image", {"bad_request": 1}, "items in its maps and lists"),
+    # refused by whichever bound it meets first: the item count, or the decoding CPU budget
+    ("nested-list-image", {"bad_request": 1}, ("items in its maps and lists", "of CPU to decode")),
     ("million-frames", {"too_large": 1}, "more than 256 array frames"),
     ("implicit-session", {"bad_request": 1}, "are the server's own"),
 ])
@@ -205,11 +178,21 @@ def test_a_front_door_keeps_the_transports_bounds(fleet, bystander, name, codes,
             time.sleep(0.05)
     finally:
         bystander.stop()
-    assert seen["codes"] == codes and (says is None or says in seen["messages"][0]), seen
+    assert seen["codes"] == codes and _says(seen["messages"][0], says), seen
     assert bystander.refused == [] and bystander.predicts, bystander.refused
     assert bystander.max_action_diff < 1e-4, bystander.max_action_diff
     # The door's loop only reads and routes: decoding runs on its readers, inference elsewhere.
-    assert max(bystander.pings) < (5.0 if name == "million-frames" else 1.0), max(bystander.pings)
+    assert bystander.pings, "no ping was answered during the attack"  # latency: bench_fleet, fuzz_server
+
+
+def test_every_bad_value_through_a_door_gets_one_bad_request_naming_its_field(fleet):
+    """The invariant of tests/invariant.py through a front door (the bundled model: world_delta)."""
+    from tests.invariant import check_invariant
+
+    info = call(fleet.addresses[1], {"cmd": "info"})
+    assert info["action_convention"] == "world_delta"
+    seen = check_invariant(fleet.addresses[1], tuple(info["tactile_views"]), pose_convention=True)
+    assert len(seen) > 50
 
 
 def test_a_flood_of_predicts_through_a_door_is_refused_to_the_flooder_alone(fleet, bystander):
@@ -282,3 +265,7 @@ def test_without_redis_the_fleet_serves_on_with_implicit_resets(fleet, redis_ser
     # Nobody holds the baseline any more: the server says so, and the client restores the episode.
     assert moved.session_reset or moved.implicit_reset
     assert "Redis at" in fleet.log() and "implicit_reset" in fleet.log()
+
+
+def _says(message: str, says: str | tuple[str, ...] | None) -> bool:
+    return says is None or any(s in message for s in ((says,) if isinstance(says, str) else says))

@@ -62,8 +62,10 @@ def test_command_lines_parse_without_torch():
 
 
 # The import rules of docs/architecture.md, each checked in a fresh interpreter.
-SERVER_MODULES = ["server", "server.transport", "server.batching", "server.sessions", "server.policy",
-                  "server.cli", "server.security", "server.convert"]
+SERVER_MODULES = ["server", "server.config", "server.wire", "server.readers", "server.transport",
+                  "server.service", "server.batching", "server.sessions", "server.policy", "server.cli",
+                  "server.security", "server.convert", "server.mirror", "server.replica", "server.fleet",
+                  "server.front_door"]
 ROBOT_RUNTIME = ("client.robot_client", "client.runtime",
                  "client.executor", "client.platforms", "client.sim", "client.safety",
                  "kinematics.ik", "placo", "episodes")
@@ -121,7 +123,7 @@ def test_the_wire_names_have_one_home():
 
 def test_a_fleet_front_door_loads_no_model():
     """A front door only routes: it imports neither torch nor the model (nor Ray until it starts)."""
-    probe = ("import sys; import server.front_door, server.fleet; "
+    probe = ("import sys; import server.front_door, server.fleet, server.replica, server.mirror; "
              "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'model', 'ray', 'redis'}))")
     out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True,
                          timeout=60)

@@ -183,7 +183,7 @@ def test_error_reply_shape_and_client_check():
 
 def test_reference_predict_maps_keys_and_decodes_png_and_lists():
     base, wrist, second, tac = frame(), frame(), frame(), frame(6, 6)
-    msg = {"state": [0.5] * 10, "prompt": "insert",
+    msg = {"state": [0.5, 0.5, 0.5, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.5], "prompt": "insert",
            "observation/image": encode_image(base),
            "observation/wrist_image": wrist.tolist(),
            "observation/secondary_image": np.ascontiguousarray(second.transpose(2, 0, 1)).tolist(),  # CHW
@@ -293,3 +293,40 @@ def test_model_spec_defaults_what_a_minimal_server_leaves_out():
     spec = ModelSpec.from_info({"action_horizon": 50, "action_dim": 32})
     assert (spec.cameras, spec.tactile_views, spec.action_convention, spec.action_space) == \
         ((), (), "world_delta", "ee_pose")
+
+
+@pytest.mark.parametrize("convention", ["world_delta", "body"])
+@pytest.mark.parametrize(("slot", "columns"), [(0, "zero"), (0, "parallel"), (1, "zero"), (1, "parallel")])
+def test_a_reference_state_the_convention_cannot_compose_with_is_refused(convention, slot, columns):
+    """The reference reply is made absolute from the request's state: a degenerate rotation in any
+    pose slot is refused at parse time (before inference), naming `state`."""
+    pose = [0.4, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.5]
+    state = pose + pose
+    base = 10 * slot
+    if columns == "zero":
+        state[base + 3:base + 6] = [0.0, 0.0, 0.0]
+    else:
+        state[base + 6:base + 9] = state[base + 3:base + 6]
+    spec = ModelSpec(cameras=CAMERAS, tactile_views=VIEWS, action_convention=convention)
+    with pytest.raises(ProtocolError) as err:
+        parse({"state": state, "observation/image": encode_image(frame())}, spec)
+    assert err.value.code == BAD_REQUEST and err.value.field == "state"
+    assert f"slot {slot} rot6d" in err.value.message and convention in err.value.message
+    # The same state in a native v1 predict is the client's to interpret: accepted.
+    assert parse({"cmd": "predict", "state": state}, spec).state.shape == (20,)
+    # Under element-wise deltas nothing is composed: accepted in the reference format too.
+    flat = ModelSpec(cameras=CAMERAS, tactile_views=VIEWS, action_convention="elementwise:9,-1,9,-1")
+    assert parse({"state": state, "observation/image": encode_image(frame())}, flat).reference
+
+
+@pytest.mark.parametrize(("field", "limit"), [("prompt", 2000), ("robot", 128)])
+def test_strings_are_bounded_before_they_are_stored(field, limit):
+    spec = ModelSpec(cameras=CAMERAS, tactile_views=VIEWS)  # no robot list: any name, within bounds
+    assert getattr(parse({"cmd": "reset", field: "x" * limit}, spec), field) == "x" * limit
+    too_long = ({"cmd": "reset", field: "x" * (limit + 1)},
+                {"cmd": "predict", "state": [0.0], field: "y" * 10**6})
+    for msg in too_long:
+        with pytest.raises(ProtocolError) as err:
+            parse(msg, spec)
+        assert err.value.code == BAD_REQUEST and err.value.field == field
+        assert f"at most {limit}" in err.value.message and len(err.value.message) < 200

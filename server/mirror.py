@@ -1,0 +1,237 @@
+"""Sessions in Redis, for the fleet replica that takes a session over (docs/scaling.md).
+
+A replica writes a session's state (robot, prompt, views, tactile baselines, episode, step) here
+whenever its reset or baselines change, before the reply, so that a replica handed a session it
+does not hold (its replica died, or the ring changed) reads it back and the episode goes on.
+
+The mirror cannot lie:
+- **Fenced writes.** Every change of a session raises its `version` (a counter carried with the
+  session; a replica that takes a session over continues from the stored one). A Lua script writes
+  only a version above the stored one, so a late or stale write (a stalled connection, a replica
+  that lost the session) never wins over a newer one.
+- **One round trip per predict**, a script that refreshes the TTL, writes the step and returns
+  the stored state only where it is newer than the replica's copy.
+- **Validated reads.** What comes back is checked field by field against the served model (types,
+  view names, baseline shapes and dtype, frame shapes, a bounded size); a value that fails is
+  treated as lost — logged, deleted, never used.
+- Any Redis failure is logged, makes `available` false and is not retried for `REDIS_RETRY_S`;
+  the caller then goes on as if Redis held nothing, and the reply says the baseline was lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from client.codec import DecodeError, Limits, packb, unpackb
+
+log = logging.getLogger(__name__)
+
+REDIS_RETRY_S = 5.0  # after a failure, Redis is not asked again for this long (no request waits on it)
+MAX_STATE_BYTES = 64 << 20  # a stored session larger than this is not read
+
+# KEYS[1] the session; ARGV: version, state, step, ttl. Written only above the stored version.
+_SAVE = """
+local stored = redis.call('HGET', KEYS[1], 'version')
+if stored and tonumber(stored) and tonumber(stored) >= tonumber(ARGV[1]) then return 0 end
+redis.call('DEL', KEYS[1])
+redis.call('HSET', KEYS[1], 'version', ARGV[1], 'state', ARGV[2], 'step', ARGV[3])
+redis.call('EXPIRE', KEYS[1], ARGV[4])
+return 1
+"""
+
+# KEYS[1] the session; ARGV: the replica's version, its step, ttl. Returns {} when absent,
+# {version} when not newer (the step written, the TTL refreshed), {version, state, step} when newer.
+_TOUCH = """
+local stored = redis.call('HGET', KEYS[1], 'version')
+if not stored then return {} end
+local v = tonumber(stored)
+if not v then return {'bad'} end
+if v > tonumber(ARGV[1]) then
+  return {stored, redis.call('HGET', KEYS[1], 'state'), redis.call('HGET', KEYS[1], 'step')}
+end
+if v == tonumber(ARGV[1]) then redis.call('HSET', KEYS[1], 'step', ARGV[2]) end
+redis.call('EXPIRE', KEYS[1], ARGV[3])
+return {stored}
+"""
+
+
+class StoredSessionInvalid(ValueError):
+    """What Redis returned for a session is not a session this model could have written."""
+
+
+class SessionMirror:
+    """Sessions' state in Redis: one hash per session (`n0:session:NAME`: `state`, the packed
+    session; `version`; `step`), expiring with the session TTL."""
+
+    def __init__(self, url: str, ttl_s: float, views: Sequence[str] = (), baseline_shape: tuple | None = None,
+                 timeout_s: float = 0.5) -> None:
+        import redis.asyncio as aioredis
+
+        self.url = url
+        self.ttl_s = max(1, round(ttl_s))
+        self.views = tuple(views)
+        self.baseline_shape = tuple(baseline_shape) if baseline_shape is not None else None
+        self.client = aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+        self._save = self.client.register_script(_SAVE)
+        self._touch = self.client.register_script(_TOUCH)
+        self.available = True
+        self.failures = 0
+        self.invalid = 0  # stored sessions refused on reading
+        self.stale_writes = 0  # writes the fence refused
+        self._retry_at = 0.0
+
+    @staticmethod
+    def key(name: str) -> str:
+        return f"n0:session:{name}"
+
+    async def _run(self, what: str, coro_fn: Any) -> Any:
+        """Run one Redis call; None (and `available` false) when Redis cannot be reached."""
+        import redis
+
+        if not self.available and time.monotonic() < self._retry_at:
+            return None
+        try:
+            result = await coro_fn()
+        except (redis.RedisError, OSError) as exc:
+            self.failures += 1
+            if self.available:
+                log.warning("Redis at %s failed (%s: %s): sessions re-homed while it is down start again "
+                            "with implicit_reset", self.url, type(exc).__name__, exc)
+            self.available = False
+            self._retry_at = time.monotonic() + REDIS_RETRY_S
+            return None
+        if not self.available:
+            log.warning("Redis at %s answers again (%s)", self.url, what)
+            self.available = True
+        return result
+
+    # ---- writes ------------------------------------------------------------------------------
+    async def save(self, session: Any) -> bool:
+        """Write the session at its version (raise `session.version` first); False when Redis is
+        unavailable or holds a newer version already."""
+        state = {
+            "robot": session.robot, "prompt": session.prompt,
+            "declared_views": list(session.declared_views) if session.declared_views is not None else None,
+            "views": list(session.views) if session.views is not None else None,
+            "baselines": dict(session.baselines),
+            "frame_shapes": {v: list(s) for v, s in session.frame_shapes.items()},
+            "was_reset": session.was_reset, "episode": session.episode,
+        }
+        blob = packb(state)
+        written = await self._run("save", lambda: self._save(
+            keys=[self.key(session.name)], args=[session.version, blob, session.step, self.ttl_s]))
+        if written == 0:
+            self.stale_writes += 1
+            log.warning("session %r: Redis holds a newer version than %d; this write was refused",
+                        session.name, session.version)
+        return bool(written)
+
+    async def delete(self, name: str) -> None:
+        await self._run("delete", lambda: self.client.delete(self.key(name)))
+
+    # ---- reads -------------------------------------------------------------------------------
+    async def touch(self, session: Any) -> dict[str, Any] | bool | None:
+        """The predict's one round trip for a session this replica holds: True when Redis agrees (the
+        step this predict leaves, `session.step + 1`, written), the stored state (validated) when
+        Redis holds a newer version, None when Redis does not hold it (or holds something invalid,
+        now deleted) or cannot be reached. (A predict refused after it leaves the stored step one
+        ahead: a takeover then skips one step number, never repeats one.)"""
+        result = await self._run("touch", lambda: self._touch(
+            keys=[self.key(session.name)], args=[session.version, session.step + 1, self.ttl_s]))
+        if result is None or result == []:
+            return None
+        if result[0] == b"bad":
+            await self._lost(session.name, "its version is not a number")
+            return None
+        if len(result) == 1:
+            return True
+        return await self._checked(session.name, result[0], result[1], result[2])
+
+    async def load(self, name: str) -> dict[str, Any] | None:
+        """The stored session, validated (None when absent, unreachable or invalid)."""
+        result = await self._run("load", lambda: self.client.hmget(self.key(name), "version", "state",
+                                                                   "step"))
+        if not result or result[0] is None:
+            return None
+        return await self._checked(name, *result)
+
+    async def _checked(self, name: str, version: Any, blob: Any, step: Any) -> dict[str, Any] | None:
+        try:
+            return self.validate(version, blob, step)
+        except StoredSessionInvalid as exc:
+            await self._lost(name, str(exc))
+            return None
+
+    async def _lost(self, name: str, why: str) -> None:
+        self.invalid += 1
+        log.warning("session %r: the state Redis holds is not usable (%s); treated as lost and deleted",
+                    name, why)
+        await self.delete(name)
+
+    def validate(self, version: Any, blob: Any, step: Any) -> dict[str, Any]:
+        """Stored fields -> the session's state, or `StoredSessionInvalid` saying what is wrong."""
+        try:
+            version, step = int(version), int(step if step is not None else 0)
+        except (TypeError, ValueError):
+            raise StoredSessionInvalid(f"version/step {version!r:.40}/{step!r:.40} are not integers"
+                                       ) from None
+        if version < 0 or step < 0:
+            raise StoredSessionInvalid("negative version or step")
+        if not isinstance(blob, bytes) or len(blob) > MAX_STATE_BYTES:
+            raise StoredSessionInvalid("state: missing, or larger than a session can be")
+        try:
+            state = unpackb(blob, Limits(max_message_bytes=MAX_STATE_BYTES))
+        except DecodeError as exc:
+            raise StoredSessionInvalid(f"state does not decode: {exc}") from None
+        if not isinstance(state, dict):
+            raise StoredSessionInvalid("state is not a map")
+        expected = {"robot", "prompt", "declared_views", "views", "baselines", "frame_shapes", "was_reset",
+                    "episode"}
+        if set(state) != expected:
+            raise StoredSessionInvalid(f"state fields {sorted(state)} differ from {sorted(expected)}")
+        for key in ("robot", "prompt"):
+            if state[key] is not None and not isinstance(state[key], str):
+                raise StoredSessionInvalid(f"{key} is not a string")
+        for key in ("declared_views", "views"):
+            value = state[key]
+            if value is not None and not (isinstance(value, list) and all(v in self.views for v in value)):
+                raise StoredSessionInvalid(f"{key} {value!r:.80} are not views of this model")
+        if not isinstance(state["was_reset"], bool) or not isinstance(state["episode"], str):
+            raise StoredSessionInvalid("was_reset/episode have the wrong types")
+        baselines, shapes = state["baselines"], state["frame_shapes"]
+        if not isinstance(baselines, dict) or not isinstance(shapes, dict) or set(baselines) != set(shapes):
+            raise StoredSessionInvalid("baselines and frame shapes do not match")
+        for view, baseline in baselines.items():
+            if view not in self.views:
+                raise StoredSessionInvalid(f"baseline of {view!r:.40}, not a view of this model")
+            if not (isinstance(baseline, np.ndarray) and baseline.dtype == np.float32
+                    and (self.baseline_shape is None or baseline.shape == self.baseline_shape)
+                    and np.all(np.isfinite(baseline))):
+                raise StoredSessionInvalid(f"baseline of {view!r} is not a finite float32 array of shape "
+                                           f"{self.baseline_shape}")
+            shape = shapes[view]
+            if not (isinstance(shape, list) and len(shape) == 3 and shape[2] == 3
+                    and all(isinstance(d, int) and d > 0 for d in shape)):
+                raise StoredSessionInvalid(f"frame shape of {view!r} is not HxWx3")
+        state["version"], state["step"] = version, step
+        return state
+
+    def describe(self) -> dict[str, Any]:
+        return {"url": self.url, "available": self.available, "failures": self.failures,
+                "invalid_sessions": self.invalid, "stale_writes": self.stale_writes}
+
+
+def restore_session(session: Any, state: dict[str, Any]) -> None:
+    """Put a validated session read from Redis into a replica's (fresh or stale) `Session`."""
+    session.robot, session.prompt = state["robot"], state["prompt"]
+    session.declared_views = tuple(state["declared_views"]) if state["declared_views"] is not None else None
+    session.views = tuple(state["views"]) if state["views"] is not None else None
+    session.baselines = {v: np.array(a, np.float32) for v, a in state["baselines"].items()}
+    session.frame_shapes = {v: tuple(s) for v, s in state["frame_shapes"].items()}
+    session.was_reset, session.episode = state["was_reset"], state["episode"]
+    session.version, session.step = state["version"], state["step"]
