@@ -8,17 +8,26 @@ Layout: one data parquet, one episodes-metadata parquet and one mp4 per video ke
 (``file_index`` advances with each episode), which v3.0 metadata describes exactly: every episode row
 points at its own files with ``from_timestamp = 0``.
 
-Atomicity: an episode is written into ``<root>/.staging/episode_XXXXXX/`` while it is recorded. At
-``end_episode`` its files are fsynced and moved into place with ``os.replace``; the episode's row in
-``meta/episodes/`` is moved last and is the commit point. ``info.json`` and ``stats.json`` are then
-rewritten through a temporary file and a rename. A crash at any moment leaves every earlier episode
-intact; reopening the recorder discards leftover staging, removes files of an uncommitted episode and
-rebuilds ``info.json``/``stats.json`` from the committed episode rows.
+Publishing, so that a reader never sees a broken dataset (docs/datasets.md, "Layout and atomicity"):
+an episode is recorded into ``<root>/.staging/episode_XXXXXX/``. At ``end_episode`` the data parquet
+is written there, and so is the *next* ``meta/``: every file of the live ``meta/`` hard-linked (no
+space used) plus the new episode row, ``tasks.parquet`` if the task is new, ``stats.json`` and
+``info.json``. The data and video files are then moved to their final names, where nothing references
+them yet (readers reach data only through episode rows, and these sort after every committed file);
+then the staged ``meta/`` and the live one are swapped in one ``renameat2(RENAME_EXCHANGE)``: **the
+commit point**. Every instant shows either the old dataset or the new one. Nothing is written after
+the commit (the swapped-out ``meta/`` is deleted), so a full disk can cost the episode being recorded
+but never an earlier one, and a committed episode is never reported as lost.
+
+Reopening writes nothing unless the metadata needs repair: it deletes data and video files no
+committed row references and the leftover staging. Where the kernel or filesystem cannot swap
+directories, the metadata files are replaced one by one (row, stats, info: readers can then see
+stale totals for an instant, which reopening repairs) and a warning says so.
 
 Split by job: the layout's names and the new dataset's ``info.json`` are in ``episodes.layout``, the
 statistics in ``episodes.stats``, the encoders, video threads, atomic file moves and the lock in
 ``episodes.writing``; this module is the episode's life (create or resume, frames, publish), one
-class of about 450 lines because each of those steps reads and updates the same committed state.
+class because each of those steps reads and updates the same committed state.
 """
 
 from __future__ import annotations
@@ -26,9 +35,11 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import shutil
 import time
-from collections.abc import Mapping
+import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,19 +71,40 @@ from episodes.writing import (
     DirectoryLock,
     EncoderSpec,
     EncodeWorker,
+    EpisodeKeptWarning,
+    EpisodeLostError,
+    ExchangeUnsupported,
     RecorderError,
     VideoWriter,
     choose_encoder,
+    exchange_paths,
+    fsync_dir,
+    fsync_file,
+    fsync_tree,
     has_encoder,
+    link_tree,
     replace_into,
     tasks_table,
-    write_json_atomic,
+    write_json,
 )
+
+__all__ = ["EpisodeKeptWarning", "EpisodeLostError", "EpisodeRecorder", "RecorderError"]
 
 log = logging.getLogger(__name__)
 
 STAGING_DIR = ".staging"
+META_DIR = "meta"
 EXACT_STATS_KEYS = (STATE_KEY, ACTION_KEY)  # stats over every frame, not aggregated per episode
+
+# Called with the name of each publishing step right after it happened ("staged", "placed <file>",
+# "committed", "cleaned"), so a test can pause, kill or fail the recorder at a chosen step
+# (tests/test_recorder_faults.py). None outside tests.
+step_hook: Callable[[str], None] | None = None
+
+
+def _step(name: str) -> None:
+    if step_hook is not None:
+        step_hook(name)
 
 
 @dataclass
@@ -97,7 +129,13 @@ class EpisodeRecorder:
 
     ``cameras`` maps camera name -> (height, width); ``tactile`` maps tactile view -> (height, width) at
     the sensor's native resolution. Reopening an existing dataset resumes appending; any argument left
-    ``None`` is taken from the dataset, any given one must match it.
+    ``None`` is taken from the dataset, any given one must match it. A new dataset appears on disk with
+    its first episode (a dataset without episodes is not one a reader can open).
+
+    Failures: ``add_frame`` or ``end_episode`` raising ``EpisodeLostError`` / ``RecorderError`` /
+    ``OSError`` (a full disk, a failed encoder) means the episode is not in the dataset and nothing of
+    it is left on disk; the recorder can start the next one. A failure after an episode's commit is
+    an ``EpisodeKeptWarning`` (and an entry in ``kept_with_problems``): the episode is in the dataset.
     """
 
     def __init__(
@@ -124,14 +162,13 @@ class EpisodeRecorder:
         self._episode: _EpisodeBuffer | None = None
         self._exact_values: dict[str, list[np.ndarray]] | None = None
         self._max_queued_frames = max_queued_frames
+        self._exchange = True  # swap meta/ atomically until the filesystem says it cannot
+        self.kept_with_problems: dict[int, str] = {}  # episode -> what failed after its commit
         try:
             if (self.root / INFO_PATH).is_file():
                 self._resume(fps, cameras, tactile, state_dim, action_dim, robot, chunk_horizon)
             else:
-                if (self.root / "meta").exists() or (self.root / "data").exists():
-                    raise RecorderError(
-                        f"{self.root}: has meta/ or data/ but no {INFO_PATH}; refusing to write"
-                    )
+                self._clear_unpublished_first_episode()
                 if fps is None or state_dim is None:
                     raise RecorderError("a new dataset needs fps and state_dim")
                 self._create(
@@ -180,7 +217,7 @@ class EpisodeRecorder:
         self.tasks: list[str] = []
         self._episode_rows: list[dict[str, Any]] = []
         self._episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
-        write_json_atomic(self.root / INFO_PATH, self.info)
+        # Nothing is written yet: meta/ appears whole with the first episode's commit.
 
     def _load_config(self) -> None:
         features = self.info["features"]
@@ -234,10 +271,43 @@ class EpisodeRecorder:
             raise RecorderError(
                 f"{self.root}: resuming with robot={robot!r}, but the dataset has {self.robot!r}"
             )
-        self._discard_staging()
+        # Opening writes nothing (a full disk must not keep a recorder from opening): it only deletes
+        # what an interrupted recording left, and rewrites the metadata only when it is inconsistent.
         self._load_committed()
         self._remove_uncommitted_files()
-        self._write_info_and_stats()  # repairs a crash between the commit and the info update
+        self._discard_staging()
+        for tmp in (self.root / META_DIR).glob(".*.tmp"):  # an older recorder's interrupted JSON write
+            log.warning("%s: removing %s, left by an interrupted write", self.root, tmp)
+            tmp.unlink()
+        if self._metadata_stale():
+            log.warning("%s: info.json/stats.json do not match the committed episodes (a recording was "
+                        "interrupted right after a commit); rewriting them", self.root)
+            try:
+                self._repair_meta()
+            except OSError as exc:  # e.g. a full disk: the next episode's publish rewrites them anyway
+                log.warning("%s: could not repair the metadata (%s); the next episode will", self.root, exc)
+
+    def _clear_unpublished_first_episode(self) -> None:
+        """A root without ``meta/info.json``: refuse one holding anything but what our own first episode
+        leaves when killed before its commit (its data and video files, next to its staging), and
+        delete that."""
+        leftovers = [p for tree in ("data", "videos") for p in (self.root / tree).rglob("*")
+                     if not p.is_dir()]
+        ours = {Path("data/chunk-000/file-000.parquet")}
+        ours |= {p.relative_to(self.root) for p in (self.root / "videos").glob("*/chunk-000/file-000.mp4")}
+        foreign = [p for p in leftovers if p.relative_to(self.root) not in ours]
+        staged = (self.root / STAGING_DIR).is_dir()
+        if (self.root / META_DIR).exists() or foreign or (leftovers and not staged):
+            raise RecorderError(f"{self.root}: has meta/ or data/ but no {INFO_PATH}; refusing to write")
+        for path in leftovers:
+            log.warning("%s: removing %s, left by an episode that was never committed", self.root, path)
+            path.unlink()
+        for tree in ("data", "videos"):
+            for path in sorted((self.root / tree).rglob("*"), key=lambda p: len(p.parts), reverse=True):
+                path.rmdir()
+            with contextlib.suppress(FileNotFoundError):
+                (self.root / tree).rmdir()
+        self._discard_staging()
 
     def _discard_staging(self) -> None:
         staging = self.root / STAGING_DIR
@@ -280,8 +350,9 @@ class EpisodeRecorder:
             )
             self.tasks = [t for _, t in pairs]
 
-    def _exact_stats_values(self) -> dict[str, np.ndarray]:
-        """State and action of every committed episode (read once, then extended in memory)."""
+    def _exact_stats_values(self, extra: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """State and action of every committed episode (read once, then extended in memory), and
+        ``extra`` (an episode being published)."""
         if self._exact_values is None:
             import pyarrow.parquet as pq
 
@@ -295,12 +366,13 @@ class EpisodeRecorder:
                 table = pq.read_table(path, columns=list(EXACT_STATS_KEYS))
                 for key in EXACT_STATS_KEYS:
                     self._exact_values[key].append(column_to_numpy(table.column(key), key, str(path)))
-        return {key: np.concatenate(parts) for key, parts in self._exact_values.items() if parts}
+        parts = {key: [*values, *([extra[key]] if extra else [])]
+                 for key, values in self._exact_values.items()}
+        return {key: np.concatenate(values) for key, values in parts.items() if values}
 
     def _remove_uncommitted_files(self) -> None:
         referenced = {(r["data/chunk_index"], r["data/file_index"]) for r in self._episode_rows}
         candidates = list((self.root / "data").glob("chunk-*/file-*.parquet"))
-        candidates += list((self.root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         for key in self._encoders:
             candidates += list((self.root / "videos" / key).glob("chunk-*/file-*.mp4"))
         for path in candidates:
@@ -309,6 +381,15 @@ class EpisodeRecorder:
             if (chunk, file) not in referenced:
                 log.warning("%s: removing %s, left by an episode that was never committed", self.root, path)
                 path.unlink()
+
+    def _metadata_stale(self) -> bool:
+        """Whether info.json's totals or stats.json disagree with the committed rows. Our publishing
+        writes them with (or, without directory swaps, after) the rows, so totals tell."""
+        expected = self._next_info()
+        fields = ("total_episodes", "total_frames", "total_tasks", "splits")
+        if any(self.info.get(f) != expected[f] for f in fields):
+            return True
+        return bool(self._episode_rows) and not (self.root / STATS_PATH).is_file()
 
     # -- public API ----------------------------------------------------------------------------------
 
@@ -339,16 +420,18 @@ class EpisodeRecorder:
         staging = self.root / STAGING_DIR / f"episode_{index:06d}"
         if staging.exists():
             shutil.rmtree(staging)
-        staging.mkdir(parents=True)
         chunk, file = divmod(index, CHUNKS_SIZE)
-        writers = {}
+        writers: dict[str, VideoWriter] = {}
         try:
+            staging.mkdir(parents=True)
             for key, spec in self._encoders.items():
                 h, w, _ = self.info["features"][key]["shape"]
                 path = staging / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 writers[key] = VideoWriter(path, key, h, w, self.fps, spec)
         except BaseException:
+            for writer in writers.values():  # an open file keeps its space taken after the delete
+                writer.discard()
             shutil.rmtree(staging, ignore_errors=True)
             raise
         worker = EncodeWorker(writers, self._max_queued_frames) if writers else None
@@ -398,14 +481,26 @@ class EpisodeRecorder:
                 raise ValueError("chunk: contains NaN or infinite values")
             episode.chunks[frame_index] = chunk_arr.copy()
         if episode.worker is not None:
-            episode.worker.put(images)
+            try:
+                episode.worker.put(images)
+            except RecorderError as exc:  # the encoder failed (e.g. the disk is full): the episode is lost
+                self._drop(episode)
+                raise EpisodeLostError(
+                    f"episode {episode.index} cannot be recorded ({exc}); it was discarded and the "
+                    "dataset is unchanged"
+                ) from exc
         episode.state.append(state_vec)
         episode.action.append(action_vec)
         episode.intervention.append(bool(intervention))
         return frame_index
 
     def end_episode(self, outcome: str, notes: str = "") -> int:
-        """Finish the episode and publish it atomically; returns its episode index."""
+        """Finish the episode and publish it atomically; returns its episode index.
+
+        Raises (``RecorderError``, ``OSError``) only when the episode did not reach the dataset, which
+        is then unchanged and holds nothing of it. A failure after the commit is an
+        ``EpisodeKeptWarning``: the episode is in the dataset and its index is returned.
+        """
         if outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
         episode = self._require_episode()
@@ -414,22 +509,24 @@ class EpisodeRecorder:
         try:
             if episode.worker is not None:
                 episode.worker.finish()
-            self._publish(episode, outcome, str(notes))
+            pending = self._publish(episode, outcome, str(notes))
         except BaseException:
-            self._episode = None
-            shutil.rmtree(episode.staging, ignore_errors=True)
+            self._drop(episode)
             raise
         self._episode = None
-        shutil.rmtree(episode.staging, ignore_errors=True)
+        self._after_commit(episode.staging, episode.index, pending)
         return episode.index
 
     def discard_episode(self) -> None:
         """Drop the episode being recorded; nothing of it reaches the dataset."""
-        episode = self._require_episode()
+        self._drop(self._require_episode())
+
+    def _drop(self, episode: _EpisodeBuffer) -> None:
+        """Forget ``episode`` and free what it holds on disk: its video files closed, its staging gone."""
+        self._episode = None
         if episode.worker is not None:
             episode.worker.abandon()
         shutil.rmtree(episode.staging, ignore_errors=True)
-        self._episode = None
 
     _closed = False
 
@@ -492,7 +589,7 @@ class EpisodeRecorder:
 
     def _frame_columns(self, episode: _EpisodeBuffer) -> dict[str, np.ndarray]:
         n = episode.length
-        start = int(self.info["total_frames"])
+        start = int(sum(r["length"] for r in self._episode_rows))  # not info.json: it may await repair
         chunks = np.zeros((n, self.chunk_horizon, self.action_dim), dtype=np.float32)
         valid = np.zeros(n, dtype=bool)
         for i, c in episode.chunks.items():
@@ -512,7 +609,8 @@ class EpisodeRecorder:
             "task_index": np.full(n, task_index, dtype=np.int64),
         }
 
-    def _publish(self, episode: _EpisodeBuffer, outcome: str, notes: str) -> None:
+    def _publish(self, episode: _EpisodeBuffer, outcome: str, notes: str) -> list[tuple[Path, Path]]:
+        """Write the episode's files and commit it; returns what is left after the commit point."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -577,45 +675,158 @@ class EpisodeRecorder:
         row["num_chunks"] = len(episode.chunks)
         row["num_interventions"] = int(np.sum(columns[INTERVENTION_KEY]))
         stat_columns = {f"stats/{k}/{name}": v for k, s in stats.items() for name, v in s.items()}
-        episodes_rel = EPISODES_PATH.format(chunk_index=chunk, file_index=file)
-        (staging / episodes_rel).parent.mkdir(parents=True, exist_ok=True)
         table = pa.table(
             {
                 **{k: [v] for k, v in row.items()},
                 **{k: [np.asarray(v).tolist()] for k, v in stat_columns.items()},
             }
         )
-        pq.write_table(table, staging / episodes_rel)
 
-        # Publish: media and data first, then tasks, then the episode row (the commit point).
-        replace_into(staging / data_rel, self.root / data_rel)
-        for writer in writers.values():
-            rel = writer.path.relative_to(staging)
-            replace_into(writer.path, self.root / rel)
+        # The next meta/: what changes, in the order the file-by-file fallback replaces them (the row,
+        # its commit point there, before the stats and totals that count it).
+        rows, all_stats = [*self._episode_rows, row], [*self._episode_stats, stats]
+        exact = self._exact_stats_values(extra={key: columns[key] for key in EXACT_STATS_KEYS})
+        info = self._next_info(rows, new_tasks)
+        writes: dict[str, Callable[[Path], None]] = {}
         if new_tasks != self.tasks:
-            tmp = staging / "tasks.parquet"
-            pq.write_table(tasks_table(new_tasks), tmp)
-            replace_into(tmp, self.root / TASKS_PARQUET_PATH)
-        replace_into(staging / episodes_rel, self.root / episodes_rel)
+            writes[_in_meta(TASKS_PARQUET_PATH)] = lambda path: pq.write_table(tasks_table(new_tasks), path)
+        writes[_in_meta(EPISODES_PATH.format(chunk_index=chunk, file_index=file))] = (
+            lambda path: pq.write_table(table, path))
+        stats_json = self._stats_json(all_stats, exact)
+        writes[_in_meta(STATS_PATH)] = lambda path: write_json(path, stats_json)
+        writes[_in_meta(INFO_PATH)] = lambda path: write_json(path, info)
+        media = [(staging / data_rel, data_rel)]
+        media += [(w.path, w.path.relative_to(staging).as_posix()) for w in writers.values()]
+        pending = self._stage_and_commit(staging, writes, media)
 
+        # Committed: the in-memory state follows what readers now see.
+        self.info = info
         self.tasks = new_tasks
         self._episode_rows.append(row)
         self._episode_stats.append(stats)
         if self._exact_values is not None:
             for key in EXACT_STATS_KEYS:
                 self._exact_values[key].append(columns[key])
-        self._write_info_and_stats()
+        return pending
 
-    def _write_info_and_stats(self) -> None:
-        self.info["total_episodes"] = len(self._episode_rows)
-        self.info["total_frames"] = int(sum(r["length"] for r in self._episode_rows))
-        self.info["total_tasks"] = len(self.tasks)
-        self.info["splits"] = {"train": f"0:{len(self._episode_rows)}"} if self._episode_rows else {}
-        if self._episode_stats:
-            keys = [k for k in self._episode_stats[0] if all(k in s for s in self._episode_stats)]
-            dataset_stats = {k: aggregate_stats([s[k] for s in self._episode_stats]) for k in keys}
-            # The normalization inputs get exact dataset-wide quantiles, not averages of per-episode ones.
-            for key, values in self._exact_stats_values().items():
-                dataset_stats[key] = feature_stats(values)
-            write_json_atomic(self.root / STATS_PATH, stats_to_json(dataset_stats))
-        write_json_atomic(self.root / INFO_PATH, self.info)
+    # -- publishing ----------------------------------------------------------------------------------
+
+    def _stage_and_commit(self, staging: Path, writes: Mapping[str, Callable[[Path], None]],
+                          media: list[tuple[Path, str]]) -> list[tuple[Path, Path]]:
+        """Stage the next ``meta/`` in ``staging/meta`` (the live files hard-linked, ``writes`` written:
+        names relative to ``meta/``), move ``media`` (staged file, dataset-relative name) to their final
+        names, then commit. Raises only before the commit point, having removed the media it moved.
+        Returns the metadata replaces left after the commit point (only without directory swaps)."""
+        live, staged = self.root / META_DIR, staging / META_DIR
+        placed: list[Path] = []
+        try:
+            staged.mkdir(parents=True)
+            if self._exchange and live.is_dir():
+                link_tree(live, staged, skip={Path(rel) for rel in writes})
+            for rel, write in writes.items():
+                path = staged / rel
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write(path)
+                fsync_file(path)
+            fsync_tree(staged)
+            _step("staged")
+            # Nothing references these names until the commit: readers reach data through episode rows,
+            # and the names sort after every committed file (LeRobot reads rows up to total_frames).
+            for src, rel in media:
+                replace_into(src, self.root / rel)
+                placed.append(self.root / rel)
+                _step(f"placed {rel}")
+            return self._commit_meta(staged, list(writes))
+        except BaseException:
+            for path in placed:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            raise
+
+    def _commit_meta(self, staged: Path, changed: list[str]) -> list[tuple[Path, Path]]:
+        """Make ``staged`` the live ``meta/`` in one step; returns nothing left to do, or, where the
+        filesystem cannot swap directories, the replaces that follow the row's (the commit there)."""
+        live = self.root / META_DIR
+        if not live.exists():  # the first episode: meta/ appears whole
+            os.rename(staged, live)
+            return []
+        if self._exchange:
+            try:
+                exchange_paths(staged, live)
+                return []
+            except ExchangeUnsupported as exc:
+                self._exchange = False
+                log.warning("%s: this filesystem cannot swap directories atomically (%s); publishing the "
+                            "metadata file by file, so a reader can see stale totals for an instant",
+                            self.root, exc)
+        moves = [(staged / rel, live / rel) for rel in changed]
+        rows = [i for i, rel in enumerate(changed) if Path(rel).parts[0] == Path(EPISODES_DIR).name]
+        commit = rows[-1] + 1 if rows else 0
+        for src, dst in moves[:commit]:
+            replace_into(src, dst)
+        return moves[commit:]
+
+    def _after_commit(self, staging: Path, index: int, pending: list[tuple[Path, Path]]) -> None:
+        """What follows an episode's commit point: never reported as the episode being lost."""
+        try:
+            _step("committed")
+            for src, dst in pending:
+                replace_into(src, dst)
+            fsync_dir(self.root)  # the swap of meta/ is durable
+            shutil.rmtree(staging)  # holds the swapped-out meta/ now
+            _step("cleaned")
+        except Exception as exc:
+            shutil.rmtree(staging, ignore_errors=True)
+            message = (f"{self.root}: episode {index} is in the dataset, but a step after its commit "
+                       f"failed ({exc}); metadata left stale is rewritten by the next episode or reopening")
+            self.kept_with_problems[index] = message
+            log.warning("%s", message)
+            warnings.warn(message, EpisodeKeptWarning, stacklevel=3)
+
+    def _repair_meta(self) -> None:
+        """Rewrite info.json and stats.json from the committed rows, through the same commit."""
+        staging = self.root / STAGING_DIR / "repair"
+        shutil.rmtree(staging, ignore_errors=True)
+        info, stats_json = self._next_info(), self._stats_json()
+        writes: dict[str, Callable[[Path], None]] = {}
+        if stats_json is not None:
+            writes[_in_meta(STATS_PATH)] = lambda path: write_json(path, stats_json)
+        writes[_in_meta(INFO_PATH)] = lambda path: write_json(path, info)
+        try:
+            for src, dst in self._stage_and_commit(staging, writes, []):
+                replace_into(src, dst)
+            self.info = info
+            fsync_dir(self.root)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+    def _next_info(self, rows: list[dict[str, Any]] | None = None,
+                   tasks: list[str] | None = None) -> dict[str, Any]:
+        """info.json describing ``rows`` and ``tasks`` (default: the committed ones)."""
+        rows = self._episode_rows if rows is None else rows
+        tasks = self.tasks if tasks is None else tasks
+        info = dict(self.info)
+        info["total_episodes"] = len(rows)
+        info["total_frames"] = int(sum(r["length"] for r in rows))
+        info["total_tasks"] = len(tasks)
+        info["splits"] = {"train": f"0:{len(rows)}"} if rows else {}
+        return info
+
+    def _stats_json(self, per_episode: list[dict[str, dict[str, np.ndarray]]] | None = None,
+                    exact: dict[str, np.ndarray] | None = None) -> dict[str, Any] | None:
+        """stats.json over ``per_episode`` stats and the ``exact`` state/action values (default: the
+        committed episodes); None without episodes."""
+        per_episode = self._episode_stats if per_episode is None else per_episode
+        if not per_episode:
+            return None
+        keys = [k for k in per_episode[0] if all(k in s for s in per_episode)]
+        dataset_stats = {k: aggregate_stats([s[k] for s in per_episode]) for k in keys}
+        # The normalization inputs get exact dataset-wide quantiles, not averages of per-episode ones.
+        for key, values in (self._exact_stats_values() if exact is None else exact).items():
+            dataset_stats[key] = feature_stats(values)
+        return stats_to_json(dataset_stats)
+
+
+def _in_meta(path: str) -> str:
+    """A dataset-relative path under meta/, relative to meta/."""
+    return Path(path).relative_to(META_DIR).as_posix()

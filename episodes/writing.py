@@ -1,12 +1,14 @@
 """What the recorder writes files with: the video encoder choice, video writers on a background
-thread, atomic file moves and JSON, the tasks table, and the directory lock."""
+thread, atomic file moves, directory swaps and JSON, the tasks table, and the directory lock."""
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import queue
+import shutil
 import threading
 from dataclasses import dataclass
 from fractions import Fraction
@@ -21,6 +23,16 @@ from episodes.stats import ImageStats
 
 class RecorderError(RuntimeError):
     """The recorder was used out of order or given data that does not match its configuration."""
+
+
+class EpisodeLostError(RecorderError):
+    """The episode being recorded could not be written (e.g. the disk is full); it was discarded and the
+    dataset is as it was before the episode started."""
+
+
+class EpisodeKeptWarning(UserWarning):
+    """The episode was committed (it is in the dataset), but a step after its commit point failed
+    (cleaning up, making the commit durable)."""
 
 
 @dataclass(frozen=True)
@@ -95,15 +107,23 @@ class VideoWriter:
         self.key = key
         self.shape = (height, width, 3)
         self.time_base = Fraction(1, fps)
-        self.container = av.open(str(path), "w", format="mp4")
-        self.stream = self.container.add_stream(spec.codec, rate=fps)
-        self.stream.width = width
-        self.stream.height = height
-        self.stream.pix_fmt = spec.pix_fmt
-        self.stream.options = dict(spec.options)
-        self.stream.codec_context.gop_size = int(spec.options["g"])
         self.frames = 0
         self.stats = ImageStats()
+        self.closed = False
+        # We own the file: PyAV opens a path itself only when writing the header and, when that
+        # fails (a full disk), never closes it, so a deleted file's space stays taken until exit.
+        self._file = open(path, "wb")  # noqa: SIM115 - closed by close() or discard()
+        try:
+            self.container = av.open(self._file, "w", format="mp4")
+            self.stream = self.container.add_stream(spec.codec, rate=fps)
+            self.stream.width = width
+            self.stream.height = height
+            self.stream.pix_fmt = spec.pix_fmt
+            self.stream.options = dict(spec.options)
+            self.stream.codec_context.gop_size = int(spec.options["g"])
+        except BaseException:
+            self.discard()
+            raise
 
     def add(self, image: np.ndarray) -> None:
         import av
@@ -117,9 +137,30 @@ class VideoWriter:
         self.frames += 1
 
     def close(self) -> None:
-        for packet in self.stream.encode():
-            self.container.mux(packet)
-        self.container.close()
+        """Flush the encoder and write the trailer; the file is closed even when that fails."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            for packet in self.stream.encode():
+                self.container.mux(packet)
+            self.container.close()
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self._file.close()
+            raise
+        self._file.close()
+
+    def discard(self) -> None:
+        """Close the file without caring whether the stream is complete (it is deleted next)."""
+        if self.closed:
+            return
+        self.closed = True
+        with contextlib.suppress(Exception):  # a broken stream (a full disk) is expected here
+            if hasattr(self, "container"):
+                self.container.close()
+        with contextlib.suppress(Exception):
+            self._file.close()
 
 
 class EncodeWorker:
@@ -153,19 +194,31 @@ class EncodeWorker:
         self.raise_if_failed()
         self.queue.put(images)
 
+    def _stop(self) -> None:
+        if self.thread.is_alive():
+            self.queue.put(None)
+            self.thread.join()
+
     def finish(self) -> None:
-        self.queue.put(None)
-        self.thread.join()
-        self.raise_if_failed()
+        """Encode what is queued and close every file; raises if any frame or file failed, after
+        closing all of them (an open file would keep a deleted file's space taken)."""
+        self._stop()
+        failure = self.error
         for writer in self.writers.values():
-            writer.close()
+            try:
+                if failure is None:
+                    writer.close()
+                else:
+                    writer.discard()
+            except BaseException as exc:
+                failure = exc
+        if failure is not None:
+            raise RecorderError(f"video encoding failed: {failure}") from failure
 
     def abandon(self) -> None:
-        self.queue.put(None)
-        self.thread.join()
+        self._stop()
         for writer in self.writers.values():
-            with contextlib.suppress(Exception):  # files are deleted next; a broken stream is expected
-                writer.container.close()
+            writer.discard()
 
 
 def fsync_file(path: Path) -> None:
@@ -189,15 +242,82 @@ def replace_into(src: Path, dst: Path) -> None:
     fsync_dir(dst.parent)
 
 
+def write_json(path: Path, payload: Any) -> None:
+    """Write ``payload`` to ``path`` and fsync it; a failed write removes the partial file."""
+    try:
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump(payload, f, indent=4)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise
+
+
 def write_json_atomic(path: Path, payload: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.parent.mkdir(parents=True, exist_ok=True)
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(payload, f, indent=4)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_json(tmp, payload)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     fsync_dir(path.parent)
+
+
+def link_tree(src: Path, dst: Path, skip: set[Path]) -> None:
+    """Recreate the tree ``src`` at ``dst`` with hard links (no data copied, so no space needed), leaving
+    out the files in ``skip`` (relative to ``src``); a file that cannot be linked is copied."""
+    for path in sorted(src.rglob("*")):
+        rel = path.relative_to(src)
+        target = dst / rel
+        if path.is_dir():
+            target.mkdir(parents=True, exist_ok=True)
+            continue
+        if rel in skip:
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(path, target)
+        except OSError:  # a filesystem without hard links (FAT, some network mounts)
+            shutil.copy2(path, target)
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every directory under ``root`` (deepest first) and ``root``: the entries are durable."""
+    for path in sorted((p for p in root.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True):
+        fsync_dir(path)
+    fsync_dir(root)
+
+
+# errno values saying "this filesystem or kernel cannot swap two paths", not "this swap failed".
+_NO_EXCHANGE = {errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV, errno.EPERM}
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+class ExchangeUnsupported(OSError):
+    """``exchange_paths`` is not available here (not Linux, an old kernel, or a filesystem without it)."""
+
+
+def exchange_paths(a: Path, b: Path) -> None:
+    """Swap the directory entries ``a`` and ``b`` in one atomic step (Linux ``renameat2`` with
+    ``RENAME_EXCHANGE``): every reader sees either the old or the new tree, never a mix or nothing."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        raise ExchangeUnsupported(errno.ENOSYS, "renameat2 is not available") from None
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd = -100
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) != 0:
+        code = ctypes.get_errno()
+        kind = ExchangeUnsupported if code in _NO_EXCHANGE else OSError
+        raise kind(code, os.strerror(code), str(a), None, str(b))
 
 
 def tasks_table(tasks: list[str]):

@@ -191,6 +191,14 @@ def test_bad_input_is_rejected_with_named_field(tmp_path):
         with pytest.raises(ValueError, match="outcome must be one of"):
             recorder.end_episode("great")
         recorder.discard_episode()
+    # A dataset appears with its first episode: nothing was published, so nothing is there to resume.
+    assert not (tmp_path / "ds" / "meta").exists()
+    with pytest.raises(RecorderError, match="a new dataset needs fps and state_dim"):
+        EpisodeRecorder(tmp_path / "ds")
+    with make_recorder(tmp_path / "ds", config) as recorder:
+        recorder.start_episode("t")
+        recorder.add_frame(**good)
+        recorder.end_episode("success")
     with pytest.raises(RecorderError, match="fps=15"):
         EpisodeRecorder(tmp_path / "ds", fps=15)
 
