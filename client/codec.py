@@ -5,11 +5,13 @@ Encoding writes numpy arrays in msgpack-numpy's wire form
 msgpack-numpy peer can read them. Decoding is our own: it never unpickles (msgpack-numpy's own
 hook calls ``pickle.loads`` for object arrays), accepts only plain numeric dtypes, checks that
 the byte length matches the shape, and bounds message size, nesting depth, string, bin, array
-and map lengths, ndim and element counts. openpi's array form
+and map lengths, the items of all containers, ndim and element counts, and the CPU time a message
+may take to decode (`Limits.max_decode_cpu_s`). openpi's array form
 ``{b"__ndarray__": True, b"data", b"dtype", b"shape"}`` is accepted too.
 
 Every decoding error is a `DecodeError` whose `field` is the dotted path of the offending value
-(e.g. ``tactile.left_wrist_left``), so a reply can say exactly what was wrong.
+(e.g. ``tactile.left_wrist_left``; built only for an error, each key cut to 64 characters), so a
+reply can say exactly what was wrong.
 
 The multipart ("frames") wire mode (`pack_frames` / `unpack_frames`) sends the same message as a
 msgpack header followed by one ZeroMQ frame per array: each array map in the header carries
@@ -20,9 +22,12 @@ copied into or out of a msgpack body.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
 import struct
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,6 +64,10 @@ class Limits:
     # progressive encoder writes about 10), and a PNG's compressed data cannot need to be larger
     # than its raw pixels (+ deflate's worst-case overhead): bytes beyond that are only work.
     max_jpeg_scans: int = 64
+    # Thread CPU seconds one message may take to decode (None or 0: no limit), looked at every few
+    # thousand items: arrays in msgpack-numpy form take well under a millisecond per megabyte, while a
+    # message of millions of tiny items within the limits above may hold a decoding thread for longer.
+    max_decode_cpu_s: float | None = 0.5
 
 
 DEFAULT_LIMITS = Limits()
@@ -67,10 +76,10 @@ DEFAULT_LIMITS = Limits()
 class DecodeError(ValueError):
     """A message or value that cannot be decoded; `field` names where ('' = the whole message)."""
 
-    def __init__(self, message: str, field: str = "") -> None:
+    def __init__(self, message: str, field: _Path = "") -> None:
         super().__init__(message)
         self.message = message
-        self.field = field
+        self.field = field if isinstance(field, str) else _render(field)  # rendered only when raised
 
 
 class MessageTooLarge(DecodeError):
@@ -138,7 +147,7 @@ class _Frames:
         self.frames = frames
         self.used = [False] * len(frames)
 
-    def take(self, index: Any, path: str) -> memoryview:
+    def take(self, index: Any, path: _Path) -> memoryview:
         if not isinstance(index, int) or isinstance(index, bool):
             raise DecodeError(f"array frame: expected a frame index, got {index!r:.40}", path)
         if not 0 <= index < len(self.frames):
@@ -199,18 +208,32 @@ def unpack_message(body: list[Any], limits: Limits = DEFAULT_LIMITS,
     return unpack_frames(body, limits, top_level)
 
 
-def _unpacker(data: bytes | memoryview, limits: Limits) -> msgpack.Unpacker:
-    unpacker = msgpack.Unpacker(
-        raw=False,
-        strict_map_key=False,  # keys are checked below (str or bytes only)
-        max_buffer_size=max(len(data), 1),
-        max_bin_len=limits.max_message_bytes,
-        max_str_len=limits.max_str_len,
-        max_array_len=limits.max_array_len,
-        max_map_len=limits.max_map_len,
-        max_ext_len=0,
-        ext_hook=_refuse_ext,
-    )
+_OPTIONS: dict[int, tuple[Limits, dict[str, Any]]] = {}  # by id: a process has a few Limits
+
+
+def _options(limits: Limits) -> dict[str, Any]:
+    """msgpack's unpacking options for `limits` (made once: a small message costs a few us in all)."""
+    known = _OPTIONS.get(id(limits))
+    if known is None or known[0] is not limits:
+        if len(_OPTIONS) > 64:
+            _OPTIONS.clear()
+        known = _OPTIONS[id(limits)] = (limits, dict(
+            raw=False,
+            strict_map_key=False,  # keys are checked below (str or bytes only)
+            max_bin_len=limits.max_message_bytes,
+            max_str_len=limits.max_str_len,
+            max_array_len=limits.max_array_len,
+            max_map_len=limits.max_map_len,
+            max_ext_len=0,
+            ext_hook=_refuse_ext,
+        ))
+    return known[1]
+
+
+def _unpacker(data: bytes | memoryview, options: dict[str, Any], prefix: bytes = b"") -> msgpack.Unpacker:
+    unpacker = msgpack.Unpacker(max_buffer_size=max(len(prefix) + len(data), 1), **options)
+    if prefix:
+        unpacker.feed(prefix)
     unpacker.feed(data)
     return unpacker
 
@@ -219,36 +242,46 @@ def _unpack_header(data: bytes | memoryview, limits: Limits, frames: _Frames | N
                    top_level: Callable[[str], None] | None = None) -> Any:
     if not data:
         raise DecodeError("empty message: expected one msgpack map")
-    unpacker = _unpacker(data, limits)
     try:
-        if len(data) <= limits.max_items:
-            # Every item takes at least a byte: a message this small cannot hold more items than
-            # allowed, so msgpack's C unpacker may build it whole.
-            obj = _convert(unpacker.unpack(), "", 0, limits, frames, top_level)
-        else:
-            obj = _Walker(data, unpacker, limits, frames, top_level).value("", 0)
+        return _Reader(data, limits, frames, top_level).read()
     except msgpack.OutOfData:
         raise DecodeError("not valid msgpack: message ends early") from None
+    except msgpack.ExtraData as exc:
+        raise DecodeError(f"not valid msgpack: {len(exc.extra)} bytes after the message") from None
     except DecodeError:
         raise
-    except (ValueError, msgpack.UnpackException, TypeError, RecursionError) as exc:
+    except TypeError:  # msgpack's C code building a map whose key is a list or map ("unhashable")
+        raise DecodeError("map key: expected a string, got a container") from None
+    except (ValueError, msgpack.UnpackException, RecursionError) as exc:
         detail = str(exc) or "malformed, or nested deeper than the decoder's stack"
+        if detail.endswith("incomplete input"):  # msgpack.unpackb's OutOfData
+            detail = "message ends early"
         raise DecodeError(f"not valid msgpack: {detail}") from None
-    if unpacker.tell() != len(data):
-        raise DecodeError(f"not valid msgpack: {len(data) - unpacker.tell()} bytes after the message")
-    return obj
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:
     raise DecodeError(f"msgpack extension type {code} is not accepted")
 
 
-def _join(path: str, key: str | int) -> str:
-    key = str(key)
-    return f"{path}.{key}" if path else key
+# Where a value is in the message: "" (the whole message) or (the parent's path, map key or list index).
+# It is rendered as a dotted name only when an error names it: building "a.b.c" for every item copied
+# every ancestor key once per item (hours of CPU for a message of nested 1 MiB keys).
+_Path = str | tuple
+_KEY_CHARS = 64  # of each key, in a rendered path
 
 
-def _map_key(key: Any, path: str) -> str:
+def _render(path: _Path) -> str:
+    keys: list[str] = []
+    while isinstance(path, tuple):
+        path, key = path
+        key = str(key)
+        keys.append(key if len(key) <= _KEY_CHARS else key[:_KEY_CHARS] + "...")
+    if path:
+        keys.append(path)
+    return ".".join(reversed(keys))
+
+
+def _map_key(key: Any, path: _Path) -> str:
     if isinstance(key, bytes):
         try:
             return key.decode("utf-8")
@@ -259,95 +292,475 @@ def _map_key(key: Any, path: str) -> str:
     return key
 
 
-def _check_top_level(key: str, top_level: Callable[[str], None] | None) -> None:
-    if top_level is not None:
-        top_level(key)
-
-
-def _convert(obj: Any, path: str, depth: int, limits: Limits, frames: _Frames | None = None,
-             top_level: Callable[[str], None] | None = None) -> Any:
-    """Walk the raw msgpack tree: bound depth, check keys, turn array maps into numpy arrays."""
-    if isinstance(obj, dict):
-        if depth >= limits.max_depth:
-            raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
-        if depth == 0 and top_level is not None:
-            for key in obj:
-                _check_top_level(_map_key(key, path), top_level)
-        array = _as_array(obj, path, limits, frames)
-        if array is not None:
-            return array
-        out: dict[Any, Any] = {}
-        for key, value in obj.items():
-            key = _map_key(key, path)
-            out[key] = _convert(value, _join(path, key), depth + 1, limits, frames) \
-                if isinstance(value, (dict, list)) else value
-        return out
-    if isinstance(obj, list):
-        if depth >= limits.max_depth:
-            raise DecodeError(f"nesting deeper than {limits.max_depth} levels", path)
-        # Scalars need no conversion and no path: only containers are walked.
-        return [_convert(v, _join(path, i), depth + 1, limits, frames) if isinstance(v, (dict, list)) else v
-                for i, v in enumerate(obj)]
-    return obj
+def _entries(container: list | dict) -> Iterable[tuple[Any, Any]]:
+    return enumerate(container) if type(container) is list else container.items()
 
 
 # msgpack type bytes of the containers: fixmap, map16/32; fixarray, array16/32
 _MAP_BYTES = frozenset(range(0x80, 0x90)) | {0xDE, 0xDF}
 _ARRAY_BYTES = frozenset(range(0x90, 0xA0)) | {0xDC, 0xDD}
+_CONTAINER_BYTES = _MAP_BYTES | _ARRAY_BYTES
+# bin32, str32, array32, map32: a 4-byte length follows the type byte
+_LENGTH32_BYTES = frozenset({0xC6, 0xDB, 0xDD, 0xDF})
+# Sizes of the other values: fixed, or (width of the length that follows, bytes before the data)
+_FIXED_SIZES = {0xC0: 1, 0xC1: 1, 0xC2: 1, 0xC3: 1, 0xCA: 5, 0xCB: 9, 0xCC: 2, 0xCD: 3, 0xCE: 5, 0xCF: 9,
+                0xD0: 2, 0xD1: 3, 0xD2: 5, 0xD3: 9, 0xD4: 3, 0xD5: 4, 0xD6: 6, 0xD7: 10, 0xD8: 18}
+_LENGTH_SIZES = {0xC4: (1, 2), 0xC5: (2, 3), 0xC6: (4, 5), 0xD9: (1, 2), 0xDA: (2, 3), 0xDB: (4, 5),
+                 0xC7: (1, 3), 0xC8: (2, 4), 0xC9: (4, 6)}  # bin, str, ext (+ its type byte)
+_CONTAINERS = frozenset({list, dict})
+_STR = frozenset({str})
+_ARRAY_MARKERS = frozenset({"nd", b"nd", "__ndarray__", b"__ndarray__", "__npgeneric__", b"__npgeneric__"})
+# Bytes of a large message that msgpack's C code builds at once: memory stays bounded (up to ~70x this
+# for empty lists) while the per-item work is C's, not Python's.
+_WINDOW = 64 << 10
+# Bytes looked at first for a few objects, a single one built at once: an array map's fields or a list
+# of a few dozen numbers fit, and at most ~500 tiny containers are built in vain when it is larger.
+_SMALL_WINDOW = 512
+_FEW = 16  # up to this many objects are counted one by one (not guessed), from a small window first
+_CPU_CHECK_ITEMS = 4096  # items counted between two looks at the CPU clock
+# Lists and maps of a message checked one by one (~1 us each; level by level is ~5x cheaper for many, a
+# few us dearer for a few), before any more are checked level by level.
+_ONE_BY_ONE = 256
+_SCANNED = 1024  # objects of a message whose headers are looked at, to find that they are few
+_NOTHING = object()
 
 
-class _Walker:
-    """Reads a large message one item at a time with msgpack's streaming API, counting every
-    container item against `max_items` and the depth against `max_depth` before the item is built;
-    values are what `_convert` would make of them."""
+def _array_header(n: int) -> bytes:
+    return b"\xdd" + n.to_bytes(4, "big")
 
-    def __init__(self, data: bytes | memoryview, unpacker: msgpack.Unpacker, limits: Limits,
-                 frames: _Frames | None, top_level: Callable[[str], None] | None) -> None:
-        self.data, self.unpacker, self.limits = data, unpacker, limits
-        self.frames, self.top_level = frames, top_level
+
+def _scalar_size(view: memoryview, pos: int) -> int:
+    """Bytes of the value at `pos`, not a list or map, from its msgpack header."""
+    kind = view[pos]
+    if kind <= 0x7F or kind >= 0xE0:  # fixint
+        return 1
+    if 0xA0 <= kind <= 0xBF:  # fixstr
+        return 1 + (kind & 0x1F)
+    if kind in _FIXED_SIZES:
+        return _FIXED_SIZES[kind]
+    width, head = _LENGTH_SIZES[kind]
+    if pos + 1 + width > len(view):
+        raise msgpack.OutOfData
+    return head + int.from_bytes(view[pos + 1:pos + 1 + width], "big")
+
+
+def _container_header(view: memoryview, pos: int) -> tuple[bool, int, int]:
+    """(whether a map, its length, the header's size) of the list or map at `pos`."""
+    kind = view[pos]
+    size = 1 if kind <= 0x9F else 3 if kind in (0xDC, 0xDE) else 5
+    if pos + size > len(view):
+        raise msgpack.OutOfData
+    n = kind & 0x0F if size == 1 else int.from_bytes(view[pos + 1:pos + size], "big")
+    return kind in _MAP_BYTES, n, size
+
+
+def _skip(view: memoryview, pos: int, count: int, budget: int) -> tuple[int, int]:
+    """Where the `count` objects from `pos` end, found from their headers (a str or bin skipped by its
+    length), looking at `budget` objects at most: (end, budget left), or (pos, -1) when they are more
+    (or the message ends first: its reading says so)."""
+    try:
+        while count:
+            if not budget or pos >= len(view):
+                return pos, -1
+            if view[pos] in _CONTAINER_BYTES:
+                is_map, n, size = _container_header(view, pos)
+                count += 2 * n if is_map else n
+            else:
+                size = _scalar_size(view, pos)
+            pos, count, budget = pos + size, count - 1, budget - 1
+    except msgpack.OutOfData:
+        return pos, -1
+    return (pos, budget) if pos <= len(view) else (pos, -1)
+
+
+class _Reader:
+    """Decodes one message within `limits`. `check` checks what msgpack's C code built (depth, keys,
+    items counted against `max_items`) and turns array maps into numpy arrays. A message larger than
+    `max_items` bytes is read piecewise (`value`), so that millions of nils never become millions of
+    Python objects: a list or map larger than a window has its items counted from its header before
+    any is built, and is read as runs of items that fit in one window each, built by msgpack's C code.
+    (A message of few objects, arrays in msgpack-numpy form, is found to be so from their headers,
+    and built value by value.)"""
+
+    def __init__(self, data: bytes | memoryview, limits: Limits, frames: _Frames | None,
+                 top_level: Callable[[str], None] | None) -> None:
+        self.view = _as_view(data)
+        # The thread's CPU time: a loaded machine does not count. (A message of at most a window cannot
+        # cost much: the clock is not looked at.)
+        self.budget = (limits.max_decode_cpu_s or None) if len(self.view) > _WINDOW else None
+        self.started = time.thread_time() if self.budget else 0.0
+        self.options = _options(limits)
+        self.limits, self.frames, self.top_level = limits, frames, top_level
         self.items = 0
+        self.checked = 0  # lists and maps checked one by one
+        self.next_check = _CPU_CHECK_ITEMS
+        self.pos = 0  # of the piecewise reading
+        self.scan = _SCANNED  # objects whose headers may still be looked at, to find that they are few
+        self.run_hint = _WINDOW  # objects guessed to fit in the next window (every one takes a byte)
 
-    def _peek(self) -> int:
-        pos = self.unpacker.tell()
-        if pos >= len(self.data):
-            raise msgpack.OutOfData
-        return self.data[pos]
+    def read(self) -> Any:
+        if len(self.view) <= self.limits.max_items or (self.top_level is None and self._few_objects()):
+            # Every item takes at least a byte: a message this small cannot hold more items than
+            # allowed (nor one of few objects), so msgpack's C code may build it whole (from the buffer
+            # itself, not a copy).
+            obj = msgpack.unpackb(self.view, **self.options)
+            self.check_cpu("")
+            return self.check(obj, "", 0)
+        # (a message larger than a window is larger than any window: no need to look)
+        obj = self.walk("", 0) if len(self.view) > _WINDOW else self.value("", 0)
+        if self.pos != len(self.view):
+            raise DecodeError(f"not valid msgpack: {len(self.view) - self.pos} bytes after the message")
+        return obj
 
-    def _count(self, n: int, path: str) -> None:
+    def _few_objects(self) -> bool:
+        """Whether the message holds few objects (arrays in msgpack-numpy form), found from their headers."""
+        _, left = _skip(self.view, 0, 1, self.scan)
+        self.scan = max(left, 0)  # (none left when they are many: read by windows)
+        return left >= 0
+
+    def check_cpu(self, path: _Path) -> None:
+        if self.budget and time.thread_time() - self.started > self.budget:
+            raise DecodeError(f"message took more than {self.budget:g} s of CPU to decode "
+                              "(max_decode_cpu_s): send arrays in msgpack-numpy form ({'nd': True, 'type', "
+                              "'shape', 'data'}, as client.codec.packb writes them), not as nested lists",
+                              path)
+
+    def count(self, n: int, path: _Path) -> None:
         self.items += n
         if self.items > self.limits.max_items:
             raise DecodeError(f"message holds more than {self.limits.max_items} items in its maps and lists",
                               path)
+        if self.items >= self.next_check:
+            self.next_check = self.items + _CPU_CHECK_ITEMS
+            self.check_cpu(path)
 
-    def value(self, path: str, depth: int) -> Any:
-        kind = self._peek()
-        if (kind in _MAP_BYTES or kind in _ARRAY_BYTES) and depth >= self.limits.max_depth:
+    # -- what msgpack's C code built
+
+    def check(self, obj: Any, path: _Path, depth: int) -> Any:
+        """`obj`, built by msgpack's C code, checked (depth, items, keys) and with its array maps turned
+        into numpy arrays (lists are converted in place)."""
+        kind = type(obj)
+        if kind is not list and kind is not dict:
+            return obj
+        if depth >= self.limits.max_depth:
             raise DecodeError(f"nesting deeper than {self.limits.max_depth} levels", path)
-        if kind in _ARRAY_BYTES:
-            n = self.unpacker.read_array_header()
-            self._count(n, path)
-            return [self.value(_join(path, i), depth + 1) for i in range(n)]
-        if kind not in _MAP_BYTES:
-            return self.unpacker.unpack()  # a scalar, str or bin: bounded by msgpack's own limits
-        n = self.unpacker.read_map_header()
-        self._count(n, path)
-        raw: dict[Any, Any] = {}
-        for _ in range(n):
-            if self._peek() in _MAP_BYTES or self._peek() in _ARRAY_BYTES:
-                raise DecodeError("map key: expected a string, got a container", path)
-            key = _map_key(self.unpacker.unpack(), path)
-            if depth == 0:
-                _check_top_level(key, self.top_level)
-            raw[key] = self.value(_join(path, key), depth + 1)
-        array = _as_array(raw, path, self.limits, self.frames)
+        self.count(len(obj), path)
+        self.checked += 1
+        if kind is list:
+            self.check_run(obj, lambda i: (path, i), depth + 1, path)
+            return obj
+        if depth == 0 and self.top_level is not None:
+            for key in obj:
+                self.top_level(_map_key(key, path))
+        if not _ARRAY_MARKERS.isdisjoint(obj):
+            array = _as_array(obj, path, self.limits, self.frames)
+            if array is not None:
+                return array
+        if _STR.issuperset(map(type, obj)) and _CONTAINERS.isdisjoint(map(type, obj.values())):
+            return obj  # nothing to convert
+        keys = [key if type(key) is str else _map_key(key, path) for key in obj]
+        values = list(obj.values())
+        self.check_run(values, lambda i: (path, keys[i]), depth + 1, path)
+        return dict(zip(keys, values, strict=True))
+
+    def check_run(self, run: list, path_of: Callable[[int], _Path], depth: int, where: _Path) -> None:
+        """`check` in place the values `run[i]`, at `depth` and at `path_of(i)`, of the list or map at
+        `where`: one by one when they are few (and the message has had few), else level by level."""
+        if len(run) > _FEW or self.checked > _ONE_BY_ONE:
+            self._levels(run, path_of, depth, where)
+            return
+        for i, value in enumerate(run):
+            if type(value) in _CONTAINERS:
+                run[i] = self.check(value, path_of(i), depth)
+
+    def _levels(self, run: list, path_of: Callable[[int], _Path], depth: int, where: _Path) -> None:
+        """`check_run` level by level, with C builtins doing the work for each container (a recursive
+        walk spends ~1 us on each of millions of tiny ones); paths are found only for an error, or for a
+        map to convert (an array map, keys that are bytes)."""
+        kinds = set(map(type, run))
+        if _CONTAINERS.isdisjoint(kinds):
+            return  # scalars only
+        levels: list[list] = [[run]]  # the containers of each level read, from the run (as one) down
+        nodes = run if kinds.issubset(_CONTAINERS) else [v for v in run if type(v) in _CONTAINERS]
+        while nodes:
+            if depth >= self.limits.max_depth:
+                raise DecodeError(f"nesting deeper than {self.limits.max_depth} levels",
+                                  self._locate(levels, path_of, nodes[0]))
+            items = sum(map(len, nodes))
+            if self.items + items > self.limits.max_items:  # name the list or map where it happens
+                room = self.limits.max_items - self.items
+                tipping = next(i for i, n in enumerate(itertools.accumulate(map(len, nodes))) if n > room)
+                where = self._locate(levels, path_of, nodes[tipping])
+            self.count(items, where)
+            if not items:
+                return  # empty lists and maps: nothing below, nothing to convert
+            dicts = [v for v in nodes if type(v) is dict]
+            if dicts:
+                keys = set().union(*dicts)  # the distinct keys of the level
+                if not (_ARRAY_MARKERS.isdisjoint(keys) and _STR.issuperset(map(type, keys))):
+                    nodes = self._convert_maps(levels, path_of, nodes)
+                    dicts = [v for v in nodes if type(v) is dict]
+            lists = [v for v in nodes if type(v) is list] if dicts else nodes
+            levels.append(nodes)
+            children = itertools.chain(itertools.chain.from_iterable(lists),
+                                       itertools.chain.from_iterable(map(dict.values, dicts)))
+            nodes = [v for v in children if type(v) in _CONTAINERS]
+            depth += 1
+
+    def _convert_maps(self, levels: list[list], path_of: Callable[[int], _Path], nodes: list) -> list:
+        """Convert, where they are held, the maps of `nodes` that need it; the nodes left to descend
+        into (not the array maps, now numpy arrays)."""
+        todo = {id(v): i for i, v in enumerate(nodes) if type(v) is dict
+                and not (_ARRAY_MARKERS.isdisjoint(v) and _STR.issuperset(map(type, v)))}
+        for holder in levels[-1]:
+            for key, value in _entries(holder):
+                i = todo.pop(id(value), None)
+                if i is None:
+                    continue
+                try:
+                    array = None if _ARRAY_MARKERS.isdisjoint(value) else \
+                        _as_array(value, "", self.limits, self.frames)
+                    converted = array if array is not None else {
+                        k if type(k) is str else _map_key(k, ""): v for k, v in value.items()}
+                except DecodeError as exc:  # the same error, naming where the map is
+                    raise DecodeError(exc.message, self._locate(levels, path_of, value)) from None
+                holder[key] = nodes[i] = converted
+                if not todo:  # (all found: the rest need not be looked at)
+                    return [v for v in nodes if type(v) in _CONTAINERS]
+        return [v for v in nodes if type(v) in _CONTAINERS]
+
+    @staticmethod
+    def _locate(levels: list[list], path_of: Callable[[int], _Path], obj: Any) -> _Path:
+        """The path of `obj`, a child of a container of `levels[-1]`: found by identity, level by level."""
+        keys = []
+        for holders in reversed(levels):
+            holder, key = next((h, k) for h in holders for k, v in _entries(h) if v is obj)
+            if holders is levels[0]:
+                path = path_of(key)
+                break
+            keys.append(key)
+            obj = holder
+        for key in reversed(keys):
+            path = (path, key)
+        return path
+
+    # -- a message larger than max_items bytes, read piecewise from `pos`
+
+    def value(self, path: _Path, depth: int) -> Any:
+        """The next value of the message."""
+        if self._peek() not in _CONTAINER_BYTES:
+            return self._scalar()
+        run = self.window(1)
+        return self.check(run[0], path, depth) if run else self.walk(path, depth)
+
+    def walk(self, path: _Path, depth: int) -> Any:
+        """The next value, a list or map larger than a window read run by run, its items counted from its
+        header (or a scalar, read whole)."""
+        if self._peek() not in _CONTAINER_BYTES:
+            return self._scalar()
+        if depth >= self.limits.max_depth:
+            raise DecodeError(f"nesting deeper than {self.limits.max_depth} levels", path)
+        is_map, n = self._container()
+        limit, name = (self.limits.max_map_len, "max_map_len") if is_map else \
+            (self.limits.max_array_len, "max_array_len")
+        if n > limit:  # as msgpack's C code says of a list or map it would build
+            raise DecodeError(f"not valid msgpack: {n} exceeds {name}({limit})", path)
+        self.count(n, path)
+        if not is_map:
+            out: list = []
+            while len(out) < n:
+                start = len(out)
+                run = self.window(n - start)
+                if run:
+                    self.check_run(run, lambda i, start=start: (path, start + i), depth + 1, path)
+                    out += run
+                else:  # an item larger than a window
+                    out.append(self.walk((path, start), depth + 1))
+            return out
+        if depth == 0 and self.top_level is not None:
+            raw = self._top_level(n, self.top_level)
+        else:
+            raw = self._map(n, path, depth)
+        array = None if _ARRAY_MARKERS.isdisjoint(raw) else _as_array(raw, path, self.limits, self.frames)
         return raw if array is None else array
+
+    def _top_level(self, n: int, check: Callable[[str], None]) -> dict[str, Any]:
+        """The entries of the top-level map, each key checked before its value is read."""
+        out: dict[str, Any] = {}
+        for _ in range(n):
+            key = self._key("")
+            check(key)
+            out[key] = self.value(("", key), 1)
+        return out
+
+    def _map(self, n: int, path: _Path, depth: int) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        key: Any = _NOTHING  # a key read, its value not yet
+        left = 2 * n  # keys and values to read
+        while left:
+            run = self.window(left)
+            if not run:  # a key or a value larger than a window
+                if key is _NOTHING:
+                    key = self._key(path)
+                else:
+                    out[key] = self.walk((path, key), depth + 1)
+                    key = _NOTHING
+                left -= 1
+                continue
+            left -= len(run)
+            if key is not _NOTHING:  # the run starts with the value of the key read last
+                out[key] = self.check(run.pop(0), (path, key), depth + 1)
+            keys, values = run[0::2], run[1::2]
+            key = keys.pop() if len(keys) > len(values) else _NOTHING
+            for i, k in enumerate(keys):  # checked before their values are
+                if type(k) is not str:
+                    keys[i] = self._checked_key(k, path)
+            if key is not _NOTHING:
+                key = self._checked_key(key, path)
+            self.check_run(values, lambda i, keys=keys: (path, keys[i]), depth + 1, path)
+            out.update(zip(keys, values, strict=True))
+        return out
+
+    @staticmethod
+    def _checked_key(key: Any, path: _Path) -> str:
+        if type(key) in _CONTAINERS:
+            raise DecodeError("map key: expected a string, got a container", path)
+        return _map_key(key, path)
+
+    def _key(self, path: _Path) -> str:
+        if self._peek() in _CONTAINER_BYTES:
+            raise DecodeError("map key: expected a string, got a container", path)
+        return _map_key(self._scalar(), path)
+
+    def _peek(self) -> int:
+        if self.pos >= len(self.view):
+            raise msgpack.OutOfData
+        return self.view[self.pos]
+
+    def _scalar(self) -> Any:
+        """The next value, not a list or map, read whole: msgpack bounds the length of a str or bin."""
+        end = self.pos + _scalar_size(self.view, self.pos)
+        if end > len(self.view):
+            raise msgpack.OutOfData
+        obj = msgpack.unpackb(self.view[self.pos:end], **self.options)
+        self.pos = end
+        return obj
+
+    def _container(self) -> tuple[bool, int]:
+        """Reads the header of the next list or map: (whether a map, its length)."""
+        is_map, n, size = _container_header(self.view, self.pos)
+        self.pos += size
+        return is_map, n
+
+    def window(self, count: int) -> list:
+        """Up to `count` next objects: those that end within one window (all, in a message of few
+        objects), built by msgpack's C code; [] when the next one is larger, or refused by msgpack (it
+        is then read on its own, and refused with its path)."""
+        start = self.pos
+        if self.scan:
+            run = self._few(count)
+            if run is not None:
+                return run
+        if self._large(start):
+            return []
+        if count == 1:  # often a small one (an array's shape): built from a small window at once
+            window = self.view[start:start + _SMALL_WINDOW]
+            try:
+                return self._advance([msgpack.unpackb(window, **self.options)], len(window))
+            except msgpack.ExtraData as exc:  # (what follows it)
+                return self._advance([exc.unpacked], len(window) - len(exc.extra))
+            except DecodeError:
+                raise
+            except (ValueError, TypeError):  # larger, or refused: looked at again below
+                pass
+        count = min(count, max(self.limits.max_array_len, 1))  # (they are built as one list)
+        # A few objects are often small ones before a large one (an array map's fields before its data):
+        # a small window first, unless it ends in the middle of the run.
+        for size in (_SMALL_WINDOW, _WINDOW) if count <= _FEW else (_WINDOW,):
+            fits, end = self._fitting(self.view[start:start + size], count)
+            if fits == count or start + size >= len(self.view) or self._large(start + end):
+                break
+        return self._run(start, fits, end) if fits else []
+
+    def _few(self, count: int) -> list | None:
+        """The next `count` objects when the message has few (arrays in msgpack-numpy form, not nested
+        lists), found from their headers: each built at once, whatever its bytes (a bin is copied in any
+        case); None when they are many (then the message is read by windows from here on)."""
+        ends, pos = [], self.pos
+        for _ in range(count):
+            pos, self.scan = _skip(self.view, pos, 1, self.scan)
+            if self.scan < 0:
+                self.scan = 0
+                return None
+            ends.append(pos)
+        run: list = []
+        try:
+            for start, end in zip([self.pos, *ends], ends, strict=False):
+                run.append(msgpack.unpackb(self.view[start:end], **self.options))
+        except DecodeError:
+            raise
+        except (ValueError, TypeError):  # a limit, a container as a map key: the objects before it
+            pass
+        return self._advance(run, (ends[len(run) - 1] if run else self.pos) - self.pos)
+
+    def _run(self, start: int, fits: int, end: int) -> list:
+        """The `fits` objects in the `end` bytes from `start`, built in one call."""
+        window = self.view[start:start + end]
+        try:
+            if fits == 1:
+                return self._advance([msgpack.unpackb(window, **self.options)], end)
+            run = msgpack.unpackb(b"".join((_array_header(fits), window)), **self.options)  # one call
+            return self._advance(run, end)
+        except DecodeError:
+            raise
+        except (ValueError, TypeError):  # a limit, a container as a map key: the objects before it
+            decoder, run, end = _unpacker(window, self.options), [], 0
+            with contextlib.suppress(ValueError, TypeError):
+                for _ in range(fits):
+                    run.append(decoder.unpack())
+                    end = decoder.tell()
+            return self._advance(run, end)
+
+    def _large(self, pos: int) -> bool:
+        """Whether the object at `pos` is a bin or str longer than a window, or a list or map of more
+        items: known from its header, no need to look further."""
+        return pos + 5 <= len(self.view) and self.view[pos] in _LENGTH32_BYTES and \
+            int.from_bytes(self.view[pos + 1:pos + 5], "big") >= _WINDOW
+
+    def _advance(self, run: list, length: int) -> list:
+        self.pos += length
+        self.check_cpu("")
+        return run
+
+    def _fitting(self, window: memoryview, count: int) -> tuple[int, int]:
+        """How many of the next `count` objects end within `window` (many of those that do, maybe not
+        all), and their length: found by msgpack's C code skipping them, building none."""
+        if count > _FEW:  # all at once, as one list: right for every window of a uniform run
+            guess = min(count, self.run_hint)
+            header = _array_header(guess)
+            probe = _unpacker(window, self.options, header)
+            with contextlib.suppress(msgpack.UnpackException, ValueError):
+                probe.skip()
+                end = probe.tell() - len(header)
+                if end < len(window) // 2:
+                    self.run_hint = min(2 * guess, _WINDOW)
+                return guess, end
+        probe = _unpacker(window, self.options)  # one object at a time, ~40 ns each
+        fits = end = 0
+        with contextlib.suppress(msgpack.UnpackException, ValueError):
+            while fits < count:
+                probe.skip()
+                fits, end = fits + 1, probe.tell()
+        if count > _FEW:  # fewer than guessed: this many next time
+            self.run_hint = max(fits, 1)
+        return fits, end
 
 
 def _get(obj: dict, key: str) -> Any:
     return obj[key] if key in obj else obj.get(key.encode())
 
 
-def _text(value: Any, what: str, path: str) -> str:
+def _text(value: Any, what: str, path: _Path) -> str:
     if isinstance(value, bytes):
         value = value.decode("utf-8", "replace")
     if not isinstance(value, str):
@@ -355,7 +768,7 @@ def _text(value: Any, what: str, path: str) -> str:
     return value
 
 
-def _dtype(value: Any, path: str) -> np.dtype:
+def _dtype(value: Any, path: _Path) -> np.dtype:
     name = _text(value, "dtype", path)
     dtype = ALLOWED_DTYPES.get(name)
     if dtype is None:
@@ -364,7 +777,7 @@ def _dtype(value: Any, path: str) -> np.dtype:
     return dtype
 
 
-def _shape(value: Any, path: str, limits: Limits) -> tuple[int, ...]:
+def _shape(value: Any, path: _Path, limits: Limits) -> tuple[int, ...]:
     if not isinstance(value, (list, tuple)) or not all(
             isinstance(d, int) and not isinstance(d, bool) for d in value):
         raise DecodeError(f"array shape: expected a list of integers, got {value!r:.80}", path)
@@ -379,7 +792,7 @@ def _shape(value: Any, path: str, limits: Limits) -> tuple[int, ...]:
     return tuple(value)
 
 
-def _as_array(obj: dict, path: str, limits: Limits, frames: _Frames | None = None
+def _as_array(obj: dict, path: _Path, limits: Limits, frames: _Frames | None = None
               ) -> np.ndarray | np.generic | None:
     """The numpy value an array map stands for, or None when `obj` is an ordinary map."""
     if _get(obj, "nd") is True:  # msgpack-numpy array (its data inline, or in a frame)
@@ -417,7 +830,7 @@ def _as_array(obj: dict, path: str, limits: Limits, frames: _Frames | None = Non
     return None
 
 
-def _from_bytes(data: Any, dtype: np.dtype, shape: tuple[int, ...], path: str) -> np.ndarray:
+def _from_bytes(data: Any, dtype: np.dtype, shape: tuple[int, ...], path: _Path) -> np.ndarray:
     if not isinstance(data, (bytes, memoryview)):  # memoryview: an array frame
         raise DecodeError(f"array data: expected bytes, got {type(data).__name__}", path)
     expected = math.prod(shape) * dtype.itemsize

@@ -395,3 +395,192 @@ def test_the_item_by_item_path_bounds_depth_items_and_keys():
         unpack_message([msgpack.packb({(1, 2): "x" * 40})], small)
     with pytest.raises(DecodeError, match="ends early"):
         unpack_message([packb({"list": list(range(10)), "pad": "x" * 20})[:-5]], small)
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding work: paths only for errors, items counted exactly, a CPU budget
+
+WALKER = 1_000  # a `max_items` that sends every message below of more bytes to the piecewise reader
+FILLER = ["ten chars!"] * 100_000  # 1.1 MB of 100k items: read piecewise with max_items=200_000
+
+
+def _render_counter(monkeypatch) -> list:
+    import client.codec as codec
+
+    calls: list = []
+    render = codec._render
+
+    def counting(path):
+        calls.append(path)
+        return render(path)
+
+    monkeypatch.setattr(codec, "_render", counting)
+    return calls
+
+
+@pytest.mark.parametrize("max_items", [1 << 21, 50_000])  # the C unpacker's path, and the piecewise one
+def test_paths_are_built_only_for_an_error(monkeypatch, max_items):
+    """A path string per item once cost hours for a message of nested long keys: none is built now."""
+    calls = _render_counter(monkeypatch)
+    leaf = [[], [None], {"k": [1]}] * 3_000  # 9k items under two 100k-character keys
+    msg = {"k" * 100_000: {"j" * 100_000: leaf, "arr": np.zeros(3, np.uint8)}, "n": [[None]] * 2_000}
+    out = unpack_message([packb(msg)], Limits(max_items=max_items))
+    assert out["k" * 100_000]["j" * 100_000] == leaf and out["n"] == [[None]] * 2_000
+    assert calls == []
+    # An error renders its path once, each key cut to 64 characters.
+    bad = {"k" * 100_000: {"j" * 100_000: [*leaf, nd("|O", [1], b"x", kind=b"O")]}}
+    with pytest.raises(DecodeError, match="refused") as err:
+        unpack_message([packb(bad)], Limits(max_items=max_items))
+    assert err.value.field == f"{'k' * 64}...{'.'}{'j' * 64}....{len(leaf)}"
+    assert len(calls) == 1
+
+
+def test_nested_long_keys_cost_what_their_bytes_cost():
+    """2 MiB of nested keys over 10k lists: eager paths would copy 20 GB (tens of seconds of CPU,
+    refused by the budget); read, it takes milliseconds (a budget 100x that is no timing test)."""
+    msg = {"a" * (1 << 20): {"b" * (1 << 20): [[]] * 10_000}}
+    out = unpackb(packb(msg), Limits(max_decode_cpu_s=2.0))
+    assert out["a" * (1 << 20)]["b" * (1 << 20)] == [[]] * 10_000
+
+
+def test_long_keys_are_cut_in_error_paths_on_both_read_paths():
+    msg = {"a" * 1000: {"b" * 65: {"x": nd("|O", [1], b"x", kind=b"O")}}}
+    for limits in (Limits(), Limits(max_items=16)):
+        with pytest.raises(DecodeError) as err:
+            unpackb(packb(msg), limits)
+        assert err.value.field == "a" * 64 + "..." + "." + "b" * 64 + "..." + ".x"
+    with pytest.raises(DecodeError) as err:  # a key of exactly 64 characters is kept whole
+        unpackb(packb({"c" * 64: {"x": nd("|O", [1], b"x", kind=b"O")}}))
+    assert err.value.field == "c" * 64 + ".x"
+
+
+@pytest.mark.parametrize("build, items", [
+    pytest.param(lambda n: {"x": [None] * (n - 1)}, lambda n: n, id="nils"),
+    pytest.param(lambda n: {"x": [[None] * 9] * ((n - 1) // 10)}, lambda n: 1 + 10 * ((n - 1) // 10),
+                 id="small-lists"),
+    pytest.param(lambda n: {"x": [[0] * (n // 3)] * 3}, lambda n: 1 + 3 + 3 * (n // 3), id="large-lists"),
+    pytest.param(lambda n: {"m": {f"k{i}": [None] * 36 for i in range(4_000)}}, lambda n: 1 + 37 * 4_000,
+                 id="map"),
+])
+def test_the_item_limit_is_exact_when_read_piecewise(build, items):
+    n = 150_000
+    msg = packb(build(n))
+    limit = items(n)
+    assert len(msg) > limit  # read piecewise, not by the C unpacker whole
+    assert unpackb(msg, Limits(max_items=limit)) == msgpack.unpackb(msg)
+    with pytest.raises(DecodeError, match=f"more than {limit - 1} items"):
+        unpackb(msg, Limits(max_items=limit - 1))
+
+
+def test_depth_is_refused_inside_runs_and_across_large_lists():
+    def chain(depth: int, leaf):
+        for _ in range(depth):
+            leaf = [leaf]
+        return leaf
+
+    # Built by the C unpacker inside a run of a large list: the path is found for the error.
+    ok, deep = ({"x": [*FILLER, chain(depth, None)]} for depth in (30, 31))  # from depth 2
+    for limits in (Limits(), Limits(max_items=200_000)):
+        assert unpackb(packb(ok), limits)["x"][-1] == chain(30, None)
+        with pytest.raises(DecodeError, match="nesting deeper than 32 levels") as err:
+            unpackb(packb(deep), limits)
+        assert err.value.field == "x.100000" + ".0" * 30
+    # Every level larger than a window: each is read piecewise.
+    big = b"\0" * 70_000
+    nested = None
+    for _ in range(33):
+        nested = [big, nested]
+    with pytest.raises(DecodeError, match="nesting deeper than 32 levels") as err:
+        unpackb(packb(nested), Limits(max_items=WALKER))
+    assert err.value.field == ".".join(["1"] * 32)
+
+
+def test_a_large_message_read_piecewise_equals_the_c_unpackers():
+    """Runs across window boundaries, maps of many entries, bytes keys, arrays inside runs."""
+    rng = np.random.default_rng(3)
+    arrays = [rng.integers(0, 255, (4, 5), dtype=np.uint8) for _ in range(50)]
+    msg = {
+        "nils": [None] * 70_000,
+        "mixed": [i if i % 7 else {"v": [i, "s" * (i % 50)], b"bk": b"\x01" * (i % 9)}
+                  for i in range(30_000)],
+        "arrays": [*arrays, *[{"a": a} for a in arrays]],
+        "map": {f"key{i}" * (1 + i % 3): [i] * (i % 5) for i in range(4_000)},
+        "big": [b"\x02" * 100_000, "t" * 70_000, {"nd": True, "type": "|u1", "kind": b"", "shape": [100_000],
+                                                   "data": b"\x03" * 100_000}],
+    }
+    body = msgpack.packb(msg, use_bin_type=True, default=msgpack_numpy.encode)
+    whole, piecewise = unpackb(body), unpackb(body, Limits(max_items=500_000))
+    assert len(body) > 500_000
+    for got in (whole, piecewise):
+        assert got["nils"] == msg["nils"] and got["map"] == msg["map"]
+        assert got["mixed"][7] == {"v": [7, "s" * 7], "bk": b"\x01" * 7} and got["mixed"][8] == 8
+        for a, b in zip(got["arrays"], arrays * 2, strict=True):
+            np.testing.assert_array_equal(a if isinstance(a, np.ndarray) else a["a"], b)
+        assert got["big"][:2] == msg["big"][:2] and got["big"][2].shape == (100_000,)
+    assert piecewise["mixed"] == whole["mixed"]
+
+
+def test_errors_inside_runs_name_their_path():
+    body = packb({"x": [*FILLER, {"ok": 1}, {"img": nd("<f4", [2, 2], b"\0" * 12)}]})
+    for limits in (Limits(), Limits(max_items=200_000)):
+        with pytest.raises(DecodeError, match="needs 16") as err:
+            unpackb(body, limits)
+        assert err.value.field == "x.100001.img"
+    bad_key = msgpack.packb({"x": [*FILLER, {"k": {(1, 2): 3}}]})
+    with pytest.raises(DecodeError, match="map key: expected a string") as err:
+        unpackb(bad_key, Limits(max_items=200_000))
+    assert err.value.field == "x.100000.k"
+
+
+@pytest.mark.parametrize("max_items", [1 << 21, 80_001])  # 80 kB: whole, or piecewise
+def test_the_cpu_budget_refuses_a_costly_message(max_items):
+    body = packb({"x": [[None]] * 40_000})
+    with pytest.raises(DecodeError, match=r"took more than 1e-06 s of CPU to decode .*msgpack-numpy form"):
+        unpackb(body, Limits(max_items=max_items, max_decode_cpu_s=1e-6))
+    for off in (None, 0):
+        assert len(unpackb(body, Limits(max_items=max_items, max_decode_cpu_s=off))["x"]) == 40_000
+    # A message of at most 64 KiB cannot cost much: its decoding is not timed.
+    assert unpackb(packb([[None]] * 20_000), Limits(max_decode_cpu_s=1e-6)) == [[None]] * 20_000
+
+
+def test_the_cpu_budget_is_on_by_default_and_spares_arrays():
+    assert Limits().max_decode_cpu_s == 0.5
+    rng = np.random.default_rng(4)
+    msg = {"cmd": "predict", "images": {f"cam{i}": rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+                                        for i in range(3)}, "state": list(rng.standard_normal(32))}
+    out = unpack_message([packb(msg)])  # 2.6 MB: read piecewise
+    np.testing.assert_array_equal(out["images"]["cam2"], msg["images"]["cam2"])
+
+
+def test_a_message_of_few_objects_read_piecewise_equals_the_whole():
+    """Above `max_items` bytes, a message of arrays is read value by value (its top-level keys checked
+    first), each value built at once; errors name their field as the C unpacker's path does."""
+    rng = np.random.default_rng(5)
+    msg = {"cmd": "predict", "images": {f"cam{i}": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+                                        for i in range(3)},
+           "state": [float(x) for x in rng.standard_normal(32)], "nested": {"a": [{"b": b"\x00"}, None, "t"]}}
+    body = packb(msg)
+    for limits in (Limits(), Limits(max_items=64)):
+        seen: list = []
+        out = unpack_message([body], limits, top_level=seen.append)
+        assert seen == list(msg)
+        assert out["state"] == msg["state"] and out["nested"] == msg["nested"]
+        np.testing.assert_array_equal(out["images"]["cam2"], msg["images"]["cam2"])
+
+    def read(obj, **limits):
+        unpack_message([msgpack.packb(obj, use_bin_type=True)], Limits(max_items=16, **limits),
+                       top_level=lambda key: None)
+
+    pad = {"pad": "p" * 40}
+    with pytest.raises(DecodeError, match="map key: expected a string, got a container") as err:
+        read({"m": {"k": {(1, 2): 3}}, **pad})
+    assert err.value.field == "m.k"
+    with pytest.raises(DecodeError, match="exceeds max_str_len"):
+        read({"m": {"k": ["s" * 20]}, **pad}, max_str_len=10)
+    with pytest.raises(DecodeError, match="nesting deeper than 3 levels") as err:
+        read({"m": {"k": [[1]]}, **pad}, max_depth=3)
+    assert err.value.field == "m.k.0"
+    with pytest.raises(DecodeError, match="extension type"):
+        ext = b"\xc7\x00\x05"  # an empty extension of type 5
+        unpack_message([b"\x82" + packb("m") + b"\x81" + packb("k") + ext + packb("pad") + packb("p" * 40)],
+                       Limits(max_items=4), top_level=lambda key: None)
