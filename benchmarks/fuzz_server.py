@@ -3,6 +3,7 @@
     python benchmarks/fuzz_server.py --cases 100000           # both parts
     python benchmarks/fuzz_server.py --cases 0                # the attack table only
     python benchmarks/fuzz_server.py --skip-attacks           # the fuzz run only
+    python benchmarks/fuzz_server.py --fairness-only          # N costly connections, a bystander
 
 The attack table (tests/attacks.py, the table of docs/security.md): each attack runs from its own
 connection while a bystander session pings every 10 ms and predicts back to back with fixed noise.
@@ -175,6 +176,20 @@ def rerun_attacks() -> None:
     print(f"rerun save: closes pipelined behind predicts: files {episodes}, steps {steps}")
 
 
+def fairness_only() -> None:
+    server = start_server("--preset", "tiny", "--log-interval-s", "3600")
+    ctx = zmq.Context.instance()
+    try:
+        bystander = Bystander(ctx, server.address)
+        bystander.calibrate()
+        bystander.start()
+        time.sleep(3.0)
+        bystander.stop()
+        fairness(ctx, server.address, bystander, float(np.median(bystander.predicts)))
+    finally:
+        server.kill()
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", type=int, default=100_000)
@@ -182,7 +197,12 @@ def main() -> int:
     parser.add_argument("--timeout-s", type=float, default=60.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-attacks", action="store_true", help="only the random fuzz run")
+    parser.add_argument("--fairness-only", action="store_true",
+                        help="only the fair-readers figures (N costly connections beside a bystander)")
     args = parser.parse_args()
+    if args.fairness_only:
+        fairness_only()
+        return 0
     if not args.skip_attacks:
         attack_table()
     if args.cases <= 0:

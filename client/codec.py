@@ -67,7 +67,9 @@ class Limits:
     # Thread CPU seconds one message may take to decode (None or 0: no limit), looked at every few
     # thousand items: arrays in msgpack-numpy form take well under a millisecond per megabyte, while a
     # message of millions of tiny items within the limits above may hold a decoding thread for longer.
-    max_decode_cpu_s: float | None = 0.5
+    # A reference client's five 224x224 images as nested lists (1.4 MB) take about 0.4 s here: the
+    # budget leaves room for that on a loaded machine.
+    max_decode_cpu_s: float | None = 2.0
 
 
 DEFAULT_LIMITS = Limits()

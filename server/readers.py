@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -33,6 +34,10 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 SMALL_BYTES = 4096
+# General readers run this much nicer than the rest of the process: decoding a peer's images then
+# yields the CPU to the inference worker and the socket thread, so costly requests slow their own
+# sender, not everyone's inference (two shared cores would otherwise be split three ways).
+READER_NICE = 10
 MIN_COST_S = 1e-5  # a message's cost is at least this (so a flood of free messages is still ordered)
 
 
@@ -144,6 +149,8 @@ class RequestReaders:
             return peer, self._waiting[peer].popleft()
 
     def _run(self, control: bool) -> None:
+        if not control:
+            _lower_priority(READER_NICE)
         while True:
             taken = self._take(control)
             if taken is None:
@@ -185,3 +192,14 @@ class RequestReaders:
             done = [p for p, tag in self._finish.items() if tag <= self._vtime and p not in self._waiting]
             for peer in done:
                 del self._finish[peer]
+
+
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value by `nice` (Linux: per thread); kept as it is elsewhere."""
+    if not hasattr(os, "setpriority") or not hasattr(threading, "get_native_id"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError as exc:
+        log.debug("cannot lower a reader's priority: %s", exc)

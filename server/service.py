@@ -212,10 +212,13 @@ class Service:
             msg = self._decode(body)
             request = parse_request(msg, self.spec, self.limits)
             cmd = request.cmd
+            decoded = time.perf_counter()
+            # The images resized and normalized for the network: preprocessing, timed as such.
             frames = self.policy.frames(request) if isinstance(request, PredictRequest) else None
-            decode_ms = (time.perf_counter() - received) * 1000.0
-            return self.apply(request, peer=peer, owner=owner, received=received, decode_ms=decode_ms,
-                              frames=frames, reply_to=reply_to, envelope=envelope or [peer], wire=wire)
+            return self.apply(request, peer=peer, owner=owner, received=received,
+                              decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
+                              envelope=envelope or [peer], wire=wire,
+                              frames_ms=(time.perf_counter() - decoded) * 1000.0)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -262,7 +265,7 @@ class Service:
     def apply(self, request: Request, *, peer: bytes, owner: bytes, received: float, decode_ms: float,
               frames: Frames | None = None, reply_to: Any = None, envelope: list[bytes] | None = None,
               wire: str = "msgpack", name: str | None = None,
-              implicit_reason: str | None = None) -> Answer | None:
+              implicit_reason: str | None = None, frames_ms: float = 0.0) -> Answer | None:
         """Dispatch a validated request (its session named by `name`, else by the request or the
         connection). Raises ProtocolError; None when a predict was queued. `implicit_reason`: why a
         predict's session would start again, where the shell knows better than "never reset"."""
@@ -284,6 +287,7 @@ class Service:
             assert isinstance(request, PredictRequest) and frames is not None
             job = self._job(request, name, owner, received, decode_ms, frames, envelope or [peer], wire,
                             implicit_reason or NEVER_RESET)
+            job.preprocess_ms += frames_ms
             job.reply_to = reply_to
             self.batcher.submit(job)
         return None

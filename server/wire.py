@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 RCVHWM = 64  # messages libzmq queues per connection before it stops reading it (TCP back-pressure)
 FD_RESERVE = 64  # descriptors kept for everything but connections (files, inproc pipes, Ray, Redis)
+QUIET_S = 5.0  # a connection that has sent a message within this long is never closed to make room
 
 
 def make_router(ctx: zmq.Context, config: ServerConfig,
@@ -262,11 +263,11 @@ class _Peer:
 
 class ConnectionGuard:
     """Counts the ROUTER's accepted connections (a socket monitor) and closes those it must: beyond
-    `max_connections`, the quietest one (so idle connections cannot lock robots out), and one that
-    has sent no complete message for `idle_timeout_s` while nothing is owed to it (idle, or a
-    slowloris trickling one huge message).
-    Closing is a TCP shutdown of the connection's descriptor (libzmq then closes it itself; a
-    ZeroMQ client reconnects by itself). Runs on the thread that owns the socket."""
+    `max_connections`, the quietest one (`_make_room`: idle connections cannot lock robots out),
+    and one that has sent no complete message for `idle_timeout_s` while nothing is owed to it
+    (idle, or a slowloris trickling one huge message). Closing is a TCP shutdown of the
+    connection's descriptor (libzmq then closes it itself; a ZeroMQ client reconnects by itself).
+    Runs on the thread that owns the socket."""
 
     def __init__(self, router: zmq.Socket, max_connections: int, idle_timeout_s: float,
                  outstanding: Callable[[bytes], int], clock: Callable[[], float] = time.monotonic) -> None:
@@ -303,11 +304,20 @@ class ConnectionGuard:
             self._make_room()
 
     def _make_room(self) -> None:
-        """Over the limit: close the connection that has been silent longest and is owed nothing
-        (a robot in its control loop is never that one), else the newest."""
+        """Over the limit: close the oldest connection that has never sent a complete message (idle
+        or trickling peers), else the one silent longest (past `QUIET_S`) and owed nothing, else the
+        newest. A robot in its control loop is never chosen while such connections exist."""
+        now = self._clock()
+        never = [(peer.accepted, fd) for fd, peer in self._peers.items() if peer.identity is None]
         quiet = [(peer.last_message, fd) for fd, peer in self._peers.items()
-                 if not (peer.identity is not None and self._outstanding(peer.identity))]
-        fd = min(quiet)[1] if quiet else max(self._peers, key=lambda k: self._peers[k].accepted)
+                 if peer.identity is not None and now - peer.last_message > QUIET_S
+                 and not self._outstanding(peer.identity)]
+        if never:
+            fd = min(never)[1]
+        elif quiet:
+            fd = min(quiet)[1]
+        else:
+            fd = max(self._peers, key=lambda k: self._peers[k].accepted)
         self.refused += 1
         if self.refused == 1 or self.refused % 100 == 0:
             log.warning("connection limit %d reached: closing the quietest connection (%d so far)",

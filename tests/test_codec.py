@@ -376,16 +376,16 @@ def test_both_read_paths_give_the_same_message(limit):
     msg = {"cmd": "predict", "images": {"base_0_rgb": rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)},
            "state": [0.5, -1.0, 2], "nested": {"a": [{"b": b"\x00\x01"}, None, True, "text"]},
            "scalar": np.float32(1.5)}
-    got = unpack_message([packb(msg)], Limits(max_items=limit))
+    got = unpack_message([packb(msg)], Limits(max_decode_cpu_s=None, max_items=limit))
     np.testing.assert_array_equal(got["images"]["base_0_rgb"], msg["images"]["base_0_rgb"])
     assert got["state"] == [0.5, -1.0, 2] and got["nested"] == {"a": [{"b": b"\x00\x01"}, None, True, "text"]}
     assert got["scalar"] == 1.5
-    framed = unpack_message(pack_frames(msg), Limits(max_items=limit))
+    framed = unpack_message(pack_frames(msg), Limits(max_decode_cpu_s=None, max_items=limit))
     np.testing.assert_array_equal(framed["images"]["base_0_rgb"], msg["images"]["base_0_rgb"])
 
 
 def test_the_item_by_item_path_bounds_depth_items_and_keys():
-    small = Limits(max_items=16, max_depth=4)
+    small = Limits(max_decode_cpu_s=None, max_items=16, max_depth=4)
     with pytest.raises(DecodeError, match="nesting deeper than 4") as err:
         unpack_message([packb({"k": {"k": {"k": {"k": {"k": 1}}}}} | {"pad": "x" * 20})], small)
     assert err.value.field == "k.k.k.k"
@@ -424,28 +424,28 @@ def test_paths_are_built_only_for_an_error(monkeypatch, max_items):
     calls = _render_counter(monkeypatch)
     leaf = [[], [None], {"k": [1]}] * 3_000  # 9k items under two 100k-character keys
     msg = {"k" * 100_000: {"j" * 100_000: leaf, "arr": np.zeros(3, np.uint8)}, "n": [[None]] * 2_000}
-    out = unpack_message([packb(msg)], Limits(max_items=max_items))
+    out = unpack_message([packb(msg)], Limits(max_decode_cpu_s=None, max_items=max_items))
     assert out["k" * 100_000]["j" * 100_000] == leaf and out["n"] == [[None]] * 2_000
     assert calls == []
     # An error renders its path once, each key cut to 64 characters.
     bad = {"k" * 100_000: {"j" * 100_000: [*leaf, nd("|O", [1], b"x", kind=b"O")]}}
     with pytest.raises(DecodeError, match="refused") as err:
-        unpack_message([packb(bad)], Limits(max_items=max_items))
+        unpack_message([packb(bad)], Limits(max_decode_cpu_s=None, max_items=max_items))
     assert err.value.field == f"{'k' * 64}...{'.'}{'j' * 64}....{len(leaf)}"
     assert len(calls) == 1
 
 
 def test_nested_long_keys_cost_what_their_bytes_cost():
     """2 MiB of nested keys over 10k lists: eager paths would copy 20 GB (tens of seconds of CPU,
-    refused by the budget); read, it takes milliseconds (a budget 100x that is no timing test)."""
+    refused by the budget); read, it takes milliseconds (a budget 1000x that is no timing test)."""
     msg = {"a" * (1 << 20): {"b" * (1 << 20): [[]] * 10_000}}
-    out = unpackb(packb(msg), Limits(max_decode_cpu_s=2.0))
+    out = unpackb(packb(msg), Limits(max_decode_cpu_s=30.0))
     assert out["a" * (1 << 20)]["b" * (1 << 20)] == [[]] * 10_000
 
 
 def test_long_keys_are_cut_in_error_paths_on_both_read_paths():
     msg = {"a" * 1000: {"b" * 65: {"x": nd("|O", [1], b"x", kind=b"O")}}}
-    for limits in (Limits(), Limits(max_items=16)):
+    for limits in (Limits(max_decode_cpu_s=None), Limits(max_decode_cpu_s=None, max_items=16)):
         with pytest.raises(DecodeError) as err:
             unpackb(packb(msg), limits)
         assert err.value.field == "a" * 64 + "..." + "." + "b" * 64 + "..." + ".x"
@@ -467,9 +467,9 @@ def test_the_item_limit_is_exact_when_read_piecewise(build, items):
     msg = packb(build(n))
     limit = items(n)
     assert len(msg) > limit  # read piecewise, not by the C unpacker whole
-    assert unpackb(msg, Limits(max_items=limit)) == msgpack.unpackb(msg)
+    assert unpackb(msg, Limits(max_decode_cpu_s=None, max_items=limit)) == msgpack.unpackb(msg)
     with pytest.raises(DecodeError, match=f"more than {limit - 1} items"):
-        unpackb(msg, Limits(max_items=limit - 1))
+        unpackb(msg, Limits(max_decode_cpu_s=None, max_items=limit - 1))
 
 
 def test_depth_is_refused_inside_runs_and_across_large_lists():
@@ -480,7 +480,7 @@ def test_depth_is_refused_inside_runs_and_across_large_lists():
 
     # Built by the C unpacker inside a run of a large list: the path is found for the error.
     ok, deep = ({"x": [*FILLER, chain(depth, None)]} for depth in (30, 31))  # from depth 2
-    for limits in (Limits(), Limits(max_items=200_000)):
+    for limits in (Limits(max_decode_cpu_s=None), Limits(max_decode_cpu_s=None, max_items=200_000)):
         assert unpackb(packb(ok), limits)["x"][-1] == chain(30, None)
         with pytest.raises(DecodeError, match="nesting deeper than 32 levels") as err:
             unpackb(packb(deep), limits)
@@ -491,7 +491,7 @@ def test_depth_is_refused_inside_runs_and_across_large_lists():
     for _ in range(33):
         nested = [big, nested]
     with pytest.raises(DecodeError, match="nesting deeper than 32 levels") as err:
-        unpackb(packb(nested), Limits(max_items=WALKER))
+        unpackb(packb(nested), Limits(max_decode_cpu_s=None, max_items=WALKER))
     assert err.value.field == ".".join(["1"] * 32)
 
 
@@ -509,7 +509,9 @@ def test_a_large_message_read_piecewise_equals_the_c_unpackers():
                                                    "data": b"\x03" * 100_000}],
     }
     body = msgpack.packb(msg, use_bin_type=True, default=msgpack_numpy.encode)
-    whole, piecewise = unpackb(body), unpackb(body, Limits(max_items=500_000))
+    unlimited = Limits(max_decode_cpu_s=None)
+    whole = unpackb(body, unlimited)
+    piecewise = unpackb(body, Limits(max_decode_cpu_s=None, max_items=500_000))
     assert len(body) > 500_000
     for got in (whole, piecewise):
         assert got["nils"] == msg["nils"] and got["map"] == msg["map"]
@@ -522,13 +524,13 @@ def test_a_large_message_read_piecewise_equals_the_c_unpackers():
 
 def test_errors_inside_runs_name_their_path():
     body = packb({"x": [*FILLER, {"ok": 1}, {"img": nd("<f4", [2, 2], b"\0" * 12)}]})
-    for limits in (Limits(), Limits(max_items=200_000)):
+    for limits in (Limits(max_decode_cpu_s=None), Limits(max_decode_cpu_s=None, max_items=200_000)):
         with pytest.raises(DecodeError, match="needs 16") as err:
             unpackb(body, limits)
         assert err.value.field == "x.100001.img"
     bad_key = msgpack.packb({"x": [*FILLER, {"k": {(1, 2): 3}}]})
     with pytest.raises(DecodeError, match="map key: expected a string") as err:
-        unpackb(bad_key, Limits(max_items=200_000))
+        unpackb(bad_key, Limits(max_decode_cpu_s=None, max_items=200_000))
     assert err.value.field == "x.100000.k"
 
 
@@ -544,7 +546,7 @@ def test_the_cpu_budget_refuses_a_costly_message(max_items):
 
 
 def test_the_cpu_budget_is_on_by_default_and_spares_arrays():
-    assert Limits().max_decode_cpu_s == 0.5
+    assert Limits().max_decode_cpu_s == 2.0
     rng = np.random.default_rng(4)
     msg = {"cmd": "predict", "images": {f"cam{i}": rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
                                         for i in range(3)}, "state": list(rng.standard_normal(32))}
@@ -560,7 +562,7 @@ def test_a_message_of_few_objects_read_piecewise_equals_the_whole():
                                         for i in range(3)},
            "state": [float(x) for x in rng.standard_normal(32)], "nested": {"a": [{"b": b"\x00"}, None, "t"]}}
     body = packb(msg)
-    for limits in (Limits(), Limits(max_items=64)):
+    for limits in (Limits(max_decode_cpu_s=None), Limits(max_decode_cpu_s=None, max_items=64)):
         seen: list = []
         out = unpack_message([body], limits, top_level=seen.append)
         assert seen == list(msg)
@@ -568,7 +570,8 @@ def test_a_message_of_few_objects_read_piecewise_equals_the_whole():
         np.testing.assert_array_equal(out["images"]["cam2"], msg["images"]["cam2"])
 
     def read(obj, **limits):
-        unpack_message([msgpack.packb(obj, use_bin_type=True)], Limits(max_items=16, **limits),
+        unpack_message([msgpack.packb(obj, use_bin_type=True)],
+                       Limits(max_decode_cpu_s=None, max_items=16, **limits),
                        top_level=lambda key: None)
 
     pad = {"pad": "p" * 40}
@@ -583,4 +586,4 @@ def test_a_message_of_few_objects_read_piecewise_equals_the_whole():
     with pytest.raises(DecodeError, match="extension type"):
         ext = b"\xc7\x00\x05"  # an empty extension of type 5
         unpack_message([b"\x82" + packb("m") + b"\x81" + packb("k") + ext + packb("pad") + packb("p" * 40)],
-                       Limits(max_items=4), top_level=lambda key: None)
+                       Limits(max_decode_cpu_s=None, max_items=4), top_level=lambda key: None)

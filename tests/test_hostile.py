@@ -130,15 +130,23 @@ def test_idle_and_trickling_connections_are_closed(tmp_path):
                         "--log-interval-s", "3600")
     try:
         ctx = zmq.Context.instance()
+        robot = Bystander(ctx, proc.address)  # a robot in its loop: never the connection closed
+        robot.calibrate()
         cpu_before = _cpu_s(proc.proc.pid)
-        held = BY_NAME["idle-connections"].run(ctx, proc.address)
-        assert held["opened"] == 64 and held["closed_by_server"] >= 64 - 16, held
+        robot.start()
+        try:
+            held = BY_NAME["idle-connections"].run(ctx, proc.address)
+        finally:
+            robot.stop()
+        assert held["opened"] == 64 and held["closed_by_server"] >= 64 - 16 + 2, held  # 2: the robot's
+        assert robot.refused == [] and robot.predicts and robot.actions_changed == 0
         reply = call(proc.address, {"cmd": "ping"}, timeout_s=60)  # a new robot is served
         assert reply["status"] == "ok"
         info = call(proc.address, {"cmd": "info"}, timeout_s=60)
         assert info["max_connections"] == 16 and info["connections_refused"] >= 64 - 16, info
-        # Not spinning: far less than a core while the connections were held (3 s).
-        assert _cpu_s(proc.proc.pid) - cpu_before < 2.5
+        # Not spinning on a full descriptor table: the robot's predicts cost CPU, an accept loop would
+        # cost a whole core on top (the connections were held 3 s).
+        assert _cpu_s(proc.proc.pid) - cpu_before < 3.0 + 0.5 * len(robot.predicts)
         trickle = BY_NAME["slowloris"].run(ctx, proc.address)
         assert trickle["closed_after_s"] is not None, trickle
         assert rss_mb(proc.proc.pid) < 2000

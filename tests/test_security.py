@@ -79,3 +79,29 @@ def test_empty_allow_list_is_refused_at_start(tmp_path):
     proc = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=REPO)
     assert proc.returncode != 0
     assert "no *.key files" in proc.stderr
+
+
+def test_under_curve_a_client_keys_session_quota_spans_its_connections(tmp_path):
+    """With CURVE on, sessions are owned by the client's key: a robot cannot dodge the
+    per-connection session quota by opening more connections."""
+    from client.protocol import ServerError
+
+    server_pub, server_secret = generate_keypair(tmp_path / "server", "server")
+    robot_pub, robot_secret = generate_keypair(tmp_path / "robot", "robot")
+    allowed = tmp_path / "authorized"
+    allowed.mkdir()
+    (allowed / "robot.key").write_bytes(robot_pub.read_bytes())
+    keys, server_key = load_keys(robot_secret, need_secret=True), load_keys(server_pub).public
+    with start_server("--preset", "tiny", "--curve-secret-key", str(server_secret), "--authorized-keys",
+                      str(allowed), "--max-sessions-per-connection", "2", ping=False) as server:
+        clients = [N0Client(server.address, session=f"s{i}", timeout_s=30, retries=0,
+                            curve=(keys, server_key)) for i in range(3)]
+        try:
+            clients[0].reset()
+            clients[1].reset()  # another connection, the same key: its second session
+            with pytest.raises(ServerError) as refused:
+                clients[2].reset()
+            assert refused.value.code == "overloaded" and refused.value.field == "session"
+        finally:
+            for client in clients:
+                client.close()

@@ -333,3 +333,53 @@ def test_a_fleet_that_cannot_be_placed_is_refused_in_one_line():
     assert "needs 4 CPUs; the Ray cluster has 2" in says
     says = _missing_resources({"CPU": 64.0, "GPU": 1.0}, FleetConfig(replicas=2), 1.0)
     assert "needs 2 GPUs; the Ray cluster has 1" in says
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the injected death
+def test_n0_serve_replaces_a_worker_killed_by_an_injected_exception():
+    """A real n0-serve (in this process, the tiny preset, real sockets): an exception no handler
+    takes ends the inference worker mid-predict; that predict is answered `internal`, the watchdog
+    starts a new worker, and the next predicts of every session are served."""
+    import zmq
+
+    from client.codec import packb, unpackb
+    from server.config import ServerConfig
+    from server.policy import Policy
+    from server.transport import Server
+
+    policy = Policy.load("tiny", device="cpu")
+    real_infer, calls = policy.infer, {"n": 0}
+
+    def infer(batch):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise SystemExit("injected inside the worker")
+        return real_infer(batch)
+
+    policy.infer = infer
+    server = Server(policy, ServerConfig(bind="tcp://127.0.0.1:0", batch_wait_ms=0.0, log_interval_s=3600))
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(server.address)
+    try:
+        def ask(message):
+            sock.send(packb(message))
+            assert sock.poll(120_000), f"no reply to {message['cmd']}"
+            return unpackb(sock.recv())
+
+        image = np.zeros((32, 32, 3), np.uint8)
+        predict = {"cmd": "predict", "session": "a", "images": {"base_0_rgb": image}, "state": [0.0] * 10}
+        first = ask(predict)
+        assert first["status"] == "error" and first["code"] == "internal", first
+        assert "restarted" in first["message"]
+        for session in ("a", "b"):
+            reply = ask({**predict, "session": session})
+            assert reply["status"] == "ok" and reply["actions"].shape == (50, 32), reply
+        assert ask({"cmd": "info"})["worker_restarts"] == 1
+    finally:
+        sock.close()
+        server.stop()
+        thread.join(60)
