@@ -113,10 +113,20 @@ def test_one_connection_cannot_fill_the_session_table(server, bystander):
 
 
 def test_costly_connections_are_served_without_starving_a_bystander(server, bystander):
-    """Fair readers: sixteen connections of costly predicts are served (or refused by their own
-    bounds), the bystander is never refused and its actions do not change."""
-    seen = attack("costly-connections", server, bystander)
-    assert seen["replies"] == 256 and set(seen["codes"]) <= {"ok", "overloaded"}, seen
+    """Fair readers: connections of costly predicts are served (or refused by their own bounds), the
+    bystander is never refused and its actions do not change."""
+    from tests.attacks import costly_connections
+
+    bystander.start()
+    try:  # 8 x 4 here (the benchmark's 16 x 16 takes minutes of inference on two cores)
+        seen = costly_connections(zmq.Context.instance(), server.address, connections=8, pipelined=4)
+        deadline = time.monotonic() + 60
+        while not (bystander.predicts and bystander.pings) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        bystander.stop()
+    assert bystander.refused == [] and bystander.max_action_diff < 1e-4
+    assert seen["replies"] == 32 and set(seen["codes"]) <= {"ok", "overloaded"}, seen
     assert bystander.predicts and bystander.pings
 
 

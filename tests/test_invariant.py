@@ -24,8 +24,12 @@ def test_every_bad_value_gets_one_bad_request_naming_its_field(convention, space
     try:
         info = call(proc.address, {"cmd": "info"})
         assert info["action_convention"].split(":")[0] == convention.split(":")[0]
-        seen = check_invariant(proc.address, tuple(info["tactile_views"]), pose_convention=pose)
-        assert len(seen) > 50
+        # The whole catalogue under the default convention; under the others, the requests whose
+        # reply depends on it (the reference format's absolute actions).
+        everything = convention == "world_delta"
+        seen = check_invariant(proc.address, tuple(info["tactile_views"]), pose_convention=pose,
+                               skip=lambda case: not (everything or case.reference))
+        assert len(seen) > (50 if everything else 8)
         assert proc.proc.poll() is None  # still serving
     finally:
         proc.kill()
