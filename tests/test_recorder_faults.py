@@ -565,7 +565,10 @@ def test_a_failing_recording_never_stops_the_control_loop(tmp_path, monkeypatch,
     assert len(robot.applied) == 3 * CONFIG.length  # every tick of every episode was played
     assert recording.episodes == [0]
     reasons = [r.split(":")[0] for r in recording.not_recorded]
-    assert reasons[0] == "starting the recording" and reasons[1].startswith("recording tick "), reasons
+    # The encoder runs on its own thread: its failure surfaces at a later tick, or, on a slow machine,
+    # only when the episode is saved. Either way that episode is not recorded and the loop goes on.
+    assert reasons[0] == "starting the recording", reasons
+    assert reasons[1].startswith("recording tick ") or reasons[1] == "saving the episode", reasons
     assert len(reasons) == 2
     assert caplog.text.count("episode not recorded") == 2
     assert _open_files_under(tmp_path / "corpus") == []
