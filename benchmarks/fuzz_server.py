@@ -51,12 +51,7 @@ def attack_table() -> None:
     ctx = zmq.Context.instance()
     pid = server.proc.pid
     try:
-        bystander = Bystander(ctx, server.address)
-        bystander.calibrate()
-        # Unattacked, in the same process: a bystander run with nothing else going on.
-        bystander.start()
-        time.sleep(3.0)
-        bystander.stop()
+        bystander = unattacked(ctx, server.address)
         base_ping, base_predict = np.median(bystander.pings), np.median(bystander.predicts)
         print(f"n0-serve --preset tiny, pid {pid}; unattacked bystander: ping median {base_ping * 1e3:.2f} "
               "ms "
@@ -176,15 +171,21 @@ def rerun_attacks() -> None:
     print(f"rerun save: closes pipelined behind predicts: files {episodes}, steps {steps}")
 
 
+def unattacked(ctx: zmq.Context, address: str) -> Bystander:
+    """A calibrated bystander and its figures with nothing else going on (3 s), in the same process."""
+    bystander = Bystander(ctx, address)
+    bystander.calibrate()
+    bystander.start()
+    time.sleep(3.0)
+    bystander.stop()
+    return bystander
+
+
 def fairness_only() -> None:
     server = start_server("--preset", "tiny", "--log-interval-s", "3600")
     ctx = zmq.Context.instance()
     try:
-        bystander = Bystander(ctx, server.address)
-        bystander.calibrate()
-        bystander.start()
-        time.sleep(3.0)
-        bystander.stop()
+        bystander = unattacked(ctx, server.address)
         fairness(ctx, server.address, bystander, float(np.median(bystander.predicts)))
     finally:
         server.kill()

@@ -244,8 +244,10 @@ class Service:
                               decode_ms=(time.perf_counter() - received) * 1000.0)
 
         answer = guarded(work, None, "request")
-        if isinstance(answer, dict):
-            answer = Answer({**answer, **_id(msg)})
+        if isinstance(answer, dict):  # the ladder's error reply
+            cmd = msg.get("cmd") if isinstance(msg, dict) else None
+            answer = Answer(answer if "id" in answer else {**answer, **_id(msg)},
+                            cmd if isinstance(cmd, str) else "?")
         if answer is not None:
             self._record(answer, received)
         return answer

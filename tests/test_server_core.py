@@ -216,7 +216,7 @@ def test_readers_serve_a_cheap_connection_before_a_costly_ones_backlog():
     """Start-time fair queueing over reader CPU: a connection whose messages burn CPU falls behind,
     so a bystander's message is read next, not after the whole backlog."""
     seen = []
-    first = threading.Event()
+    first, hold, held, release = threading.Event(), threading.Event(), threading.Event(), threading.Event()
 
     def handle(message):
         seen.append(message.peer)
@@ -226,6 +226,9 @@ def test_readers_serve_a_cheap_connection_before_a_costly_ones_backlog():
                 pass
         if len(seen) == 1:
             first.wait(10)
+        if hold.is_set() and not held.is_set():  # the reader stops inside one hostile message
+            held.set()
+            release.wait(30)
 
     readers = RequestReaders(handle, lambda m: False, threads=1)
     readers.start()
@@ -235,13 +238,16 @@ def test_readers_serve_a_cheap_connection_before_a_costly_ones_backlog():
                 readers.submit(_message(b"hostile%d" % k, seq))
         first.set()
         _wait(lambda: len(seen) >= 8)  # every hostile connection has used CPU by now
+        hold.set()
+        assert held.wait(30)
         before = len(seen)
         readers.submit(_message(b"bystander", 0))
+        release.set()
         _wait(lambda: b"bystander" in seen)
-        # Read next: after the message being read (and at most one already taken), not after the four
-        # hostile connections' next messages as a round robin would.
-        assert seen.index(b"bystander") <= before + 1, seen
+        # Read next, not after the four hostile connections' next messages as a round robin would.
+        assert seen.index(b"bystander") == before, seen
     finally:
+        release.set()
         readers.stop()
 
 
