@@ -146,6 +146,9 @@ def test_idle_and_trickling_connections_are_closed(tmp_path):
         robot.start()
         try:
             held = BY_NAME["idle-connections"].run(ctx, proc.address)
+            deadline = time.monotonic() + 60  # a loaded machine may not have answered one predict yet
+            while not robot.predicts and time.monotonic() < deadline:
+                time.sleep(0.05)
         finally:
             robot.stop()
         assert held["opened"] == 64 and held["closed_by_server"] >= 64 - 16 + 2, held  # 2: the robot's
