@@ -8,7 +8,9 @@ never saw): φ̂_t = A(x_t, x_0) on every frame, and at each event of the episod
 start, a drop: `training.stages.corrections`, `drops`) φ̂ 3 frames before it, its lowest value in the
 30 frames after, and φ̂ where the correction ends (for a drop, 30 frames on); then φ̂ on the last
 frame, and the episode's outcome. The summary counts the events after which φ̂ fell, and those
-after which it rose again. `--plot-dir`: one `n0-alter plot` PNG per dataset.
+after which it rose again. `--plot-dir`: one `n0-alter plot` PNG per dataset, named
+`alter_progress_heldout_<category>.png` after the dataset's corpus folder (`corpus-heldout/hil/train`:
+`alter_progress_heldout_hil.png`), its first six episodes with their events marked.
 """
 
 from __future__ import annotations
@@ -30,6 +32,12 @@ from training.stages import EpisodeSignals, corrections, drops
 
 AFTER = 30  # frames looked at after an event
 BEFORE = 3
+
+
+def plot_name(root: str | Path) -> str:
+    """The category a dataset's figure is named after: its corpus folder (a split's parent)."""
+    root = Path(root)
+    return root.parent.name if root.name in ("train", "holdout") else root.name
 
 
 def main() -> int:
@@ -69,7 +77,9 @@ def main() -> int:
             args.plot_dir.mkdir(parents=True, exist_ok=True)
             alter(["plot", root, "--progress-model", args.progress_model, "--annotations", args.annotations,
                    "--episodes", ",".join(str(e) for e in ds.episodes[:6]),
-                   "--out", str(args.plot_dir / f"progress_{Path(root).parent.name}.png"), "--no-progress"])
+                   "--title", f"predicted progress, held-out {plot_name(root)} episodes ({root})",
+                   "--out", str(args.plot_dir / f"alter_progress_heldout_{plot_name(root)}.png"),
+                   "--no-progress"])
     print(json.dumps({"events": events, "fell": fell, "rose_again": rose}))
     return 0
 

@@ -8,13 +8,17 @@ usage errors; tracebacks are for bugs.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.util
+import signal
 import sys
-from collections.abc import Callable, Iterable
+import threading
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any, NoReturn
 
 USAGE_ERROR = 2  # exit status of an expected failure (argparse uses the same)
+INTERRUPTED = 130  # 128 + SIGINT: what a shell reports for a command ended by Ctrl-C
 
 CPU_TORCH = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
 
@@ -24,6 +28,31 @@ def fail(prog: str, message: str) -> NoReturn:
     text = " ".join(str(message).split())  # one line, whatever the message held
     print(f"{prog}: error: {text}", file=sys.stderr, flush=True)
     raise SystemExit(USAGE_ERROR)
+
+
+def interrupted(prog: str, message: str) -> NoReturn:
+    """Ctrl-C: print `prog: interrupted: message` on one line to stderr and exit with status 130."""
+    text = " ".join(str(message).split())
+    print(f"{prog}: interrupted: {text}", file=sys.stderr, flush=True)
+    raise SystemExit(INTERRUPTED)
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold Ctrl-C back until the block is done (a write that must land whole: an episode's
+    publishing, a checkpoint), then raise it. Off the main thread, where Python handles no signal,
+    a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def require_server_extra(prog: str) -> None:
@@ -121,3 +150,59 @@ def progress(iterable: Iterable[Any], desc: str, show: bool | None = None,
     from tqdm import tqdm
 
     return tqdm(iterable, desc=desc, disable=None if show is None else not show, **tqdm_kwargs)
+
+
+# ------------------------------------------------------------------ careless input: one line, the flag named
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (`PROG: error: WHAT (see PROG --help)`,
+    exit status 2), like every other expected failure: a screen of usage above the one line that
+    matters hides it."""
+
+    def error(self, message: str) -> NoReturn:
+        fail(self.prog, f"{message} (see {self.prog} --help)")
+
+
+# Transports libzmq knows; an endpoint is TRANSPORT://ADDRESS.
+ZMQ_TRANSPORTS = ("tcp", "ipc", "inproc", "ws", "wss", "udp", "pgm", "epgm", "norm", "tipc", "vmci")
+
+
+def endpoint(text: str, *, bind: bool = False) -> str:
+    """A ZeroMQ endpoint from the command line: `tcp://HOST:PORT` (or another transport's
+    endpoint) as it is, `HOST:PORT` with the `tcp://` it lacks. A TCP port must be 1..65535; a
+    bound one may also be 0 or `*` (a free one). Raises `argparse.ArgumentTypeError` saying what
+    was expected (argparse prefixes the flag); libzmq itself would take port 99999 modulo 65536."""
+    text = text.strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "tcp", text  # HOST:PORT, as one writes it everywhere else
+    elif scheme not in ZMQ_TRANSPORTS:
+        raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT (or HOST:PORT), got {text!r}: "
+                                         f"{scheme!r} is not a ZeroMQ transport")
+    if scheme != "tcp":
+        if not rest:
+            raise argparse.ArgumentTypeError(f"expected {scheme}://ADDRESS, got {text!r}")
+        return text
+    host, colon, port = rest.rpartition(":")
+    free = " (0 or * picks a free one)" if bind else ""
+    bracketed = host.startswith("[") and host.endswith("]")  # an IPv6 address: [::1]
+    if not colon or not host or not port or (("[" in host or "]" in host) and not bracketed):
+        raise argparse.ArgumentTypeError(f"expected tcp://HOST:PORT or HOST:PORT, got {text!r}")
+    if bind and port == "*":
+        return f"tcp://{host}:*"
+    if not port.isdigit():
+        raise argparse.ArgumentTypeError(f"port {port!r} of {text!r} is not a number: "
+                                         f"expected 1..65535{free}")
+    number = int(port)
+    if not (1 <= number <= 65535 or (bind and number == 0)):
+        raise argparse.ArgumentTypeError(f"port {number} of {text!r} is outside 1..65535{free}")
+    return f"tcp://{host}:{number}"
+
+
+def server_address(text: str) -> str:
+    """`--server`: the endpoint a client connects to (`endpoint`; HOST:PORT gets tcp://)."""
+    return endpoint(text)
+
+
+def bind_address(text: str) -> str:
+    """`--bind`: the endpoint a server binds (`endpoint`; port 0 or * picks a free one)."""
+    return endpoint(text, bind=True)

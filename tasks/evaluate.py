@@ -9,6 +9,8 @@ whether the pads were in contact. The same
 seeds are run by the scripted expert (reads touch) and the vision-only baseline (a fixed closure
 from the seen diameter), so every success rate in the report is on identical scenes. Seeds of the
 training data should not overlap the evaluation seeds (`n0-make-task-data` uses 0.. for train).
+Ctrl-C ends it in one line (exit 130); with `--report`, the policies finished by then are written
+there, marked `"interrupted": true`.
 """
 
 from __future__ import annotations
@@ -16,30 +18,59 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from client.cli import HelpFormatter, fail
+from client.cli import HelpFormatter, fail, interrupted
 from client.local_server import ServerStartError, start_server
 from client.n0_client import N0ClientError
 from tasks.grasp import closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
 def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
-             squeeze: int = 0, progress: bool | None = None) -> dict[str, Any]:
-    """The report of `main`; `progress`: bars on stderr (None: on a terminal only)."""
-    report: dict[str, Any] = {"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}}
+             squeeze: int = 0, progress: bool | None = None,
+             report: dict[str, Any] | None = None,
+             on_result: Callable[[str, dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """The report of `main`; `progress`: bars on stderr (None: on a terminal only). `report`: a dict
+    filled as each policy finishes (what an interrupted run keeps); `on_result(name, result)` is
+    called then too."""
+    report = {} if report is None else report
+    report.update({"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}})
+
+    def done(name: str, result: dict[str, Any]) -> None:
+        report["policies"][name] = result
+        if on_result is not None:
+            on_result(name, result)
+
     for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
-        report["policies"][name] = evaluate_scripted(episodes, seed, use_touch=use_touch, progress=progress)
+        done(name, evaluate_scripted(episodes, seed, use_touch=use_touch, progress=progress))
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
             result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s, progress=progress)
             if squeeze:
                 result["squeeze"] = squeeze_eval(server.address, squeeze, seed, timeout_s=timeout_s,
                                                  progress=progress)
-            report["policies"][checkpoint] = result
             server.stop()
+        done(checkpoint, result)
     return report
+
+
+def print_result(name: str, result: dict[str, Any], episodes: int, seed: int) -> None:
+    """One policy's lines of the summary (printed as it finishes)."""
+    print(f"{name}: success {result['success_rate']:.1%} over {episodes} episodes "
+          f"(seeds {seed}..{seed + episodes - 1})")
+    for where, d in (result.get("probe") or {}).items():
+        if d["predicts"]:
+            print(f"  probe, {where:7s}: latent divergence {d['latent_divergence_mean']:.4f}, "
+                  f"action divergence {d['action_divergence_mean']:.4f} "
+                  f"(mean over {d['predicts']} predicts)")
+    if "squeeze" in result:
+        sq = result["squeeze"]
+        print(f"  squeeze at the expert's probe: {sq['in_window']}/{len(sq['episodes'])} in the "
+              f"{sq['window_n'][0]:.2f}-{sq['window_n'][1]:.1f} N window (the expert's plan "
+              f"{sq['expert_in_window']}), median gripper error {sq['median_gripper_error']:.3f}")
+    sys.stdout.flush()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,24 +89,20 @@ def main(argv: list[str] | None = None) -> int:
     for checkpoint in args.checkpoint:
         if not Path(checkpoint).is_dir():
             fail(parser.prog, f"--checkpoint {checkpoint}: no such directory")
+    report: dict[str, Any] = {}
     try:
-        report = evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze,
-                          progress=False if args.no_progress else None)
+        evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze,
+                 progress=False if args.no_progress else None, report=report,
+                 on_result=lambda name, result: print_result(name, result, args.episodes, args.seed))
     except (ServerStartError, N0ClientError) as exc:  # e.g. a checkpoint that does not load
         fail(parser.prog, str(exc))
-    for name, result in report["policies"].items():
-        print(f"{name}: success {result['success_rate']:.1%} over {args.episodes} episodes "
-              f"(seeds {args.seed}..{args.seed + args.episodes - 1})")
-        for where, d in (result.get("probe") or {}).items():
-            if d["predicts"]:
-                print(f"  probe, {where:7s}: latent divergence {d['latent_divergence_mean']:.4f}, "
-                      f"action divergence {d['action_divergence_mean']:.4f} "
-                      f"(mean over {d['predicts']} predicts)")
-        if "squeeze" in result:
-            sq = result["squeeze"]
-            print(f"  squeeze at the expert's probe: {sq['in_window']}/{len(sq['episodes'])} in the "
-                  f"{sq['window_n'][0]:.2f}-{sq['window_n'][1]:.1f} N window (the expert's plan "
-                  f"{sq['expert_in_window']}), median gripper error {sq['median_gripper_error']:.3f}")
+    except KeyboardInterrupt:
+        done = list(report.get("policies", {}))
+        kept = "no report written"
+        if args.report:
+            args.report.write_text(json.dumps({**report, "interrupted": True}, indent=2, default=str) + "\n")
+            kept = f"{args.report} holds the {len(done)} policies finished ({', '.join(done) or 'none'})"
+        interrupted(parser.prog, kept)
     if args.report:
         args.report.write_text(json.dumps(report, indent=2, default=str) + "\n")
     return 0

@@ -22,6 +22,10 @@ ALTER's deployment corpus, three mutually exclusive categories (in each episode'
     n0-make-task-data corpus/rollouts --episodes 100 --seed 3000 --policy CKPT   # autonomous
     n0-make-task-data corpus/hil --episodes 60 --seed 4000 --policy CKPT --hil   # hil
     n0-make-task-data corpus/recovery --episodes 40 --seed 5000 --recovery mixed  # recovery (HIL)
+
+Ctrl-C ends a recording in one line (exit 130): the episode being recorded is dropped, every
+complete one stays (the dataset passes ``n0-check``), and the same command with ``--resume``
+records the remaining seeds (it checks that the recorded episodes are the first seeds, in order).
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from client.cli import fail
+from client.cli import fail, interrupted, interrupts_deferred
 from client.local_server import ServerStartError
 from client.n0_client import N0ClientError
 from client.runtime import Chunk, ChunkAgent, Runtime, Subscriber, Tick
@@ -121,8 +125,20 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
         outcome["policy_chunks"] = driver.policy_chunks
     if hil:
         outcome["corrections"] = driver.corrections
-    outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
-                                                    notes=json.dumps(outcome, sort_keys=True))
+    return _publish(recorder, outcome)
+
+
+def _publish(recorder: Any, outcome: dict[str, Any]) -> dict[str, Any]:
+    """End the recorded episode with ``outcome`` in its notes; an interrupt before that drops it (an
+    episode without its outcome would not be complete)."""
+    try:
+        with interrupts_deferred():
+            outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
+                                                            notes=json.dumps(outcome, sort_keys=True))
+    except BaseException:
+        if recorder.recording:
+            recorder.discard_episode()
+        raise
     return outcome
 
 
@@ -293,31 +309,62 @@ def record_recovery_episode(recorder, seed: int, config: GraspConfig | None = No
     outcome = env.outcome()
     outcome.update(driver="expert", category="recovery", error=error, error_state=why, error_tick=start_tick,
                    ticks=env.tick - start_tick)
-    outcome["episode_index"] = recorder.end_episode("success" if outcome["success"] else "failure",
-                                                    notes=json.dumps(outcome, sort_keys=True))
-    return outcome
+    return _publish(recorder, outcome)
+
+
+class ResumeMismatch(FileExistsError):
+    """``--resume`` found a dataset whose episodes are not the first ones this command records."""
+
+
+def recorded_outcomes(root: Path | str, seeds: Sequence[int], category: str) -> list[dict[str, Any]]:
+    """The outcomes (from the notes) of the episodes already in the dataset at ``root``, checked to be
+    the first ``seeds`` in order and of ``category``: what a resumed recording keeps."""
+    from episodes.dataset import open_dataset
+
+    ds = open_dataset(root)
+    outcomes = []
+    for i in ds.episodes:
+        try:
+            notes = json.loads(ds.episode_meta(i).get("notes") or "")
+        except json.JSONDecodeError:
+            notes = {}
+        if i >= len(seeds) or notes.get("seed") != seeds[i] or notes.get("category") != category:
+            expected = f"seed {seeds[i]}, {category}" if i < len(seeds) else "no episode (all seeds recorded)"
+            raise ResumeMismatch(f"{root}: episode {i} is seed {notes.get('seed')!r}, "
+                                 f"{notes.get('category')!r}; resuming this command expects {expected}: "
+                                 "not the dataset this command was recording; choose a new output directory")
+        outcomes.append(notes)
+    return outcomes
 
 
 def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | None = None,
                   prompt: str = DEFAULT_PROMPT, progress: bool | None = None,
                   chunks: str = "every-frame", policy: ServedPolicy | None = None,
                   expert_chunks: float = 0.0, hil: bool = False,
-                  recovery: str | None = None) -> dict[str, Any]:
+                  recovery: str | None = None, resume: bool = False) -> dict[str, Any]:
     """Record one episode per seed (the expert's, or with ``policy`` the policy's, relabelled; with
     ``hil`` corrected where it needs help; with ``recovery`` (an error kind, or ``mixed``: the kinds
     in turn) staged-recovery episodes) into a new dataset at ``root``; returns a summary.
-    ``progress``: a bar on stderr (None: on a terminal only)."""
+    ``progress``: a bar on stderr (None: on a terminal only). ``resume``: a dataset already at
+    ``root`` holding the first seeds' episodes (an interrupted run) gets the remaining ones."""
     from client.cli import progress as bar
 
     root = Path(root)
+    seeds = [int(s) for s in seeds]
+    category = ("recovery" if recovery is not None else "demonstration" if policy is None
+                else "hil" if hil else "autonomous")
+    outcomes: list[dict[str, Any]] = []
     if (root / "meta" / "info.json").exists():
-        raise FileExistsError(f"{root}: a dataset is already there; choose a new output directory")
+        if not resume:
+            raise FileExistsError(f"{root}: a dataset is already there; choose a new output directory "
+                                  "(or resume an interrupted recording)")
+        outcomes = recorded_outcomes(root, seeds, category)
+    resumed_from = len(outcomes)
     config = config or GraspConfig()
     started = time.perf_counter()
-    outcomes = []
     with open_recorder(root, config) as recorder:
-        episodes = bar(seeds, root.name, progress, unit="ep")
-        for i, seed in enumerate(episodes):
+        episodes = bar(seeds[resumed_from:], root.name, progress, unit="ep")
+        for i, seed in enumerate(episodes, start=resumed_from):
             if recovery is not None:
                 kind = RECOVERY_ERRORS[i % len(RECOVERY_ERRORS)] if recovery == "mixed" else recovery
                 outcomes.append(record_recovery_episode(recorder, seed, config, prompt, kind))
@@ -333,7 +380,8 @@ def write_dataset(root: Path | str, seeds: Sequence[int], config: GraspConfig | 
         "categories": sorted({o["category"] for o in outcomes}),
         "policy": None if policy is None else policy.spec.model,
         "expert_chunks": expert_chunks if policy is not None else None,
-        "seeds": [int(s) for s in seeds],
+        "seeds": seeds,
+        "resumed_from": resumed_from,
         "episodes": len(outcomes),
         "frames": sum(o["ticks"] for o in outcomes),
         "successes": successes,
@@ -392,6 +440,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--recovery", choices=(*RECOVERY_ERRORS, "mixed"), default=None,
                         help="staged-recovery episodes: recorded from an error state (a missed grasp, a "
                              "dropped ball; mixed: in turn) while the expert recovers")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted run (Ctrl-C keeps every complete episode): the same "
+                             "command with --resume records the seeds not yet in OUT's datasets")
     shown = parser.add_mutually_exclusive_group()
     shown.add_argument("--progress", dest="progress", action="store_const", const=True, default=None,
                        help="a progress bar per split on stderr even when it is not a terminal "
@@ -424,13 +475,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         start = args.seed + args.episodes
         splits["holdout"] = list(range(start, start + args.holdout))
     for name in splits:
-        if (args.out / name / "meta" / "info.json").exists():
-            parser.error(f"{args.out / name}: a dataset is already there; choose a new OUT")
+        if (args.out / name / "meta" / "info.json").exists() and not args.resume:
+            parser.error(f"{args.out / name}: a dataset is already there; choose a new OUT (or --resume "
+                         "to continue an interrupted run of this command)")
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         summary = record_splits(args, splits, config)
     except (FileNotFoundError, FileExistsError, N0ClientError, ServerStartError) as exc:
         fail(parser.prog, str(exc))
+    except KeyboardInterrupt:
+        interrupted(parser.prog, f"{_kept(args.out, splits)}; the same command with --resume records "
+                                 "the rest")
     description = dict(task_description(config))
     description["prompt"] = args.prompt
     description["chunk_convention"] = CHUNK_CONVENTION
@@ -438,6 +493,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "task.json").write_text(json.dumps({**description, **summary}, indent=2))
     print(f"total: {summary['wall_s']:.1f} s; task description in {args.out / 'task.json'}")
     return 0
+
+
+def _kept(out: Path, splits: dict[str, list[int]]) -> str:
+    """What an interrupted run left: the complete episodes of each split."""
+    kept = []
+    for name, seeds in splits.items():
+        info = out / name / "meta" / "info.json"
+        episodes = json.loads(info.read_text())["total_episodes"] if info.exists() else 0
+        kept.append(f"{out / name} keeps {episodes} of {len(seeds)} episodes")
+    return ", ".join(kept)
 
 
 def record_splits(args: argparse.Namespace, splits: dict[str, list[int]],
@@ -450,10 +515,12 @@ def record_splits(args: argparse.Namespace, splits: dict[str, list[int]],
         for name, seeds in splits.items():
             result = write_dataset(args.out / name, seeds, config, args.prompt, progress=args.progress,
                                    chunks=args.chunks, policy=policy, expert_chunks=args.expert_chunks,
-                                   hil=args.hil, recovery=args.recovery)
+                                   hil=args.hil, recovery=args.recovery, resume=args.resume)
             summary["splits"][name] = result
-            print(f"{name}: {result['episodes']} episodes, {result['frames']} frames, {result['driver']} "
-                  f"success {result['successes']}/{result['episodes']} ({result['success_rate']:.0%}), "
+            resumed = f" ({result['resumed_from']} already there)" if result["resumed_from"] else ""
+            print(f"{name}: {result['episodes']} episodes{resumed}, {result['frames']} frames, "
+                  f"{result['driver']} success {result['successes']}/{result['episodes']} "
+                  f"({result['success_rate']:.0%}), "
                   f"seeds {seeds[0]}..{seeds[-1]}, {result['wall_s']:.1f} s -> {result['root']}")
     summary["wall_s"] = round(time.perf_counter() - started, 2)
     return summary

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from client.cli import HelpFormatter, fail, progress
+from client.cli import HelpFormatter, fail, interrupted, progress
 from episodes.layout import category_from_notes
 
 # ---------------------------------------------------------------------------------------------
@@ -199,6 +199,8 @@ def label_command(args: argparse.Namespace) -> int:
     datasets = [open_dataset(root) for root in args.data]
     obs = Observations(datasets, pre, cfg.cameras, args.cache_dir)
     references = _clean_references(annotations, datasets)
+    print(f"scoring {sum(len(ds.episodes) for ds in datasets)} episodes of {len(datasets)} dataset(s) with "
+          f"{args.progress_model}", flush=True)
     all_scores = []
     per_dataset = []
     for d, ds in enumerate(datasets):
@@ -237,15 +239,29 @@ def label_command(args: argparse.Namespace) -> int:
 
     positive = np.concatenate([label_of(s, q) for s in all_scores])
     print(f"labelled {sum(len(s) for s in per_dataset)} episodes, {stage.size} frames; per stage:")
-    for k, name in enumerate(names):
-        n = int(np.sum(stage == k))
-        share = float(positive[stage == k].mean()) if n else float("nan")
-        print(f"  {name:12s} {n:7d} frames  positive {share:.2f}  threshold {q[k]:.4f}")
+    for line in stage_summary(names, stage, positive, q):
+        print(line)
     print("per dataset:")
     for ds, scores in zip(datasets, per_dataset, strict=True):
         frames = np.concatenate([label_of(s, q) for s in scores]) if scores else np.zeros(0, bool)
-        print(f"  {ds.root}: {len(scores)} episodes, {frames.size} frames, positive {frames.mean():.2f}")
+        share = f"positive {frames.mean():.2f}" if frames.size else "no samples"
+        print(f"  {ds.root}: {len(scores)} episodes, {frames.size} frames, {share}")
     return 0
+
+
+def stage_summary(names: Sequence[str], stage: np.ndarray, positive: np.ndarray, q: np.ndarray) -> list[str]:
+    """One line per stage: its frames, their positive share and threshold, or "no samples" for a stage
+    no frame reached (it has neither)."""
+    lines = []
+    for k, name in enumerate(names):
+        n = int(np.sum(stage == k))
+        if n:
+            lines.append(f"  {name:12s} {n:7d} frames  positive {positive[stage == k].mean():.2f}  "
+                         f"threshold {q[k]:.4f}")
+        else:
+            lines.append(f"  {name:12s} {n:7d} frames  no samples (no frame reached this stage, "
+                         "no threshold)")
+    return lines
 
 
 def _clean_references(annotations: dict[str, Any], datasets: Sequence[Any]) -> list[tuple[int, int]]:
@@ -286,6 +302,10 @@ def plot_command(args: argparse.Namespace) -> int:
     cfg = model.backbone.config
     pre = Preprocessor.from_checkpoint(args.progress_model, cfg, model.backbone.deploy)
     ds = open_dataset(args.data)
+    missing = [i for i in args.episodes or [] if i not in ds.episodes]
+    if missing:
+        raise ValueError(f"--episodes: {args.data} has no episode {', '.join(map(str, missing))}; it holds "
+                         f"{_span(ds.episodes)}")
     obs = Observations([ds], pre, cfg.cameras, None)
     curves = {}
     for index in args.episodes or ds.episodes[:4]:
@@ -293,7 +313,9 @@ def plot_command(args: argparse.Namespace) -> int:
         t = np.arange(length)
         curves[index] = score_pairs(model, obs, 0, index, t, np.zeros(length, int))
     image = _progress_figure(curves, edges, {i: str(ds.episode_meta(i).get("outcome", "?")) for i in curves},
-                             title=f"predicted progress, {_dataset_name(ds.root)}")
+                             title=args.title or f"predicted progress, {_dataset_name(ds.root)}",
+                             fps=float(ds.fps), events={i: episode_events(ds, i) for i in curves},
+                             stage_names=annotations["template"])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
     if args.rerun:
@@ -318,47 +340,142 @@ def plot_command(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+def _span(episodes: Sequence[int]) -> str:
+    """'episodes 0-4' (or the list, when not contiguous)."""
+    if not episodes:
+        return "no episodes"
+    if list(episodes) == list(range(episodes[0], episodes[-1] + 1)):
+        return f"episode {episodes[0]}" if len(episodes) == 1 else f"episodes {episodes[0]}-{episodes[-1]}"
+    return "episodes " + ",".join(map(str, episodes))
+
+
 def _dataset_name(root: Path) -> str:
-    """A dataset's name for a title: its folder, with the parent's where the folder is a split."""
-    return f"{root.parent.name}/{root.name}" if root.name in ("train", "holdout") else root.name
+    """A dataset's name for a title: its folder, with the two above it where the folder is a split
+    (``corpus-heldout/hil/train``: the corpus says whether the episodes are held out)."""
+    if root.name in ("train", "holdout"):
+        return f"{root.parent.parent.name}/{root.parent.name}/{root.name}"
+    return root.name
+
+
+EVENT_KINDS = {  # how the figure marks each event kind, and what the legend says of it
+    "correction": "filled dot: a correction starts (the expert takes over); ring: it ends",
+    "drop": "cross: a drop (contact lost, gripper still closed)",
+}
+
+
+def episode_events(ds: Any, index: int) -> list[tuple[str, int, int]]:
+    """(kind, start frame, end frame) of the corrections and drops of one episode (a drop's end is
+    its own frame)."""
+    from training.stages import EpisodeSignals, corrections, drops
+
+    signals = EpisodeSignals.from_episode(ds.episode(index))
+    found = [("correction", a, b) for a, b in corrections(signals)]
+    found += [("drop", t, t) for t in drops(signals)]
+    return sorted(found, key=lambda e: e[1])
+
+
+def _nice_step(span: float, ticks: int) -> float:
+    """A round tick spacing (1, 2 or 5 x 10^k) giving about `ticks` ticks over `span`."""
+    raw = span / max(1, ticks)
+    power = 10.0 ** np.floor(np.log10(raw))
+    return float(next(m * power for m in (1, 2, 5, 10) if m * power >= raw))
 
 
 def _progress_figure(curves: dict[int, np.ndarray], edges: np.ndarray, outcomes: dict[int, str],
-                     title: str) -> np.ndarray:
-    """An RGB image of φ̂ over frames per episode, stage boundaries as grey lines, 0 and 1 marked."""
+                     title: str, fps: float = 30.0,
+                     events: dict[int, list[tuple[str, int, int]]] | None = None,
+                     stage_names: Sequence[str] | None = None) -> np.ndarray:
+    """An RGB image of φ̂ over time per episode: ticks with values on both axes (time in seconds),
+    stage boundaries as labelled grey lines, each episode's events marked on its curve, and the
+    legend beside the plot, never over the curves."""
     import cv2
 
-    width, height, left, right, top, bottom = 960, 420, 60, 20, 40, 40
+    events = events or {}
+    plot_w, plot_h, left, top, bottom, legend_w = 820, 400, 78, 56, 64, 330
+    width, height = left + plot_w + 20 + legend_w, top + plot_h + bottom
+    x0, x1, y0, y1 = left, left + plot_w, top, top + plot_h  # the plot box
     image = np.full((height, width, 3), 255, np.uint8)
     values = np.concatenate(list(curves.values()))
-    low, high = min(-0.1, float(values.min())), max(1.0, float(values.max()))
+    low = min(0.0, float(np.floor(values.min() * 10) / 10))
+    high = max(1.0, float(np.ceil(values.max() * 10) / 10))
     longest = max(c.size for c in curves.values())
+    duration = max(1, longest - 1) / fps
+    font, ink, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (90, 90, 90)
+
+    def x_of(frame: float | np.ndarray) -> np.ndarray:
+        return x0 + np.asarray(frame) / max(1, longest - 1) * plot_w
 
     def y_of(v: float | np.ndarray) -> np.ndarray:
-        return height - bottom - (np.asarray(v) - low) / (high - low) * (height - top - bottom)
+        return y1 - (np.asarray(v) - low) / (high - low) * plot_h
 
-    for edge in edges:
-        y = int(y_of(edge))
-        cv2.line(image, (left, y), (width - right, y), (225, 225, 225), 1)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    for v in (0.0, 1.0):
+    def text(s: str, org: tuple[float, float], scale: float = 0.45, colour=grey, right: bool = False) -> None:
+        (w, _), _ = cv2.getTextSize(s, font, scale, 1)
+        x = int(org[0] - w) if right else int(org[0])
+        cv2.putText(image, s, (x, int(org[1])), font, scale, colour, 1, cv2.LINE_AA)
+
+    # y ticks every 0.2 (values), x ticks in seconds
+    for v in np.arange(low, high + 1e-9, 0.2):
         y = int(y_of(v))
-        cv2.line(image, (left, y), (width - right, y), (120, 120, 120), 1)
-        cv2.putText(image, f"{v:.0f}", (left - 20, y + 4), font, 0.45, (80, 80, 80), 1, cv2.LINE_AA)
+        cv2.line(image, (x0, y), (x1, y), (235, 235, 235) if abs(v) > 1e-9 and abs(v - 1) > 1e-9
+                 else (150, 150, 150), 1)
+        cv2.line(image, (x0 - 5, y), (x0, y), ink, 1)
+        text(f"{v:.1f}", (x0 - 8, y + 4), right=True)
+    step = _nice_step(duration, 10)
+    for sec in np.arange(0.0, duration + 1e-9, step):
+        x = int(x_of(sec * fps))
+        cv2.line(image, (x, y1), (x, y1 + 5), ink, 1)
+        text(f"{sec:g}", (x - 6, y1 + 20))
+    # stage boundaries, named on the plot's left inside edge
+    names = list(stage_names or [])
+    for k, edge in enumerate(edges):
+        y = int(y_of(edge))
+        for xs in range(x0, x1, 12):  # dashed
+            cv2.line(image, (xs, y), (min(xs + 6, x1), y), (200, 200, 200), 1)
+        if k + 1 < len(names):
+            text(f"{names[k + 1]} starts", (x1 - 4, y - 3), 0.38, (150, 150, 150), right=True)
     colours = [(200, 80, 40), (40, 140, 40), (40, 60, 200), (160, 40, 160), (20, 160, 170), (120, 120, 120),
                (230, 160, 0), (0, 0, 0)]
+    legend_x, legend_y = x1 + 20, y0 + 14
+    text("episodes (outcome)", (legend_x, legend_y), 0.48, ink)
     for k, (index, curve) in enumerate(curves.items()):
         colour = colours[k % len(colours)]
-        x = left + np.arange(curve.size) * (width - left - right) / max(1, longest - 1)
-        pts = np.stack([x, y_of(curve)], axis=1).astype(np.int32)
+        pts = np.stack([x_of(np.arange(curve.size)), y_of(curve)], axis=1).astype(np.int32)
         cv2.polylines(image, [pts], False, colour, 2, cv2.LINE_AA)
-        cv2.putText(image, f"episode {index} ({outcomes[index]})", (width - right - 220, top + 18 + 18 * k),
-                    font, 0.45, colour, 1, cv2.LINE_AA)
-    cv2.rectangle(image, (left, top), (width - right, height - bottom), (0, 0, 0), 1)
-    cv2.putText(image, title, (left, top - 12), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(image, f"frame (0..{longest - 1}); grey lines: stage boundaries", (left, height - 12), font,
-                0.45, (80, 80, 80), 1, cv2.LINE_AA)
+        for kind, start, end in events.get(index, []):
+            px, py = int(x_of(start)), int(y_of(curve[min(start, curve.size - 1)]))
+            if kind == "drop":
+                cv2.drawMarker(image, (px, py), colour, cv2.MARKER_TILTED_CROSS, 14, 2, cv2.LINE_AA)
+            else:
+                cv2.circle(image, (px, py), 6, colour, -1, cv2.LINE_AA)
+                ex = min(end, curve.size - 1)
+                cv2.circle(image, (int(x_of(ex)), int(y_of(curve[ex]))), 6, colour, 2, cv2.LINE_AA)
+        y = legend_y + 22 + 20 * k
+        cv2.line(image, (legend_x, y - 4), (legend_x + 24, y - 4), colour, 2, cv2.LINE_AA)
+        count = len(events.get(index, []))
+        text(f"episode {index} ({outcomes[index]}){f', {count} events' if count else ''}",
+             (legend_x + 32, y), 0.45, colour)
+    y = legend_y + 22 + 20 * len(curves) + 14
+    for line in ("markers on a curve:", *EVENT_KINDS.values(), "dashed grey: stage boundaries",
+                 "(duration-calibrated weights)"):
+        for part in _wrap(line, 44):
+            text(part, (legend_x, y), 0.4)
+            y += 17
+    cv2.rectangle(image, (x0, y0), (x1, y1), ink, 1)
+    text(title, (x0, y0 - 30), 0.6, ink)
+    text("predicted progress phi-hat = A(x_t, x_0) (unitless; 0 = start, 1 = task done)", (x0, y0 - 10), 0.42)
+    text(f"time in the episode (s; {fps:g} frames per second)", (x0 + plot_w / 2 - 150, y1 + 44), 0.45, ink)
     return image
+
+
+def _wrap(line: str, width: int) -> list[str]:
+    words, out, current = line.split(), [], ""
+    for word in words:
+        if current and len(current) + 1 + len(word) > width:
+            out.append(current)
+            current = word
+        else:
+            current = f"{current} {word}".strip()
+    return [*out, current] if current else out
 
 
 def _episodes(text: str) -> list[int]:
@@ -408,6 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--progress-model", required=True)
     pl.add_argument("--annotations", required=True)
     pl.add_argument("--out", required=True, help="PNG to write")
+    pl.add_argument("--title", default=None, help="the figure's title (default: predicted progress, and the "
+                    "dataset's path from its corpus folder)")
     pl.add_argument("--rerun", default=None, help="also log the curves to Rerun: spawn | save:DIR")
     for sp in (a, t, lab, pl):
         sp.add_argument("--cache-dir", default=None, help="decoded-frame cache (default: memory)")
@@ -429,7 +548,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         return commands[args.command](args)
     except (ValueError, FileNotFoundError) as exc:
         fail(f"n0-alter {args.command}", str(exc))
+    except KeyboardInterrupt:
+        interrupted(f"n0-alter {args.command}", INTERRUPTED_KEEPS[args.command])
     return 2
+
+
+# What an interrupted command leaves: each writes its output once everything is computed.
+INTERRUPTED_KEEPS = {
+    "annotate": "no annotation file written",
+    "train-progress": "no progress model saved",
+    "label": "no labels written (they are written once every dataset is scored: the thresholds are "
+             "over the whole corpus); existing labels are unchanged",
+    "plot": "no figure written",
+}
 
 
 if __name__ == "__main__":

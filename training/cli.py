@@ -10,7 +10,15 @@ import argparse
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from client.cli import HelpFormatter, add_options, fail, option, options_from, require_server_extra
+from client.cli import (
+    HelpFormatter,
+    add_options,
+    fail,
+    interrupted,
+    option,
+    options_from,
+    require_server_extra,
+)
 from kinematics.relative import check_convention
 from model.config import PRESETS
 
@@ -45,6 +53,22 @@ def targets_for(target: str, datasets: int) -> list[str]:
         if t not in TARGETS:
             raise ValueError(f"target: expected one of {TARGETS} each, got {t!r}")
     return targets
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during `train`: the steps done and the checkpoint that keeps them (None: none yet)."""
+
+    def __init__(self, step: int, checkpoint: str | None) -> None:
+        super().__init__(step, checkpoint)
+        self.step, self.checkpoint = step, checkpoint
+
+    def __str__(self) -> str:
+        if self.checkpoint is None:
+            return f"after {self.step} steps, before any checkpoint; nothing saved"
+        return (f"after {self.step} steps; checkpoint {self.checkpoint} keeps them; the same command with "
+                "--resume continues from it")
+
+
 ADVANTAGE_DROPOUT = 0.3  # ALTER: the share of samples trained without their advantage tag
 
 
@@ -129,6 +153,10 @@ class TrainConfig:
                              "n0-serve for the positive tag at deployment")
     advantage_dropout: float = option(ADVANTAGE_DROPOUT, "with --advantage, the probability that a sample "
                                       "is trained without its tag (the plain prompt)", type=float)
+    resume: bool = option(False, "continue an interrupted run from its last checkpoint in "
+                          "OUT/checkpoints/step_N (Ctrl-C saves one there; so does --save-every): weights "
+                          "and optimizer state, up to the same --steps (or a new total); the data order "
+                          "after it is a fresh shuffle")
 
 
 STATS_OPTIONS = ("data", "out", "init", "convention", "robot", "holdout", "max_stats_frames", "target")
@@ -165,6 +193,10 @@ def _run(prog: str, action: str, args: argparse.Namespace) -> None:
             train.train(TrainConfig(**options_from(args, TrainConfig)))
     except (DatasetError, FileNotFoundError, ValueError) as exc:
         fail(prog, str(exc))
+    except TrainingInterrupted as exc:
+        interrupted(prog, str(exc))
+    except KeyboardInterrupt:
+        interrupted(prog, "nothing written" if action == "stats" else "before the first step; nothing saved")
 
 
 def main(argv: list[str] | None = None) -> None:

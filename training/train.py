@@ -22,6 +22,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -36,6 +37,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import model as n0
+from client.cli import interrupts_deferred
 from episodes.dataset import DatasetError, LeRobotDataset, open_dataset
 from kinematics.relative import DEFAULT_CONVENTION
 from model.checkpoint import SafetensorsFile, build_model
@@ -44,11 +46,13 @@ from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
-from training.cli import STAGES, TrainConfig, targets_for
+from training.cli import STAGES, TrainConfig, TrainingInterrupted, targets_for
 from training.data import TrainingData, compute_norm_stats, split_episodes
 from training.losses import LossSettings, TrainStep, future_target, latent_of, prefix_of, to_device
 
 LOG_FILE = "train_log.jsonl"
+STATE_FILE = "train_state.pt"  # beside an intermediate checkpoint: the step and the optimizer, for --resume
+CHECKPOINTS = "checkpoints"
 
 # Parameter-name prefixes that train in each stage; the DINOv2 backbone is never among them.
 STAGE1_TRAINABLE = ("tactile_predictor.", "tactile_encoder.tactile_proj.", "tactile_recon_head.")
@@ -360,41 +364,92 @@ def _joined(parts: list[TrainingData]) -> torch.utils.data.Dataset:
     return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
 
 
-def _loader(data: torch.utils.data.Dataset, cfg: TrainConfig, world: int, device: str
+def _loader(data: torch.utils.data.Dataset, cfg: TrainConfig, world: int, device: str, seed: int
             ) -> tuple[torch.utils.data.DataLoader, Any]:
     if len(data) < cfg.batch_size * world:
         raise ValueError(f"dataset has {len(data)} frames, fewer than one global batch "
                          f"({cfg.batch_size} x {world})")
     if world > 1:
-        sampler = torch.utils.data.distributed.DistributedSampler(data, shuffle=True, seed=cfg.seed)
+        sampler = torch.utils.data.distributed.DistributedSampler(data, shuffle=True, seed=seed)
     else:
-        sampler = torch.utils.data.RandomSampler(data, generator=torch.Generator().manual_seed(cfg.seed))
+        sampler = torch.utils.data.RandomSampler(data, generator=torch.Generator().manual_seed(seed))
     loader = torch.utils.data.DataLoader(data, batch_size=cfg.batch_size, sampler=sampler, drop_last=True,
                                          num_workers=cfg.workers, pin_memory=device.startswith("cuda"),
                                          persistent_workers=cfg.workers > 0)
     return loader, sampler
 
 
+def last_checkpoint(out: str | Path) -> tuple[Path, int] | None:
+    """The newest intermediate checkpoint under ``out`` that --resume can continue from (its state
+    file is written last, so a checkpoint cut off while saving is not one), with its step."""
+    found = []
+    for state in Path(out, CHECKPOINTS).glob(f"step_*/{STATE_FILE}"):
+        try:
+            found.append((int(state.parent.name.removeprefix("step_")), state.parent))
+        except ValueError:
+            continue
+    if not found:
+        return None
+    step, directory = max(found)
+    return directory, step
+
+
+def _resume_point(cfg: TrainConfig) -> tuple[Path, int] | None:
+    if not cfg.resume:
+        return None
+    out = Path(cfg.out)
+    if (out / "train_config.json").is_file():
+        raise ValueError(f"--resume: {out} holds a finished run (train_config.json); nothing to resume")
+    found = last_checkpoint(out)
+    if found is None:
+        raise ValueError(f"--resume: {out} has no checkpoint to continue from ({CHECKPOINTS}/step_N/"
+                         f"{STATE_FILE}); run without --resume")
+    if found[1] >= cfg.steps:
+        raise ValueError(f"--steps {cfg.steps}: {found[0]} is at step {found[1]} already; give a larger "
+                         "total to train on")
+    return found
+
+
 def train(cfg: TrainConfig) -> Path:
-    """Run one stage; returns the output checkpoint directory (also written every save_every steps
-    to <out>/checkpoints/step_NNNNNN)."""
+    """Run one stage; returns the output checkpoint directory (also written every save_every steps,
+    and at Ctrl-C, to <out>/checkpoints/step_NNNNNN with the optimizer state, which --resume
+    continues from). A run that fails or is interrupted before anything is saved leaves no --out
+    behind (if it created it)."""
+    out = Path(cfg.out)
+    created = not out.exists()
+    saved: list[Path] = []
+    try:
+        return _train(cfg, saved)
+    except BaseException:
+        if created and not saved and int(os.environ.get("RANK", "0")) == 0:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _train(cfg: TrainConfig, saved: list[Path]) -> Path:
     rank, local_rank, world = _distributed()
     main = rank == 0
     device = _device(cfg, local_rank)
-    torch.manual_seed(cfg.seed + rank)
-    np.random.seed(cfg.seed + rank)
+    resume = _resume_point(cfg)
+    start = 0 if resume is None else resume[1]
+    # A resumed run draws new noise and a new data order (the saved run's are not replayed).
+    torch.manual_seed(cfg.seed + rank + 7919 * start)
+    np.random.seed(cfg.seed + rank + 7919 * start)
     out = Path(cfg.out)
     if main:
         out.mkdir(parents=True, exist_ok=True)
 
-    model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
-                            tactile_backbone=cfg.tactile_backbone)
+    if resume is None:
+        model = build_for_stage(cfg.init, cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed,
+                                tactile_backbone=cfg.tactile_backbone)
+    else:
+        model = build_for_stage(resume[0], cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed)
     corpus = _open_corpus(cfg, model)
     targets = targets_for(cfg.target, len(corpus.datasets))
     parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=targets[i])
              for i in range(len(corpus.datasets))]
     data = _prepared(parts, main, cfg.cache_dir)
-    loader, sampler = _loader(data, cfg, world, device)
+    loader, sampler = _loader(data, cfg, world, device, seed=cfg.seed + start)
 
     step_module: nn.Module = TrainStep(model, cfg.stage, LossSettings(cfg.temperature, cfg.lambda_rec))
     if world > 1:
@@ -403,6 +458,9 @@ def train(cfg: TrainConfig) -> Path:
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
                                   eps=1e-8)
+    if resume is not None:
+        state = torch.load(resume[0] / STATE_FILE, map_location=device, weights_only=True)
+        optimizer.load_state_dict(state["optimizer"])
     bf16 = cfg.bf16 == "on" or (cfg.bf16 == "auto" and device.startswith("cuda"))
     if main:
         frames = sum(ep.length for part in parts for ep in part.episodes)
@@ -413,45 +471,77 @@ def train(cfg: TrainConfig) -> Path:
         episodes = sum(len(part.episodes) for part in parts)
         print(f"stage {cfg.stage}: {sum(p.numel() for p in params):,} trainable parameters, {frames} frames"
               f"{weighting} ({episodes} episodes of {len(parts)} dataset(s)), robot {corpus.robot!r}, "
-              f"convention {corpus.convention}, device {device}{' bf16' if bf16 else ''}, world {world}")
+              f"convention {corpus.convention}, device {device}{' bf16' if bf16 else ''}, world {world}"
+              + ("" if resume is None else f"; resuming {resume[0]} at step {start}"), flush=True)
 
     def save(directory: Path) -> None:
         save_checkpoint(model, directory, corpus.tokenizer, corpus.robot, corpus.stats)
 
+    def save_step(steps_done: int) -> Path:
+        """An intermediate checkpoint with what --resume needs, its state file last (a checkpoint
+        cut off while saving has none, and --resume passes it by)."""
+        directory = out / CHECKPOINTS / f"step_{steps_done:06d}"
+        with interrupts_deferred():
+            save(directory)
+            tmp = directory / f".{STATE_FILE}.tmp"
+            torch.save({"step": steps_done, "optimizer": optimizer.state_dict()}, tmp)
+            tmp.replace(directory / STATE_FILE)
+        saved.append(directory)
+        return directory
+
     log_file = (out / LOG_FILE).open("a") if main else None
     # Rank 0 only, and there on a terminal only (disable=None).
-    bar = tqdm(total=cfg.steps, disable=True if not main else None, desc=f"stage {cfg.stage}")
+    bar = tqdm(total=cfg.steps, initial=start, disable=True if not main else None, desc=f"stage {cfg.stage}")
     batches = _batches(loader, sampler)
     window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
-    for step in range(cfg.steps):
-        for group in optimizer.param_groups:
-            group["lr"] = lr_at(step, cfg)
-        batch = to_device(next(batches), device)
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
-            loss, loss_terms = step_module(batch)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
-        optimizer.step()
-        window_loss += float(loss.detach())
-        window_n += 1
-        bar.update(1)
-        bar.set_postfix(loss=f"{window_loss / window_n:.4f}")
-        last = step + 1 == cfg.steps
-        if main and ((step + 1) % cfg.log_every == 0 or last):
-            elapsed = time.perf_counter() - window_start
-            record = {"step": step + 1, "loss": window_loss / window_n, "lr": lr_at(step, cfg),
-                      "grad_norm": grad_norm, "steps_per_s": window_n / elapsed,
-                      "samples_per_s": window_n * cfg.batch_size * world / elapsed, **loss_terms}
-            log_file.write(json.dumps(record) + "\n")
-            log_file.flush()
-            window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
-        if main and cfg.save_every and (step + 1) % cfg.save_every == 0 and not last:
-            save(out / "checkpoints" / f"step_{step + 1:06d}")
+    done = start
+    try:
+        for step in range(start, cfg.steps):
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step, cfg)
+            batch = to_device(next(batches), device)
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16):
+                loss, loss_terms = step_module(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            optimizer.step()
+            done = step + 1
+            window_loss += float(loss.detach())
+            window_n += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{window_loss / window_n:.4f}")
+            last = step + 1 == cfg.steps
+            if main and ((step + 1) % cfg.log_every == 0 or last):
+                elapsed = time.perf_counter() - window_start
+                record = {"step": step + 1, "loss": window_loss / window_n, "lr": lr_at(step, cfg),
+                          "grad_norm": grad_norm, "steps_per_s": window_n / elapsed,
+                          "samples_per_s": window_n * cfg.batch_size * world / elapsed, **loss_terms}
+                log_file.write(json.dumps(record) + "\n")
+                log_file.flush()
+                window_start, window_loss, window_n = time.perf_counter(), 0.0, 0
+            if main and cfg.save_every and (step + 1) % cfg.save_every == 0 and not last:
+                save_step(step + 1)
+    except KeyboardInterrupt:
+        bar.close()
+        kept = None
+        if main:
+            log_file.close()
+            # The steps done since the last save are kept; with none, the last checkpoint holds them.
+            if done > start and not (saved and saved[-1].name == f"step_{done:06d}"):
+                kept = save_step(done)
+            elif saved:
+                kept = saved[-1]
+            elif resume is not None:
+                kept = resume[0]
+        raise TrainingInterrupted(done, None if kept is None else str(kept)) from None
     bar.close()
     if main:
-        save(out)
-        (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        with interrupts_deferred():
+            save(out)
+            (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        saved.append(out)
+        print(f"saved checkpoint {out} (step {done} of {cfg.steps}; log {out / LOG_FILE})", flush=True)
         if cfg.eval_retrieval:
             held_out = [corpus.part(i, future=True, held=True) for i in range(len(corpus.datasets))]
             result = stage1_retrieval(model, _joined(held_out), cfg.pool_size, device=device)  # rank 0 only
