@@ -73,6 +73,24 @@ def tactile_picture(diff: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+RERUN_KINDS = ("spawn", "save", "connect")
+
+
+def parse_rerun_spec(spec: str) -> tuple[str, str]:
+    """`--rerun SPEC` -> (kind, argument): spawn, save:DIR or connect:URL. Raises `ValueError`
+    naming the flag and what was expected; checked before anything slow starts (rerun itself is not
+    imported here)."""
+    kind, _, arg = spec.partition(":")
+    if kind not in RERUN_KINDS or (kind == "save" and not arg):
+        path_like = kind not in RERUN_KINDS and ("/" in spec or spec.startswith("."))
+        hint = f"; to save recordings under {spec}: save:{spec}" if path_like else ""
+        raise ValueError(f"--rerun: expected spawn, save:DIR or connect:URL, got {spec!r}{hint}")
+    if kind == "save" and Path(arg).exists() and not Path(arg).is_dir():
+        raise ValueError(f"--rerun {spec}: {arg} exists and is not a directory (expected a directory "
+                         "for the .rrd files)")
+    return kind, arg
+
+
 class Inspector:
     """Rerun sink: `spawn`, `save:DIR` (one DIR/<session>.rrd per session) or `connect:URL`.
 
@@ -83,9 +101,7 @@ class Inspector:
         import rerun  # imported here: the server runs without it when inspection is off
 
         self._rr = rerun
-        kind, _, arg = spec.partition(":")
-        if kind not in ("spawn", "save", "connect") or (kind == "save" and not arg):
-            raise ValueError(f"--rerun: expected spawn, save:DIR or connect:URL, got {spec!r}")
+        kind, arg = parse_rerun_spec(spec)
         self.kind, self.arg, self.app_id = kind, arg, app_id
         if kind == "save":
             Path(arg).mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ import numpy as np
 from client.executor import ChunkExecutor
 from client.n0_client import N0Client, PredictResult
 from client.platforms import PlatformConfig, get_platform
-from client.protocol import ModelSpec
+from client.protocol import CAMERAS, ModelSpec
 from client.safety import (
     SafetyViolation,
     check_actions_finite,
@@ -43,6 +43,7 @@ from kinematics import layout, relative
 from kinematics.ik import IKError
 
 ACTION_SPACES = ("ee_pose", "joint")  # what a chunk can hold that this client drives
+SECOND_ARM_CAMERA = CAMERAS[2]  # the right wrist: a model without it serves one arm
 
 logger = logging.getLogger(__name__)
 
@@ -199,15 +200,20 @@ class PlatformClient:
         if spec.action_dim != layout.CONTAINER_DIM:
             raise ValueError(f"server info action_dim: expected {layout.CONTAINER_DIM}, got "
                              f"{spec.action_dim}")
-        missing = [c for c in self.platform.cameras if c not in spec.cameras]
-        if missing:
-            raise ValueError(f"platform {self.platform.name!r} cameras {missing} are not served by the model "
-                             f"(it takes {list(spec.cameras)})")
-        if spec.tactile:
-            missing = [v for v in self.platform.tactile_views if v not in spec.tactile_views]
-            if missing:
-                raise ValueError(f"platform {self.platform.name!r} tactile views {missing} are not served "
-                                 f"by the model (it takes {list(spec.tactile_views)})")
+        cameras = [c for c in self.platform.cameras if c not in spec.cameras]
+        views = [v for v in self.platform.tactile_views if v not in spec.tactile_views] \
+            if spec.tactile else []
+        if cameras or views:
+            # One line naming both sides: what the platform sends, what the model takes.
+            takes = f"cameras {list(spec.cameras)}" + (
+                f" and tactile views {list(spec.tactile_views)}" if spec.tactile else " (no tactile)")
+            lacks = " and ".join(part for part in (f"cameras {cameras}" if cameras else "",
+                                                   f"tactile views {views}" if views else "") if part)
+            model = f"the served model {spec.model!r}" if spec.model else "the served model"
+            single = self.platform.num_arms == 2 and SECOND_ARM_CAMERA not in spec.cameras
+            hint = "; it is a single-arm model: choose a single-arm platform (e.g. ur5e)" if single else ""
+            raise ValueError(f"platform {self.platform.name!r} ({self.platform.num_arms} arm(s)) sends "
+                             f"{lacks} that {model} does not take (it takes {takes}){hint}")
 
     # -- episode ----------------------------------------------------------------------------
 

@@ -7,13 +7,14 @@ only and may be copied anywhere (the server's allow-list is a directory of such 
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import zmq
 import zmq.auth
+
+from client.cli import OneLineParser, fail
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ def apply_client_keys(socket: zmq.Socket, client: CurveKeys, server_public: byte
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="n0-keys",
         description="Generate a CURVE key pair for n0-serve (server) or a robot client. Copy NAME.key "
         "(public) to the other side: client public keys go into the server's --authorized-keys "
@@ -67,10 +68,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dir", default=".", help="directory to write NAME.key and NAME.key_secret into")
     parser.add_argument("--force", action="store_true", help="overwrite an existing key pair")
     args = parser.parse_args(argv)
-    target = Path(args.dir) / f"{args.name}.key_secret"
+    if not args.name or args.name in (".", "..") or "/" in args.name or os.sep in args.name:
+        parser.error(f"name: expected a file name without a directory, e.g. 'server', got {args.name!r} "
+                     "(the directory is --dir)")
+    directory = Path(args.dir)
+    if directory.exists() and not directory.is_dir():
+        parser.error(f"--dir {args.dir}: exists and is not a directory (expected the directory to write "
+                     f"{args.name}.key and {args.name}.key_secret into)")
+    target = directory / f"{args.name}.key_secret"
     if target.exists() and not args.force:
         parser.error(f"{target} exists; pass --force to overwrite it")
-    public, secret = generate_keypair(args.dir, args.name)
+    try:
+        public, secret = generate_keypair(args.dir, args.name)
+    except OSError as exc:  # e.g. a directory that cannot be created or written
+        fail(parser.prog, f"--dir {args.dir}: cannot write the key pair: {exc.strerror or exc}")
     print(f"public key (share): {public}")
     print(f"secret key (keep):  {secret}")
     return 0

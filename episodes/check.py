@@ -18,7 +18,6 @@ Exit status: 0 when no violation was found, 1 otherwise. ``--json`` prints a mac
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections.abc import Sequence
@@ -28,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from client.cli import HelpFormatter
+from client.cli import HelpFormatter, OneLineParser, interrupted
 from episodes.check_video import check_video_file
 from episodes.dataset import DatasetError, LeRobotDataset, find_nested_dataset_roots, load_jsonl
 from episodes.labels import LABELS_PARQUET, check_labels
@@ -480,7 +479,14 @@ def check_dataset(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        interrupted("n0-check", "the check did not finish; nothing was reported")
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    parser = OneLineParser(
         prog="n0-check", description="Check a LeRobot dataset against the N0-VTLA data-quality invariants.",
         epilog="exit status: 0 the dataset passes, 1 it has violations (listed; no dataset there is one)",
         formatter_class=HelpFormatter,

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from client.cli import HelpFormatter, fail
+from client.cli import HelpFormatter, OneLineParser, fail, interrupted, server_address
 from client.n0_client import N0Client, N0ClientError
 from kinematics.layout import CONTAINER_DIM, infer_num_arms, slot_gripper, slot_poses
 from kinematics.relative import parse_convention, to_absolute
@@ -216,22 +216,24 @@ def replay(dataset_root: str | Path, server: str, *, episodes: Sequence[int] | N
         inspector = Inspector(rerun, app_id="n0-replay")
     reports: list[EpisodeReport] = []
     started = time.perf_counter()
-    with N0Client(server, timeout_s=timeout_s, robot=robot, curve=curve) as client:
-        spec = client.describe()
-        horizon, convention, action_space = spec.action_horizon, spec.action_convention, spec.action_space
-        accepted = (list(spec.cameras), list(spec.tactile_views))
-        features = dataset.feature_map
-        not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
-        if not_sent:
-            log.info("not sent (the served model does not take them): %s", ", ".join(not_sent))
-        for index in bar(chosen, "episodes", progress, unit="ep"):
-            reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
-                                          robot=robot, prompt=prompt, probe=probe, seed=seed,
-                                          inspector=inspector, accepted=accepted,
-                                          action_space=action_space))
+    try:  # an error or Ctrl-C still closes the session (the client's exit) and the recordings
+        with N0Client(server, timeout_s=timeout_s, robot=robot, curve=curve) as client:
+            spec = client.describe()
+            horizon, convention, action_space = spec.action_horizon, spec.action_convention, spec.action_space
+            accepted = (list(spec.cameras), list(spec.tactile_views))
+            features = dataset.feature_map
+            not_sent = sorted({*features.cameras, *features.tactile} - {*accepted[0], *accepted[1]})
+            if not_sent:
+                log.info("not sent (the served model does not take them): %s", ", ".join(not_sent))
+            for index in bar(chosen, "episodes", progress, unit="ep"):
+                reports.append(replay_episode(client, dataset, index, horizon=horizon, convention=convention,
+                                              robot=robot, prompt=prompt, probe=probe, seed=seed,
+                                              inspector=inspector, accepted=accepted,
+                                              action_space=action_space))
+    finally:
+        if inspector is not None:
+            inspector.close()
     wall_s = time.perf_counter() - started
-    if inspector is not None:
-        inspector.close()
     frames = sum(r.frames for r in reports)
     merged = EpisodeReport(-1, "", frames, [c for r in reports for c in r.chunks])
     for r in reports:
@@ -256,18 +258,26 @@ def _episode_list(text: str) -> list[int]:
         try:
             out.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
         except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"--episodes: expected e.g. '0,2,5-7', got {text!r}") from exc
+            raise argparse.ArgumentTypeError(f"expected e.g. '0,2,5-7', got {text!r}") from exc
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # the session was closed on the way out (replay's `with`)
+        interrupted("n0-replay", "stopped; no report written")
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = OneLineParser(
         prog="n0-replay", description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter,
         epilog="exit status: 0 every episode replayed; 1 some request got a protocol error (listed); 2 the "
                "arguments, the dataset or the server are unusable (e.g. nothing answers at --server: "
                "reported within a few seconds), one line on stderr")
     parser.add_argument("dataset", help="LeRobot dataset root (v3.0 or v2.1)")
-    parser.add_argument("--server", default="tcp://127.0.0.1:5556", help="n0-serve address")
+    parser.add_argument("--server", type=server_address, default="tcp://127.0.0.1:5556",
+                        help="n0-serve address: tcp://HOST:PORT (HOST:PORT means the same)")
     parser.add_argument("--episodes", type=_episode_list, default=None, help="e.g. '0,2,5-7' (default: all)")
     parser.add_argument("--robot", default=None, help="robot / norm-stat schema name sent to the server")
     parser.add_argument("--prompt", default=None, help="override the episodes' task prompts")
@@ -287,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     if bool(args.curve_secret_key) != bool(args.server_key):
         parser.error("--curve-secret-key and --server-key go together")
     try:
+        if args.rerun:
+            from client.inspection import parse_rerun_spec
+
+            parse_rerun_spec(args.rerun)  # before the dataset is opened and the server asked
         curve = None
         if args.curve_secret_key:
             from client.security import load_keys

@@ -21,7 +21,12 @@ throwaway session. Where the platform's observation-age limit (0.5 s) is shorter
 allows (a CPU server, a loaded GPU), the limit is raised to fit it, and both are printed; a chunk
 computed from readings older than the limit is still refused, with the reason.
 
-Exit status: 0 done, 2 a safety stop (the reason is printed), 3 the server is unreachable or failed.
+Ctrl-C stops the arm first (the rest of the chunk is dropped: no command of it goes out, and the
+arm holds its last one), then closes the session and the connection, and ends in one line.
+
+Exit status: 0 done, 2 a safety stop (the reason is printed) or unusable arguments (one line, e.g.
+a dual-arm --platform against a single-arm model), 3 the server is unreachable or failed, 130
+interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import sys
 
 import numpy as np
 
+from client.cli import OneLineParser, fail, interrupted, server_address
 from client.n0_client import N0Client, N0ClientError
 from client.platforms import get_platform, platform_names
 from client.robot_client import PlatformClient
@@ -40,6 +46,7 @@ from client.runtime import Runtime, Subscriber, Tick
 from client.safety import SafetyViolation
 from client.sim import SimRobot
 
+PROG = "control_loop.py"
 UNTRAINED_PRESETS = ("tiny", "mid", "n0-vtla", "pi05")  # presets without a checkpoint: random weights
 UNTRAINED_ACTION_SCALE = 0.002
 UNTRAINED_GRIPPER_RANGE = (-6.0, 6.0)
@@ -70,9 +77,10 @@ class ChunkReport(Subscriber):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--server", default="tcp://127.0.0.1:5556", help="n0-serve endpoint")
+    parser = OneLineParser(prog=PROG, description=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--server", type=server_address, default="tcp://127.0.0.1:5556",
+                        help="n0-serve endpoint: tcp://HOST:PORT (HOST:PORT means the same)")
     parser.add_argument("--platform", default="ur5e", choices=platform_names())
     parser.add_argument("--chunks", type=int, default=3, help="chunks to execute, each to its last step")
     parser.add_argument("--prompt", default="pick up the red cube")
@@ -89,8 +97,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--realtime", action="store_true",
                         help="pace the loop at the platform's control rate")
     args = parser.parse_args(argv)
+    if args.chunks < 1:
+        parser.error(f"argument --chunks: expected at least 1, got {args.chunks}")
+    if not args.timeout > 0:
+        parser.error(f"argument --timeout: expected a positive number of seconds, got {args.timeout}")
+    if args.retries < 0:
+        parser.error(f"argument --retries: expected 0 or more, got {args.retries}")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args)
+    except StoppedByInterrupt as exc:  # the arm was stopped, then run's `with` closed the session
+        interrupted(PROG, f"{exc}; session and connection closed")
+    except KeyboardInterrupt:  # before the arm moved: nothing to stop
+        interrupted(PROG, "before the episode started; connection closed")
 
+
+class StoppedByInterrupt(Exception):
+    """Ctrl-C during the episode, after the arm was stopped; says how it was left."""
+
+
+def run(args: argparse.Namespace) -> int:
     with N0Client(args.server, timeout_s=args.timeout, retries=args.retries) as client:
         try:
             spec = client.describe()
@@ -121,7 +147,10 @@ def main(argv: list[str] | None = None) -> int:
 
         robot = SimRobot(platform)
         start = [p[:3, 3] for p in robot.ee_poses()]
-        policy = PlatformClient(platform, client, prompt=args.prompt)
+        try:
+            policy = PlatformClient(platform, client, prompt=args.prompt)
+        except ValueError as exc:  # the platform and the served model do not fit (arms, cameras, views)
+            fail(PROG, f"--platform {args.platform}: {exc}")
         latency = policy.measure_latency(robot.observe())
         if args.max_observation_age is None:
             limit = observation_age_limit(platform.max_observation_age_s, latency)
@@ -138,6 +167,13 @@ def main(argv: list[str] | None = None) -> int:
             # reset() opens the session (grippers open, no contact: the baseline is captured next),
             # then every tick is one command, a new chunk only after the last step of the previous one
             runtime.run_episode(until=lambda: policy.executor.chunks_completed >= args.chunks)
+        except KeyboardInterrupt:
+            # The robot first: drop the rest of the chunk so that none of its commands goes out (a real
+            # arm's driver then holds the last command); the `with` closes the session on the way out.
+            dropped = policy.stop()
+            raise StoppedByInterrupt(
+                f"arm stopped after {policy.executor.tick} ticks, holding its last command ({dropped} steps "
+                f"of chunk {max(policy.executor.chunk_index, 0)} dropped)") from None
         except SafetyViolation as exc:
             print(f"safety stop ({exc.kind}): {exc}", file=sys.stderr)
             if exc.kind == "stale_observation":

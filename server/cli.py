@@ -14,7 +14,15 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from client.cli import HelpFormatter, add_options, fail, options_from, require_server_extra
+from client.cli import (
+    HelpFormatter,
+    OneLineParser,
+    add_options,
+    fail,
+    interrupted,
+    options_from,
+    require_server_extra,
+)
 from server.config import ServerConfig
 
 log = logging.getLogger(__name__)
@@ -34,8 +42,7 @@ class _Formatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     """`n0-serve`'s options: what to serve and how to load it, then every ServerConfig field."""
-    p = argparse.ArgumentParser(prog="n0-serve", description=__doc__, epilog=EPILOG,
-                                formatter_class=_Formatter)
+    p = OneLineParser(prog="n0-serve", description=__doc__, epilog=EPILOG, formatter_class=_Formatter)
     add_model_options(p)
     add_options(p, ServerConfig)
     p.add_argument("--rerun", metavar="SPEC",
@@ -89,21 +96,86 @@ def default_source() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # while loading: the server's own handler answers Ctrl-C once it serves
+        interrupted("n0-serve", "stopped before serving")
+
+
+def check_source(prog: str, args: argparse.Namespace) -> str:
+    """What to serve, checked without torch: a checkpoint directory whose config this project reads
+    (no weights are read), a preset, or the bundled default. Returns the source for `Policy.load`."""
+    from model.config import PRESETS
+    from model.formats import read_checkpoint
+
+    if args.checkpoint is not None:
+        if not Path(args.checkpoint).is_dir():
+            fail(prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder with "
+                       f"config.json and model.safetensors; see docs/model.md)")
+        try:
+            read_checkpoint(args.checkpoint, action_convention=args.action_convention,
+                            action_space=args.action_space)
+        except (ValueError, OSError) as exc:  # CheckpointFormatError is a ValueError naming the file
+            fail(prog, f"cannot load {args.checkpoint}: {exc}")
+    elif args.preset is not None and args.preset not in PRESETS and not Path(args.preset).is_dir():
+        fail(prog, f"--preset {args.preset!r}: neither a preset ({sorted(PRESETS)}) nor a directory")
+    if args.tokenizer is not None and not Path(args.tokenizer).is_file():
+        fail(prog, f"--tokenizer {args.tokenizer}: no such file (expected a SentencePiece .model file)")
+    return args.checkpoint or args.preset or default_source()
+
+
+def check_bind(prog: str, bind: str) -> None:
+    """Bind `bind` once and let it go, so that a port in use is reported before the model loads
+    (tens of seconds for a large checkpoint). A throwaway context: its term() returns only once
+    the listener is really closed, so the server's own bind finds the port free."""
+    if not bind.startswith("tcp://") or bind.rpartition(":")[2] in ("0", "*"):
+        return  # a free port is picked: nothing to be in use
+    with zmq.Context() as ctx:
+        sock = ctx.socket(zmq.ROUTER)
+        try:
+            sock.bind(bind)
+        except zmq.ZMQError as exc:
+            fail(prog, f"--bind {bind}: cannot bind: {exc}")
+        finally:
+            sock.close(linger=0)
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if bool(args.curve_secret_key) != bool(args.authorized_keys):
         parser.error("--curve-secret-key and --authorized-keys go together")
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
                         stream=sys.stderr)
+    # Everything a user can get wrong is checked before torch is imported and the model is loaded.
+    if args.rerun:
+        from client.inspection import parse_rerun_spec
+
+        try:
+            kind, where = parse_rerun_spec(args.rerun)
+            if kind == "save":
+                Path(where).mkdir(parents=True, exist_ok=True)
+        except ValueError as exc:
+            fail(parser.prog, str(exc))
+        except OSError as exc:
+            fail(parser.prog, f"--rerun {args.rerun}: cannot create {where}: {exc.strerror}")
+    if args.curve_secret_key:
+        from client.security import load_keys
+
+        try:
+            load_keys(args.curve_secret_key, need_secret=True)
+        except (ValueError, OSError) as exc:
+            fail(parser.prog, f"--curve-secret-key: {exc}")
+        if not Path(args.authorized_keys).is_dir():
+            fail(parser.prog, f"--authorized-keys {args.authorized_keys}: no such directory (expected a "
+                              f"directory of client public keys, *.key, made by n0-keys)")
+    source = check_source(parser.prog, args)
     require_server_extra(parser.prog)
-    # Imported after parsing so that --help answers without loading torch.
+    check_bind(parser.prog, args.bind)
+    # Imported after the checks so that --help and every mistake above answer without loading torch.
     from server.policy import Policy
     from server.transport import Server
 
-    if args.checkpoint is not None and not Path(args.checkpoint).is_dir():
-        fail(parser.prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder "
-                          f"with config.json and model.safetensors; see docs/model.md)")
-    source = args.checkpoint or args.preset or default_source()
     log.info("loading %s (device %s, dtype %s)", source, args.device, args.dtype)
     try:
         policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed,

@@ -11,8 +11,9 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from client.cli import option
+from client.cli import bind_address, option
 from client.protocol import PROBE_MODES
+from model.config import COMPILE_MODES
 
 MIB = 1 << 20
 
@@ -44,7 +45,8 @@ class ServerConfig:
 
     # ---- the wire (server.wire, server.readers): what a peer may make the server hold
     bind: str = option("tcp://127.0.0.1:5556",
-                       "ZeroMQ endpoint of the ROUTER socket; port 0 picks a free one")
+                       "ZeroMQ endpoint of the ROUTER socket (HOST:PORT means tcp://HOST:PORT); port 0 "
+                       "picks a free one", type=bind_address)
     max_message_mb: float = option(64.0, "largest request accepted, in MiB; larger ones get 'too_large' "
                                    "(up to twice this; beyond that ZeroMQ drops them and disconnects the "
                                    "peer)", type=positive_float)
