@@ -110,6 +110,24 @@ def test_a_server_address_that_is_no_endpoint_is_one_line(tmp_path, command, pro
     one_line(proc.returncode, proc.stderr, 2, f"{prog}: error:", *needles)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("args, needles", [
+    (["--chunks", "0"], ("argument --chunks", "at least 1")),
+    (["--timeout", "-1"], ("argument --timeout", "positive")),
+    (["--platform", "ur6"], ("argument --platform", "invalid choice", "'ur6'")),
+])
+def test_example_refuses_unusable_numbers_in_one_line(args, needles):
+    proc = run([sys.executable, EXAMPLE, *args])
+    one_line(proc.returncode, proc.stderr, 2, "control_loop.py: error:", *needles)
+
+
+@pytest.mark.slow
+def test_replay_refuses_a_rerun_spec_that_is_a_path_in_one_line(tmp_path):
+    proc = run([sys.executable, "-c", entry("episodes.replay"), str(tmp_path), "--rerun",
+                str(tmp_path / "x")])
+    one_line(proc.returncode, proc.stderr, 2, "n0-replay: error:", "--rerun", f"save:{tmp_path / 'x'}")
+
+
 # ------------------------------------------------------------------ n0-serve: checked before torch
 @pytest.mark.slow
 def test_serve_refuses_a_rerun_spec_that_is_a_path_before_loading(tmp_path):
