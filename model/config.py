@@ -27,6 +27,8 @@ TACTILE_VIEWS = ("left_wrist_left", "left_wrist_right", "right_wrist_left", "rig
 # "unspecified": a checkpoint that does not say (openpi, LeRobot): it serves, but a robot client
 # refuses to drive it until the server is told (`n0-serve --action-space`).
 ACTION_SPACES = ("ee_pose", "joint", "unspecified")
+# How predicts run (`n0-serve --compile`, model.compiled): eager, or torch.compile in one of two modes.
+COMPILE_MODES = ("off", "default", "max-autotune")
 
 
 @dataclass

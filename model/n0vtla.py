@@ -137,6 +137,26 @@ class N0VTLA(nn.Module):
         pads.append(lang_masks)
         return torch.cat(embeds, dim=1), torch.cat(pads, dim=1)
 
+    def embed_prefix_static(self, images: list[Tensor], image_masks: list[Tensor], lang_tokens: Tensor,
+                            lang_masks: Tensor) -> tuple[Tensor, Tensor]:
+        """`embed_prefix` with no data-dependent branch, for the compiled path (model.compiled).
+
+        Every row of every camera goes through one SigLIP call (cameras stacked along the batch)
+        and an absent camera's tokens are zeroed afterwards, so the shapes depend only on B.
+        """
+        dtype = self.compute_dtype
+        batch = lang_tokens.shape[0]
+        tokens = self.projector(self.vision(torch.cat(images, dim=0))).to(dtype)  # (n_cams * B, 256, D)
+        zero = torch.zeros((), dtype=dtype, device=tokens.device)
+        embeds, pads = [], []
+        for cam, mask in enumerate(image_masks):
+            cam_tokens = tokens[cam * batch:(cam + 1) * batch]
+            embeds.append(torch.where(mask[:, None, None], cam_tokens, zero))
+            pads.append(mask[:, None].expand(batch, cam_tokens.shape[1]))
+        embeds.append(self.llm.embed(lang_tokens).to(dtype))
+        pads.append(lang_masks)
+        return torch.cat(embeds, dim=1), torch.cat(pads, dim=1)
+
     @torch.inference_mode()
     def encode_prefix(self, images: list[Tensor], image_masks: list[Tensor], lang_tokens: Tensor,
                       lang_masks: Tensor) -> Prefix:
@@ -210,6 +230,23 @@ class N0VTLA(nn.Module):
             tokens[zero] = encoder.zero_tokens().to(dtype)
         g_mask = present[:, :, None].expand(batch, views, per_view).reshape(batch, views * per_view)
         return tokens.reshape(batch, views * per_view, width), g_mask
+
+    def encode_tactile_static(self, tactile: Tensor, present: Tensor, zero: Tensor) -> tuple[Tensor, Tensor]:
+        """`encode_tactile` with no data-dependent branch (the compiled path): tactile (B, V, 3, S, S),
+        present and zero (B, V) bool, all given. Every view is encoded; a zero-flagged or absent
+        view's image is replaced by zeros first (a zero difference encodes to `zero_tokens`), and
+        an absent view's tokens are zeroed and masked, as in `encode_tactile`."""
+        batch, views = present.shape
+        encoder = self.tactile_encoder
+        dtype = encoder.tactile_proj.weight.dtype
+        encode = (present & ~zero).reshape(-1)[:, None, None, None]
+        images = torch.where(encode, tactile.flatten(0, 1).to(dtype), torch.zeros((), dtype=dtype,
+                                                                                  device=tactile.device))
+        tokens = encoder(images).to(dtype).view(batch, views, encoder.tokens_per_view, -1)
+        tokens = torch.where(present[:, :, None, None], tokens, torch.zeros((), dtype=dtype,
+                                                                            device=tokens.device))
+        g_mask = present[:, :, None].expand(batch, views, encoder.tokens_per_view).reshape(batch, -1)
+        return tokens.reshape(batch, g_mask.shape[1], -1), g_mask
 
     @torch.inference_mode()
     def predict_latent(self, prefix: Prefix, tactile: Tensor | None = None,

@@ -4,11 +4,16 @@
 and state; the service core (`server.service`) puts them together with the session's tactile
 differences into `ModelInputs`. `Policy.infer()` (inference worker) stacks observations into one
 batch, calls `sample_actions` once and unnormalizes each row's chunk. No session logic lives here.
+
+`Policy.compile()` (`--compile`) swaps the eager sampler for `model.compiled.CompiledSampler`:
+batches are padded up to a bucket of rows (1, 2, 4, ... up to `--max-batch`), each bucket compiled
+and warmed up before the server takes requests.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +25,8 @@ import model
 from client.protocol import ModelSpec, PredictRequest, bad_request
 from kinematics.relative import check_convention
 from model.checkpoint import resolve_dtype
+from model.compiled import CompiledSampler, buckets_for
+from model.config import COMPILE_MODES
 from model.preprocess import Preprocessor
 from server.sessions import TactileDifferences
 
@@ -110,6 +117,8 @@ class Policy:
         )
         self._camera_size = self.config.vision.image_size
         self._tactile_size = self.config.tactile.encoder.image_size
+        self.compile_mode = "off"
+        self.sampler: CompiledSampler | None = None  # None: the eager `sample_actions`
 
     @classmethod
     def load(cls, source: str, device: str = "auto", dtype: str = "auto", seed: int = 0, *,
@@ -136,9 +145,29 @@ class Policy:
         name = Path(source).name if module.checkpoint_dir is not None else source
         return cls(module, pre, name, device, torch_dtype)
 
+    def compile(self, mode: str, max_batch: int) -> dict[int, float]:
+        """Serve through the compiled sampler (`mode`: COMPILE_MODES; "off" keeps the eager one):
+        one bucket per power of two up to `max_batch` rows, each compiled and run once now, the time
+        logged. -> seconds per bucket. A batch wider than `max_batch` (one probe at --max-batch 1)
+        still runs, eagerly."""
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"compile: expected one of {list(COMPILE_MODES)}, got {mode!r}")
+        if mode == "off":
+            self.compile_mode, self.sampler = "off", None
+            return {}
+        sampler = CompiledSampler(self.module, mode, buckets_for(max_batch))
+        started = time.perf_counter()
+        log.info("compiling %s (torch.compile mode %s) for batch buckets %s", self.name, sampler.torch_mode,
+                 list(sampler.buckets))
+        seconds = sampler.warm_up(log.info)
+        log.info("compiled and warmed up in %.1f s", time.perf_counter() - started)
+        self.compile_mode, self.sampler = mode, sampler
+        return seconds
+
     def describe(self) -> dict[str, Any]:
-        """The model half of the `info` reply."""
-        return self.spec.to_info()
+        """The model half of the `info` reply (`compiled`: whether predicts run compiled graphs)."""
+        compiled = {"mode": "off"} if self.sampler is None else self.sampler.describe()
+        return {**self.spec.to_info(), "compiled": self.sampler is not None, "compile": compiled}
 
     # ---- request readers ---------------------------------------------------------------------
     def frames(self, request: PredictRequest) -> Frames:
@@ -218,7 +247,8 @@ class Policy:
                       "tactile_masks": torch.from_numpy(masks).to(device),
                       "tactile_zero": torch.from_numpy(zero).to(device)}
         any_probe = any(obs.probe for obs in batch)
-        result = self.module.sample_actions(
+        sample = self.module.sample_actions if self.sampler is None else self.sampler.sample_actions
+        result = sample(
             [torch.from_numpy(images[c]).to(device) for c in range(len(cams))],
             [torch.from_numpy(image_masks[c]).to(device) for c in range(len(cams))],
             # Tokens go in on the CPU: the model range-checks them there (no device sync) and moves them.
