@@ -84,6 +84,12 @@ class ServerConfig:
                                nargs="?", const="zero_contact", choices=PROBE_MODES)
     log_interval_s: float = option(60.0, "period of the summary log line (requests/s, latency, "
                                    "sessions, batch sizes)", type=positive_float)
+    compile: str = option("off", "run predicts through torch.compile'd graphs with static shapes: each "
+                          "batch is padded up to a bucket (1, 2, 4, ... up to --max-batch rows), every "
+                          "bucket compiled and warmed up at start (minutes). default: inductor kernels, "
+                          "replayed as CUDA graphs on a GPU; max-autotune: also autotunes the matrix "
+                          "products (a longer start). off: eager PyTorch (docs/model.md says when "
+                          "compiling pays)", choices=COMPILE_MODES)
     # ---- batching (server.batching)
     max_batch: int = option(8, "most rows in one forward pass (predicts of different sessions; a "
                             "probe takes two)", type=positive_int)
@@ -91,6 +97,11 @@ class ServerConfig:
                                   "its batch", type=non_negative_float)
     max_queue: int = option(256, "most predicts queued for inference; beyond it 'overloaded'",
                             type=positive_int)
+
+    def __post_init__(self) -> None:
+        # argparse checks the flag; this checks a config built in code (a fleet replica's)
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"compile: expected one of {list(COMPILE_MODES)}, got {self.compile!r}")
 
     @property
     def max_message_bytes(self) -> int:
@@ -104,7 +115,7 @@ class ServerConfig:
 WIRE_FIELDS = ("bind", "max_message_mb", "max_pending_per_connection", "max_queue_mb", "readers",
                "max_connections", "idle_timeout_s", "heartbeat_s")
 SERVICE_FIELDS = ("session_ttl_s", "max_sessions", "max_sessions_per_connection", "seed", "probe",
-                  "log_interval_s")
+                  "log_interval_s", "compile")
 BATCH_FIELDS = ("max_batch", "batch_wait_ms", "max_queue")
 
 
