@@ -187,6 +187,13 @@ def _main(argv: Sequence[str] | None) -> int:
         log.info("detected %s", policy.module.checkpoint_info.describe())
     log.info("serving %s on %s in %s", policy.name, policy.device, str(policy.dtype).removeprefix("torch."))
     config = ServerConfig(**options_from(args, ServerConfig))
+    if config.compile != "off":  # every bucket compiled and warmed up before the socket is bound
+        try:
+            policy.compile(config.compile, config.max_batch)
+        except Exception as exc:  # inductor/compiler errors are long; the log has the traceback
+            log.exception("compiling failed")
+            fail(parser.prog, f"--compile {config.compile}: compiling failed: {type(exc).__name__}: "
+                              f"{str(exc).splitlines()[0] if str(exc) else ''}")
     inspector = None
     on_result = None
     if args.rerun:
