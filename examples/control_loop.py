@@ -108,8 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except StoppedByInterrupt as exc:  # the arm was stopped, then run's `with` closed the session
         interrupted(PROG, f"{exc}; session and connection closed")
-    except KeyboardInterrupt:  # before the arm moved: nothing to stop
-        interrupted(PROG, "before the episode started; connection closed")
+    except KeyboardInterrupt as exc:
+        if isinstance(exc.__context__, StoppedByInterrupt):  # a second Ctrl-C while the session closed
+            interrupted(PROG, f"{exc.__context__}; closing the session was cut short")
+        interrupted(PROG, "before the episode started; connection closed")  # the arm never moved
 
 
 class StoppedByInterrupt(Exception):
