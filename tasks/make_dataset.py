@@ -308,7 +308,8 @@ def record_recovery_episode(recorder, seed: int, config: GraspConfig | None = No
             [labels]).run_episode()
     outcome = env.outcome()
     outcome.update(driver="expert", category="recovery", error=error, error_state=why, error_tick=start_tick,
-                   ticks=env.tick - start_tick)
+                   ticks=env.tick - start_tick,
+                   crush_tick=None if env.crush_tick is None else max(0, env.crush_tick - start_tick))
     return _publish(recorder, outcome)
 
 

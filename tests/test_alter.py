@@ -36,12 +36,15 @@ GRASP_TEMPLATE = "tasks/grasp/stages.json"
 
 def test_the_grasp_template_loads_and_bad_templates_say_why():
     template = TaskTemplate.load(GRASP_TEMPLATE)
-    assert template.names == ["baseline", "approach", "descend", "close", "squeeze", "lift"]
-    assert template.stages[-1].ends_at is None
+    assert template.names == ["baseline", "approach", "descend", "close", "squeeze", "lift", "hold"]
+    assert template.stages[-1].ends_at is None and template.stages[-1].complete_after_s == 1.0
     for bad, says in [({"stages": []}, "at least one stage"),
                       ({"stages": [{"name": "a", "ends_at": "wave"}, {"name": "b"}]}, "ends_at 'wave'"),
                       ({"stages": [{"name": "a", "ends_at": "motion_onset"}, {"name": "a"}]}, "repeat"),
-                      ({"stages": [{"name": "a", "ends_at": "motion_onset"}]}, "runs to the end")]:
+                      ({"stages": [{"name": "a", "ends_at": "motion_onset"}]}, "runs to the end"),
+                      ({"stages": [{"name": "a", "ends_at": "motion_onset", "complete_after_s": 1},
+                                   {"name": "b"}]}, "on the last stage only"),
+                      ({"stages": [{"name": "a", "complete_after_s": -1}]}, "positive number")]:
         with pytest.raises(ValueError, match=says):
             TaskTemplate.from_dict(bad)
 
@@ -63,7 +66,7 @@ def test_progress_is_calibrated_by_mean_stage_durations():
 
 def _signals(length=120, fps=30.0) -> EpisodeSignals:
     """Still 0-19, move sideways 20-39, still 40-49, descend 50-69, close 70-79 (contact at 75),
-    squeeze to 90, lift 90-110."""
+    squeeze to 90, lift 90-110, hold still from 110."""
     pos = np.zeros((length, 3))
     pos[:, 2] = 0.2
     for t in range(length):
@@ -84,14 +87,27 @@ def _signals(length=120, fps=30.0) -> EpisodeSignals:
 def test_annotation_maps_signal_transitions_to_the_template_in_order():
     template = TaskTemplate.load(GRASP_TEMPLATE)
     intervals = annotate(_signals(), template)
-    assert [iv.stage for iv in intervals] == list(range(6))
+    assert [iv.stage for iv in intervals] == list(range(7))
     bounds = [(iv.start, iv.end) for iv in intervals]
-    assert bounds[0][0] == 0 and bounds[-1][1] == 120
+    assert bounds[0][0] == 0 and bounds[-1][1] == 120  # the hold would complete at ~140: past the end
     assert all(a[1] == b[0] for a, b in itertools.pairwise(bounds))  # contiguous
     starts = [iv.start for iv in intervals]
-    # motion onset ~20, stop ~40, closing at 70, contact at 75, lift ~90 (smoothing: +-2 frames)
-    for got, want in zip(starts[1:], [20, 40, 70, 75, 90], strict=True):
+    # motion onset ~20, stop ~40, closing at 70, contact at 75, lift ~90, stop ~110 (smoothing: +-2)
+    for got, want in zip(starts[1:], [20, 40, 70, 75, 90, 110], strict=True):
         assert abs(got - want) <= 2, (starts, want)
+
+
+def test_progress_ends_at_the_tasks_completion():
+    """The hold completes a second after it starts: the intervals end there and every later frame
+    has φ = 1 (a still hold is not a clock)."""
+    template = TaskTemplate.load(GRASP_TEMPLATE)
+    intervals = annotate(_signals(length=200), template)
+    hold = intervals[-1]
+    assert hold.end - hold.start == 30 and hold.end < 200
+    w = stage_weights([intervals], 7)
+    phi = progress(intervals, w, 200)
+    assert phi[hold.end - 1] < 1.0 and np.all(phi[hold.end:] == pytest.approx(1.0))
+    assert np.all(np.diff(phi[:hold.end]) > 0)
 
 
 def test_annotation_refuses_a_demonstration_without_the_transitions():
@@ -99,6 +115,13 @@ def test_annotation_refuses_a_demonstration_without_the_transitions():
     signals.contact[:] = False  # never touched: no contact onset, no lift onset
     with pytest.raises(ValueError, match=r"stage 3 \(close\): no contact_onset"):
         annotate(signals, TaskTemplate.load(GRASP_TEMPLATE))
+
+
+def test_a_crush_ranks_the_frame_before_it_above_the_frames_after_it():
+    signals = _signals()
+    signals.crushes = (85,)
+    crush = [p for p in event_pairs(signals) if p.kind == "crush"]
+    assert [(p.a, p.b, p.y) for p in crush] == [(82, 88, 1), (82, 119, 1)]
 
 
 def test_event_pairs_rank_before_a_drop_and_the_end_of_a_correction_higher():

@@ -141,7 +141,9 @@ def test_stiffness_changes_touch_but_not_vision():
                 continue
             compared += 1
             np.testing.assert_array_equal(obs_soft["state"], obs_hard["state"])
-            for camera in CAMERAS:
+            # A crushed ball is drawn dented (test_a_crushed_ball_looks_crushed...): the cameras differ
+            # from the crush on, by the dent alone.
+            for camera in CAMERAS if not hard.crushed else ():
                 np.testing.assert_array_equal(obs_soft["images"][camera], obs_hard["images"][camera],
                                               err_msg=f"{camera} at tick {soft.tick}")
             if soft.holding:
@@ -155,6 +157,32 @@ def test_stiffness_changes_touch_but_not_vision():
     # Then the geometry parts: the soft ball slips out at lift, the hard one is crushed.
     assert soft.ever_slipped and not soft.success
     assert hard.crushed and not hard.success
+
+
+def test_a_crushed_ball_looks_crushed_and_its_tick_is_recorded():
+    """The cameras show a crush (the ball dented from then on, whatever the gripper does next), so a
+    touch-less progress model can see it; the tick the pads' force passed the crush force is in the
+    outcome."""
+    params = SceneParams.sample(21, CONFIG)
+    hard = GraspTask(21, params=replace(params, stiffness=4000.0))
+    twin = GraspTask(21, params=replace(params, stiffness=4000.0))
+    controller = ScriptedExpert(21, use_touch=False, action_noise=False)
+    controller.vision_compression_m = 0.006
+    while not hard.crushed:
+        for action in controller.plan(hard):
+            hard.step(action)
+            if hard.crushed:
+                break
+    tick = hard.outcome()["crush_tick"]
+    assert tick == hard.tick - 1 and hard.force > CONFIG.crush_force
+    # The same geometry drawn intact and crushed: the ball's pixels differ, the rest is the same.
+    intact = twin._renderer.base_image(replace(hard._scene(), crushed=False))
+    crushed = twin._renderer.base_image(hard._scene())
+    changed = np.abs(intact.astype(int) - crushed.astype(int)).max(axis=-1) > 30
+    assert 50 < changed.sum() < 0.1 * changed.size
+    wrist = [twin._renderer.wrist_image(replace(hard._scene(), crushed=c)) for c in (False, True)]
+    assert (np.abs(wrist[0].astype(int) - wrist[1].astype(int)).max(axis=-1) > 30).sum() > 200
+    assert GraspTask(21, params=params).outcome()["crush_tick"] is None
 
 
 def test_expert_succeeds_and_vision_only_fails_a_clear_fraction(monkeypatch):

@@ -43,6 +43,9 @@ class Stage:
     name: str
     description: str
     ends_at: str | None  # the signal kind that ends it (None: the last stage, to the episode's end)
+    # The last stage only: the task is complete this long after the stage starts; progress ends there
+    # (φ = 1 on every later frame), so a still hold does not stretch the progress range into a clock.
+    complete_after_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,13 @@ class TaskTemplate:
             if not last and ends_at not in SIGNAL_KINDS:
                 raise ValueError(f"{where}: stages[{i}] ({s['name']}): ends_at {ends_at!r}, expected one of "
                                  f"{list(SIGNAL_KINDS)}")
-            stages.append(Stage(s["name"], str(s.get("description", "")), ends_at))
+            complete = s.get("complete_after_s")
+            if complete is not None and (not last or isinstance(complete, bool)
+                                         or not isinstance(complete, (int, float)) or complete <= 0):
+                raise ValueError(f"{where}: stages[{i}] ({s['name']}): complete_after_s {complete!r}, "
+                                 "expected a positive number of seconds, on the last stage only")
+            stages.append(Stage(s["name"], str(s.get("description", "")), ends_at,
+                                None if complete is None else float(complete)))
         names = [s.name for s in stages]
         if len(set(names)) != len(names):
             raise ValueError(f"{where}: stage names repeat: {names}")
@@ -99,6 +108,9 @@ class EpisodeSignals:
     contact: np.ndarray  # (T,) bool: the tactile image differs from the episode's first frame
     intervention: np.ndarray  # (T,) bool: a corrector's command
     fps: float
+    # Frames where the pads' force reading (touch) passed the object's crush force: events only,
+    # never an input of the progress model.
+    crushes: tuple[int, ...] = ()
 
     @property
     def length(self) -> int:
@@ -130,7 +142,22 @@ class EpisodeSignals:
         intervention = np.zeros(episode.length, bool)
         if "intervention" in episode.columns:
             intervention = np.asarray(episode.column("intervention"), bool).reshape(episode.length)
-        return cls(state[:, 0:3], action[:, 9], contact, intervention, float(episode.dataset.fps))
+        return cls(state[:, 0:3], action[:, 9], contact, intervention, float(episode.dataset.fps),
+                   crush_frames(episode))
+
+
+def crush_frames(episode: Any) -> tuple[int, ...]:
+    """The frame of the episode's crush, from its notes (``crush_tick``: where the pads' force
+    reading first passed the crush force, recorded by the task), if it has one in range."""
+    meta = episode.dataset.episode_meta(episode.index)
+    try:
+        notes = json.loads(meta.get("notes") or "{}")
+    except json.JSONDecodeError:
+        return ()
+    tick = notes.get("crush_tick") if isinstance(notes, dict) else None
+    if isinstance(tick, int) and not isinstance(tick, bool) and 0 <= tick < episode.length:
+        return (tick,)
+    return ()
 
 
 def _smoothed_velocity(position: np.ndarray, fps: float, window: int = 3) -> np.ndarray:
@@ -193,13 +220,16 @@ class AnnotationError(ValueError):
 
 
 def annotate(signals: EpisodeSignals, template: TaskTemplate, **candidates: Any) -> list[StageInterval]:
-    """The episode as the template's stages, in order, covering every frame."""
+    """The episode as the template's stages, in order, covering every frame up to the task's
+    completion (the last stage's ``complete_after_s``; without it, to the episode's end)."""
     found = transition_candidates(signals, **candidates)
     intervals: list[StageInterval] = []
     start = 0
     for k, stage in enumerate(template.stages):
         if stage.ends_at is None:
             end = signals.length
+            if stage.complete_after_s is not None:
+                end = min(end, start + max(1, round(stage.complete_after_s * signals.fps)))
         else:
             later = [t for t in found[stage.ends_at] if t > start]
             if not later:
@@ -233,6 +263,8 @@ def progress(intervals: Sequence[StageInterval], weights: np.ndarray, length: in
         span = max(1, iv.end - iv.start)
         t = np.arange(iv.start, iv.end)
         phi[iv.start:iv.end] = cumulative[iv.stage] + weights[iv.stage] * (t - iv.start) / span
+    if intervals:
+        phi[intervals[-1].end:] = cumulative[intervals[-1].stage + 1]  # complete: the task is done
     return phi
 
 
@@ -251,7 +283,7 @@ class EventPair:
     a: int  # frame of x_a
     b: int  # frame of x_b
     y: int  # +1: x_a has the higher progress
-    kind: str  # "drop" | "correction"
+    kind: str  # "drop" | "correction" | "crush"
 
 
 def drops(signals: EpisodeSignals, release_window: int = 5, closed: float = 0.1) -> list[int]:
@@ -282,6 +314,11 @@ def event_pairs(signals: EpisodeSignals, offset: int = 3) -> list[EventPair]:
     over near its start (`offset` frames in from each side)."""
     last = signals.length - 1
     pairs = [EventPair(max(0, t - offset), min(last, t + offset), +1, "drop") for t in drops(signals)]
+    # A crush does not recover: just before it ranks above just after it and above the episode's end.
+    for t in signals.crushes:
+        if t - offset >= 0:
+            pairs += [EventPair(t - offset, min(last, t + offset), +1, "crush"),
+                      EventPair(t - offset, last, +1, "crush")]
     for start, end in corrections(signals):
         if end - start >= 2:
             a = max(start + 1, end - 1 - offset)

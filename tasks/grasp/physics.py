@@ -65,6 +65,7 @@ class GraspTask:
         self.slipping = False
         self.ever_slipped = False
         self.crushed = False
+        self.crush_tick: int | None = None  # the tick the pads' force first passed the crush force
         self.peak_force = 0.0
         self.max_lift = 0.0
         return self.observation()
@@ -99,6 +100,7 @@ class GraspTask:
             "slipping": self.slipping,
             "ever_slipped": self.ever_slipped,
             "crushed": self.crushed,
+            "crush_tick": self.crush_tick,
             "peak_force_n": round(self.peak_force, 3),
             "width_m": round(self.params.width, 4),
             "stiffness_n_per_m": round(self.params.stiffness, 1),
@@ -198,6 +200,8 @@ class GraspTask:
         self.force = k_eff * compression
         self.peak_force = max(self.peak_force, self.force)
         if self.force > cfg.crush_force:
+            if not self.crushed:
+                self.crush_tick = self.tick  # the frame observed before this step: the last intact one
             self.crushed = True
         # Held: the ball follows the fingers horizontally; vertically it sticks or slides.
         self.ball_bottom[0] += self.ee[0] - previous_ee[0]
@@ -256,7 +260,7 @@ class GraspTask:
 
     def _scene(self) -> FrameGeometry:
         squeeze = min(1.0, self.gap / (2 * self.radius)) if self.holding else 1.0
-        return FrameGeometry(self.ee.copy(), self.gap, self.ball_centre, self.radius, squeeze)
+        return FrameGeometry(self.ee.copy(), self.gap, self.ball_centre, self.radius, squeeze, self.crushed)
 
     def observation(self) -> dict[str, Any]:
         obs: dict[str, Any] = {"images": {}, "tactile": {}, "state": self.state}

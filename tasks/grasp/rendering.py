@@ -16,6 +16,12 @@ _SUBPIXEL_BITS = 4
 _SUBPIXEL = float(1 << _SUBPIXEL_BITS)
 BALL_COLOUR = np.array([205.0, 92.0, 58.0])  # the same for every ball, whatever its stiffness
 BALL_HIGHLIGHT = (238, 160, 128)
+# A crushed ball stays dented (plastic): flattened across the closing axis, bulging along the other,
+# darker where the skin folded, with a crease: what a camera sees of a crushed object.
+CRUSHED_COLOUR = (150, 62, 40)
+CRUSHED_CREASE = (90, 34, 22)
+CRUSHED_FLATTEN = 0.72  # visible width / diameter across the closing axis at most
+CRUSHED_BULGE = 1.12  # visible height / diameter
 FINGER_COLOUR = (62, 64, 70)
 PALM_COLOUR = (88, 90, 98)
 ARM_COLOUR = (150, 152, 160)
@@ -89,6 +95,7 @@ class FrameGeometry:
     ball_centre: np.ndarray
     ball_radius: float
     squeeze: float  # visible width / diameter (1 when not squeezed)
+    crushed: bool = False  # squeezed past the crush force once: drawn dented from then on
 
 
 class Renderer:
@@ -146,8 +153,19 @@ class Renderer:
         side, _ = camera.project((scene.ball_centre + np.array([0.0, scene.ball_radius, 0.0]))[None])
         along = side[0] - uv[0]
         angle = math.degrees(math.atan2(along[1], along[0]))
-        axes = (radius * scene.squeeze, radius)
         centre = _fixed(uv[0])
+        if scene.crushed:
+            axes = (radius * min(scene.squeeze, CRUSHED_FLATTEN), radius * CRUSHED_BULGE)
+            cv2.ellipse(image, (int(centre[0]), int(centre[1])),
+                        (int(axes[0] * _SUBPIXEL), int(axes[1] * _SUBPIXEL)), angle, 0, 360,
+                        CRUSHED_COLOUR, -1, cv2.LINE_AA, _SUBPIXEL_BITS)
+            # The crease runs along the bulge, across the closing axis.
+            across = np.array([-math.sin(math.radians(angle)), math.cos(math.radians(angle))])
+            ends = _fixed(uv[0][None] + np.outer([-0.8, 0.8], across) * axes[1])
+            cv2.line(image, tuple(int(v) for v in ends[0]), tuple(int(v) for v in ends[1]), CRUSHED_CREASE,
+                     max(1, int(radius * 0.18)), cv2.LINE_AA, _SUBPIXEL_BITS)
+            return
+        axes = (radius * scene.squeeze, radius)
         cv2.ellipse(image, (int(centre[0]), int(centre[1])),
                     (int(axes[0] * _SUBPIXEL), int(axes[1] * _SUBPIXEL)), angle, 0, 360,
                     tuple(int(c) for c in BALL_COLOUR), -1, cv2.LINE_AA, _SUBPIXEL_BITS)
