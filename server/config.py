@@ -138,5 +138,6 @@ class FleetConfig:
                                             "has GPUs, else 0 and the replica runs on CPU)",
                                             type=float)
     cpus_per_replica: float = option(1.0, "CPUs Ray reserves for each replica", type=positive_float)
-    max_ongoing_requests: int = option(64, "requests Ray lets one replica hold at once (sessions waiting "
-                                       "for a batch included)", type=positive_int)
+    replica_host: str | None = option(None, "the address each replica's data endpoint binds and the doors "
+                                      "connect to (default: the Ray node's address; 127.0.0.1 for a "
+                                      "cluster started here with a loopback --bind)")

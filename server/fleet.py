@@ -3,24 +3,26 @@
     n0-fleet --checkpoint DIR --replicas 2 --front-doors 2 --bind tcp://0.0.0.0:5556 \\
              --redis redis://127.0.0.1:6379/0 [--ray-address HOST:PORT]
 
-Ray Serve runs the replicas (`server.replica.PolicyReplica`: n0-serve's service core), checks their
-health and restarts them. Every request of a session goes to the replica that holds it: the front
-doors (`server.front_door`) pass the session name to Ray's consistent-hash router
-(`ray.serve.experimental.consistent_hash_router.ConsistentHashRouter`), so any number of doors
-agree on where a session lives. A session's state (robot, prompt, views, tactile baselines, step)
-is also written to Redis, with the session TTL, whenever it changes, so a replica that is handed a
-session it does not hold (its replica died, or the ring changed) reads it back and the episode goes
-on; without Redis, or with Redis down, that session starts again with `implicit_reset`.
+Ray Serve places the replicas (`server.replica.PolicyReplica`: n0-serve itself, on a data
+endpoint of its own), checks their health and restarts them; requests do not travel through Ray.
+Each front door (`server.front_door`) forwards a request's frames over ZeroMQ to the replica that
+owns its session: placed on first sight by a consistent-hash ring over the replicas the door can
+reach, and moved only when that replica is gone. A session's state (robot, prompt, views, tactile
+baselines, step) is also written to Redis, fenced by version, whenever it changes, so the replica
+a session moves to reads it back and the episode goes on; without Redis, or with Redis down, that
+session starts again with `implicit_reset`, and the reply says why. With Redis the replicas also
+publish their endpoints there (the replica registry), and the doors need no Ray at all.
 
-Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`), imported only once a fleet starts;
-besides `n0-fleet`, only the front doors import this module.
+Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`), imported only once a fleet starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -33,13 +35,10 @@ from typing import Any
 from client.cli import HelpFormatter, add_options, fail, options_from, require_server_extra
 from server.cli import default_source
 from server.config import WIRE_FIELDS, FleetConfig, ServerConfig
+from server.front_door import APP_NAME, DEPLOYMENT, TOKEN_ENV
 
 log = logging.getLogger(__name__)
 
-APP_NAME = "n0-fleet"
-DEPLOYMENT = "PolicyReplica"
-ROUTER_CLASS = "ray.serve.experimental.consistent_hash_router.ConsistentHashRouter"
-PLACEMENT = "consistent hash of the session name (Ray Serve ConsistentHashRouter, experimental)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -47,26 +46,21 @@ PLACEMENT = "consistent hash of the session name (Ray Serve ConsistentHashRouter
 
 
 def build_app(source: str, load: dict[str, Any], server: ServerConfig, fleet: FleetConfig,
-              gpus: float) -> Any:
-    """The Ray Serve application: `fleet.replicas` replicas of `source` behind the consistent-hash router."""
+              gpus: float, token: str) -> Any:
+    """The Ray Serve application: `fleet.replicas` replicas of `source`, each serving its own data
+    endpoint (the doors find them in the registry or through Ray; requests never cross Ray)."""
     from ray import serve
-    from ray.serve.config import RequestRouterConfig
 
     from server.replica import PolicyReplica
 
     deployment = serve.deployment(
         PolicyReplica, name=DEPLOYMENT, num_replicas=fleet.replicas,
         ray_actor_options={"num_cpus": fleet.cpus_per_replica, "num_gpus": gpus},
-        max_ongoing_requests=fleet.max_ongoing_requests,
+        max_ongoing_requests=16,  # Ray calls are `info` and health checks only
         health_check_period_s=2.0, health_check_timeout_s=30.0, graceful_shutdown_timeout_s=5.0,
-        request_router_config=RequestRouterConfig(
-            request_router_class=ROUTER_CLASS,
-            # One fallback: when the session's replica has died (or is full), the next one on the
-            # ring takes the request, and reads the session back from Redis.
-            request_router_kwargs={"num_virtual_nodes": 100, "num_fallback_replicas": 1}),
         logging_config={"enable_access_log": False, "log_level": "INFO"},
     )
-    return deployment.bind(source, load, asdict(server), fleet.redis)
+    return deployment.bind(source, load, asdict(server), fleet.redis, token, fleet.replica_host)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,8 +139,12 @@ def app_builder(args: dict[str, Any]) -> Any:
     argv: list[str] = []
     for key, value in args.items():
         argv += [f"--{key.replace('_', '-')}", str(value)]
+    token = os.environ.get(TOKEN_ENV, "")
+    if not token:
+        raise RuntimeError(f"${TOKEN_ENV} must be set, the same for the replicas and the front doors "
+                           "(docs/scaling.md, KubeRay)")
     source, load, server, fleet, gpus = _plan(build_parser().parse_args(argv))
-    return build_app(source, load, server, fleet, gpus)
+    return build_app(source, load, server, fleet, gpus, token)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -167,9 +165,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         _check_redis(parser.prog, args.redis)
     for name, value in RAY_ENVIRONMENT.items():  # a cluster started here; KubeRay's manifests set them too
         os.environ.setdefault(name, value)
+    local = args.ray_address is None
+    loopback = _is_loopback(args.bind)
+    # A cluster started here listens where the fleet does: on loopback for a loopback --bind.
+    where_ray = {"_node_ip_address": "127.0.0.1"} if local and loopback else {}
     ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=True,
-             logging_level=logging.WARNING)
+             logging_level=logging.WARNING, **where_ray)
     source, load, server, fleet, gpus = _plan(args)
+    if fleet.replica_host is None and local and loopback:
+        fleet = dataclasses.replace(fleet, replica_host="127.0.0.1")
+    token = os.environ.get(TOKEN_ENV) or secrets.token_hex(16)
     gcs = ray.get_runtime_context().gcs_address
     log.info("Ray cluster at %s: %s", gcs, ray.cluster_resources())
     missing = _missing_resources(ray.cluster_resources(), fleet, gpus)
@@ -178,9 +183,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         fail(parser.prog, missing)
     serve.start(http_options={"location": "NoServer"})
     started = time.monotonic()
-    serve.run(build_app(source, load, server, fleet, gpus), name=APP_NAME, route_prefix=None)
+    serve.run(build_app(source, load, server, fleet, gpus, token), name=APP_NAME, route_prefix=None)
     log.info("%d replica(s) of %s ready in %.1f s", fleet.replicas, source, time.monotonic() - started)
-    door_argv = [sys.executable, "-m", "server.front_door", "--ray-address", gcs,
+    # Doors find the replicas in the registry where there is Redis (then they need no Ray), else
+    # through Ray; the token travels in their environment, never on a command line.
+    where = ["--ray-address", gcs, *(["--redis", fleet.redis] if fleet.redis else [])]
+    os.environ[TOKEN_ENV] = token
+    door_argv = [sys.executable, "-m", "server.front_door", *where,
                  "--replicas", str(fleet.replicas), "--log-level", args.log_level,
                  *[f"--{f.replace('_', '-')}={v}" for f, v in asdict(server).items()
                    if f in WIRE_FIELDS and f != "bind"]]
@@ -221,6 +230,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 # Not Serve's throughput mode (RAY_SERVE_THROUGHPUT_OPTIMIZED): its gRPC handle calls refuse
 # messages above 4 MiB, and a predict's decoded images are larger (docs/scaling.md).
 RAY_ENVIRONMENT = {"RAY_worker_niceness": "0", "RAY_DEDUP_LOGS": "0"}
+
+
+def _is_loopback(bind: str) -> bool:
+    host = bind.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 def _missing_resources(resources: dict[str, float], fleet: FleetConfig, gpus: float) -> str | None:

@@ -70,13 +70,13 @@ class SessionMirror:
 
     def __init__(self, url: str, ttl_s: float, views: Sequence[str] = (), baseline_shape: tuple | None = None,
                  timeout_s: float = 0.5) -> None:
-        import redis.asyncio as aioredis
+        import redis
 
         self.url = url
         self.ttl_s = max(1, round(ttl_s))
         self.views = tuple(views)
         self.baseline_shape = tuple(baseline_shape) if baseline_shape is not None else None
-        self.client = aioredis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+        self.client = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
         self._save = self.client.register_script(_SAVE)
         self._touch = self.client.register_script(_TOUCH)
         self.available = True
@@ -89,14 +89,14 @@ class SessionMirror:
     def key(name: str) -> str:
         return f"n0:session:{name}"
 
-    async def _run(self, what: str, coro_fn: Any) -> Any:
+    def _run(self, what: str, call: Any) -> Any:
         """Run one Redis call; None (and `available` false) when Redis cannot be reached."""
         import redis
 
         if not self.available and time.monotonic() < self._retry_at:
             return None
         try:
-            result = await coro_fn()
+            result = call()
         except (redis.RedisError, OSError) as exc:
             self.failures += 1
             if self.available:
@@ -111,7 +111,7 @@ class SessionMirror:
         return result
 
     # ---- writes ------------------------------------------------------------------------------
-    async def save(self, session: Any) -> bool:
+    def save(self, session: Any) -> bool:
         """Write the session at its version (raise `session.version` first); False when Redis is
         unavailable or holds a newer version already."""
         state = {
@@ -123,7 +123,7 @@ class SessionMirror:
             "was_reset": session.was_reset, "episode": session.episode,
         }
         blob = packb(state)
-        written = await self._run("save", lambda: self._save(
+        written = self._run("save", lambda: self._save(
             keys=[self.key(session.name)], args=[session.version, blob, session.step, self.ttl_s]))
         if written == 0:
             self.stale_writes += 1
@@ -131,47 +131,47 @@ class SessionMirror:
                         session.name, session.version)
         return bool(written)
 
-    async def delete(self, name: str) -> None:
-        await self._run("delete", lambda: self.client.delete(self.key(name)))
+    def delete(self, name: str) -> None:
+        self._run("delete", lambda: self.client.delete(self.key(name)))
 
     # ---- reads -------------------------------------------------------------------------------
-    async def touch(self, session: Any) -> dict[str, Any] | bool | None:
+    def touch(self, session: Any) -> dict[str, Any] | bool | None:
         """The predict's one round trip for a session this replica holds: True when Redis agrees (the
         step this predict leaves, `session.step + 1`, written), the stored state (validated) when
         Redis holds a newer version, None when Redis does not hold it (or holds something invalid,
         now deleted) or cannot be reached. (A predict refused after it leaves the stored step one
         ahead: a takeover then skips one step number, never repeats one.)"""
-        result = await self._run("touch", lambda: self._touch(
+        result = self._run("touch", lambda: self._touch(
             keys=[self.key(session.name)], args=[session.version, session.step + 1, self.ttl_s]))
         if result is None or result == []:
             return None
         if result[0] == b"bad":
-            await self._lost(session.name, "its version is not a number")
+            self._lost(session.name, "its version is not a number")
             return None
         if len(result) == 1:
             return True
-        return await self._checked(session.name, result[0], result[1], result[2])
+        return self._checked(session.name, result[0], result[1], result[2])
 
-    async def load(self, name: str) -> dict[str, Any] | None:
+    def load(self, name: str) -> dict[str, Any] | None:
         """The stored session, validated (None when absent, unreachable or invalid)."""
-        result = await self._run("load", lambda: self.client.hmget(self.key(name), "version", "state",
+        result = self._run("load", lambda: self.client.hmget(self.key(name), "version", "state",
                                                                    "step"))
         if not result or result[0] is None:
             return None
-        return await self._checked(name, *result)
+        return self._checked(name, *result)
 
-    async def _checked(self, name: str, version: Any, blob: Any, step: Any) -> dict[str, Any] | None:
+    def _checked(self, name: str, version: Any, blob: Any, step: Any) -> dict[str, Any] | None:
         try:
             return self.validate(version, blob, step)
         except StoredSessionInvalid as exc:
-            await self._lost(name, str(exc))
+            self._lost(name, str(exc))
             return None
 
-    async def _lost(self, name: str, why: str) -> None:
+    def _lost(self, name: str, why: str) -> None:
         self.invalid += 1
         log.warning("session %r: the state Redis holds is not usable (%s); treated as lost and deleted",
                     name, why)
-        await self.delete(name)
+        self.delete(name)
 
     def validate(self, version: Any, blob: Any, step: Any) -> dict[str, Any]:
         """Stored fields -> the session's state, or `StoredSessionInvalid` saying what is wrong."""
@@ -235,3 +235,74 @@ def restore_session(session: Any, state: dict[str, Any]) -> None:
     session.frame_shapes = {v: tuple(s) for v, s in state["frame_shapes"].items()}
     session.was_reset, session.episode = state["was_reset"], state["episode"]
     session.version, session.step = state["version"], state["step"]
+
+
+# ---------------------------------------------------------------------------------------------
+# The replica registry: where the front doors find the replicas' data endpoints
+
+REGISTRY_TTL_S = 10  # an entry not refreshed this long is gone (its replica stopped publishing)
+REGISTRY_PREFIX = "n0:replica:"
+MAX_REPLICAS = 1024  # entries read at most
+MAX_ENTRY_BYTES = 1 << 20
+
+
+class ReplicaRegistry:
+    """Each replica's entry (its id, data endpoint, pid and `info`), refreshed by the replica every
+    couple of seconds with a short TTL; doors list it. Entries are validated like sessions: one
+    that is not what a replica writes is skipped (and logged), never used."""
+
+    def __init__(self, url: str, timeout_s: float = 0.5) -> None:
+        import redis
+
+        self.url = url
+        self.client = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+        self.invalid = 0
+
+    def publish(self, replica_id: str, endpoint: str, pid: int, info: dict[str, Any]) -> None:
+        """Raises redis.RedisError/OSError when Redis cannot be reached (the caller logs and retries)."""
+        entry = packb({"id": replica_id, "endpoint": endpoint, "pid": pid, "info": info})
+        self.client.set(REGISTRY_PREFIX + replica_id, entry, ex=REGISTRY_TTL_S)
+
+    def withdraw(self, replica_id: str) -> None:
+        self.client.delete(REGISTRY_PREFIX + replica_id)
+
+    def entries(self) -> dict[str, dict[str, Any]]:
+        """Every live replica's entry, by id (raises when Redis cannot be reached)."""
+        keys = []
+        for key in self.client.scan_iter(match=REGISTRY_PREFIX + "*", count=256):
+            keys.append(key)
+            if len(keys) >= MAX_REPLICAS:
+                break
+        found: dict[str, dict[str, Any]] = {}
+        for key, blob in zip(keys, self.client.mget(keys) if keys else [], strict=True):
+            try:
+                entry = self.validate(key, blob)
+            except StoredSessionInvalid as exc:
+                self.invalid += 1
+                log.warning("replica registry entry %r is not usable (%s); skipped", key[:80], exc)
+                continue
+            if entry is not None:
+                found[entry["id"]] = entry
+        return found
+
+    @staticmethod
+    def validate(key: bytes, blob: Any) -> dict[str, Any] | None:
+        if blob is None:  # expired between SCAN and MGET
+            return None
+        if not isinstance(blob, bytes) or len(blob) > MAX_ENTRY_BYTES:
+            raise StoredSessionInvalid("missing, or larger than an entry can be")
+        try:
+            entry = unpackb(blob, Limits(max_message_bytes=MAX_ENTRY_BYTES))
+        except DecodeError as exc:
+            raise StoredSessionInvalid(f"does not decode: {exc}") from None
+        if not isinstance(entry, dict) or set(entry) != {"id", "endpoint", "pid", "info"}:
+            raise StoredSessionInvalid("not a map of id, endpoint, pid and info")
+        rid, endpoint = entry["id"], entry["endpoint"]
+        if not isinstance(rid, str) or not 0 < len(rid) <= 128 or key != (REGISTRY_PREFIX + rid).encode():
+            raise StoredSessionInvalid("its id does not match its key")
+        if not (isinstance(endpoint, str) and endpoint.startswith("tcp://") and len(endpoint) <= 256
+                and endpoint.rsplit(":", 1)[-1].isdigit()):
+            raise StoredSessionInvalid("endpoint is not tcp://HOST:PORT")
+        if not isinstance(entry["pid"], int) or not isinstance(entry["info"], dict):
+            raise StoredSessionInvalid("pid/info have the wrong types")
+        return entry

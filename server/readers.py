@@ -50,10 +50,15 @@ class Message:
     seq: int = 0  # its place among its connection's requests (replies leave in this order)
     owner: bytes = b""  # who creates its sessions: its CURVE key (CURVE on), else its connection
     reply: Callable[..., None] | None = None  # set by the transport: reply(dict, after=None), once
+    # A relayed message (a fleet replica's data endpoint): the client connection behind the front
+    # door, which orders and bounds it, and the session name the door routed it by.
+    relayed_from: bytes = b""
+    session: str | None = None
 
     @property
     def peer(self) -> bytes:
-        return self.envelope[0]
+        """The connection it is ordered, bounded and answered by: the client's own."""
+        return self.relayed_from or self.envelope[0]
 
 
 class RequestReaders:

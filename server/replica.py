@@ -1,32 +1,32 @@
-"""One fleet replica: the service core of `n0-serve` (`server.service`) as a Ray Serve deployment.
+"""One fleet replica: `n0-serve` itself on a data endpoint of its own, as a Ray Serve deployment.
 
-Ray runs `handle` on the replica's event loop. The request arrives decoded and validated by a front
-door; the replica preprocesses its images on reader threads, applies it to its session through the
-same `Service.apply` as n0-serve (the same sessions, the same dispatch, the same ladder) and awaits
-its predict's reply from the same batcher (`server.batching`) n0-serve runs. Around the core it
-keeps the session mirror (`server.mirror`): a session read back from Redis when this replica's
-copy is missing or older, and written there, before the reply, whenever its reset or baselines
-change. Requests of one session are handled one at a time, in the order the door sends them.
+The replica runs the same server as `n0-serve` (`server.transport.Server`: the socket loop, the
+readers, the service core, the batcher) on a ZeroMQ endpoint that only the fleet's front doors use
+(the relay framing of `server.wire`: each request carries the client connection, its owner and the
+session name the door routed it by, and the fleet's token). Requests never pass through a Ray
+call: Ray Serve places the replicas, checks their health (`check_health`) and restarts them, and
+the doors ask it for `info` where there is no registry.
+
+Around the core the replica keeps the session mirror (`MirrorKeeper`, `server.mirror`): a session
+read back from Redis when this replica's copy is missing or older, and written there, before the
+reply, whenever its reset or baselines change. With Redis, the replica also publishes its data
+endpoint in the replica registry, where doors find it without Ray.
 """
-
 from __future__ import annotations
 
-import asyncio
-import contextlib
+import dataclasses
 import logging
 import os
 import sys
-import time
-from collections.abc import AsyncIterator
-from concurrent.futures import ThreadPoolExecutor
+import threading
 from typing import Any
 
 import numpy as np
 
 from client.protocol import PredictRequest, Request, ResetRequest
 from server.config import ServerConfig
-from server.mirror import SessionMirror, restore_session
-from server.service import Service, reply_for
+from server.mirror import ReplicaRegistry, SessionMirror, restore_session
+from server.service import Service
 
 log = logging.getLogger(__name__)
 
@@ -40,32 +40,6 @@ LOST_STORE_DOWN = ("this replica does not hold the session and the session store
                    "a new session, or its replica was lost and its tactile baselines with it")
 
 
-class SessionLocks:
-    """One asyncio lock per session name, held while a request of that session runs; a name's
-    lock is dropped when nobody holds or waits for it (so idle sessions cost nothing)."""
-
-    def __init__(self) -> None:
-        self._locks: dict[str, tuple[asyncio.Lock, int]] = {}  # name -> (lock, holders and waiters)
-
-    @contextlib.asynccontextmanager
-    async def hold(self, name: str) -> AsyncIterator[None]:
-        lock, users = self._locks.get(name, (None, 0))
-        lock = lock or asyncio.Lock()
-        self._locks[name] = (lock, users + 1)
-        try:
-            async with lock:
-                yield
-        finally:
-            lock, users = self._locks[name]
-            if users == 1:
-                del self._locks[name]
-            else:
-                self._locks[name] = (lock, users - 1)
-
-    def __len__(self) -> int:
-        return len(self._locks)
-
-
 def configure_logging() -> None:
     """Replica log lines (takeovers, expiries, failures) go to the replica's stderr, which Ray keeps."""
     root = logging.getLogger("server")
@@ -77,121 +51,41 @@ def configure_logging() -> None:
         root.propagate = False
 
 
-class PolicyReplica:
-    """One model, its sessions and its batching: `n0-serve`'s core, asked by the front doors."""
+class MirrorKeeper:
+    """The replica's `SessionKeeper` (`server.service`): a session read back from Redis where this
+    replica does not hold it or holds an older version, and written there whenever its reset or
+    baselines change (before the predict's reply leaves). Without Redis it only says why a session
+    new to this replica starts again."""
 
-    def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any],
-                 redis_url: str | None) -> None:
-        from ray import serve
-
-        from server.policy import Policy
-
-        configure_logging()
-        self.config = ServerConfig(**server)
-        policy = Policy.load(source, **load)
-        context = serve.get_replica_context()
-        self.replica_id = context.replica_id.unique_id
-        self.pid = os.getpid()
-        self.service = Service(policy, self.config, self._deliver, reply_extra={"replica": self.replica_id})
-        # A different noise stream per replica (seeded like n0-serve's; the id keeps restarts apart).
-        salt = int.from_bytes(self.replica_id.encode()[:8], "little")
-        self.service._rng = np.random.default_rng([self.config.seed, salt])
-        self.service.start()
-        size = policy.config.tactile.encoder.image_size
-        self.mirror = SessionMirror(redis_url, self.config.session_ttl_s, views=policy.spec.tactile_views,
-                                    baseline_shape=(3, size, size)) if redis_url else None
-        self._readers = ThreadPoolExecutor(self.config.readers, thread_name_prefix="reader")
-        self._locks = SessionLocks()
-        self._background: set[asyncio.Future] = set()
-        self._next_tick = 0.0
-        self._next_summary = time.monotonic() + self.config.log_interval_s
+    def __init__(self, service: Service, mirror: SessionMirror | None) -> None:
+        self.service = service
+        self.mirror = mirror
         self.rehomed = 0  # sessions read back from Redis
-        log.info("replica %s (pid %d) serving %s on %s", self.replica_id, self.pid, policy.name,
-                 policy.device)
 
-    # ---- what the front doors call -------------------------------------------------------------
-    def info(self) -> dict[str, Any]:
-        return {
-            **self.service.info(),
-            "replica": {"id": self.replica_id, "pid": self.pid, "device": self.service.policy.device,
-                        "rehomed_sessions": self.rehomed},
-            "session_store": self.mirror.describe() if self.mirror is not None
-            else {"url": None, "available": False},
-        }
-
-    async def handle(self, name: str, request: Request, decode_ms: float, peer: bytes = b"",
-                     owner: bytes = b"") -> dict[str, Any]:
-        """The reply to one reset, predict or close of session `name` (from connection `peer`)."""
-        self._tick()
-        received = time.perf_counter()
-        try:
-            async with self._locks.hold(name):
-                if isinstance(request, PredictRequest):
-                    return await self._predict(name, request, decode_ms, received, peer, owner)
-                if isinstance(request, ResetRequest) and self.mirror is not None:
-                    await self._take_over(name, owner)  # a reset continues the stored version
-                answer = self.service.apply(request, peer=peer, owner=owner, received=received,
-                                            decode_ms=decode_ms, name=name)
-                assert answer is not None
-                if self.mirror is not None and answer.reply.get("status") == "ok":
-                    if isinstance(request, ResetRequest):
-                        session = self.service.sessions.get(name)
-                        session.version += 1
-                        await self.mirror.save(session)
-                    elif request.cmd == "close":
-                        await self.mirror.delete(name)
-                return answer.reply
-        except Exception as exc:  # the core's ladder, for what the mirror and the awaits add
-            return reply_for(exc, request.id)
-
-    # ---- one predict ---------------------------------------------------------------------------
-    async def _predict(self, name: str, request: PredictRequest, decode_ms: float, received: float,
-                       peer: bytes, owner: bytes) -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
-        frames_task = loop.run_in_executor(self._readers, self.service.policy.frames, request)
-        lost = await self._take_over(name, owner)
-        frames = await frames_task
-        before = self._version(name)
-        reply: asyncio.Future = loop.create_future()
-        self.service.apply(request, peer=peer, owner=owner, received=received, decode_ms=decode_ms,
-                           frames=frames, reply_to=(loop, reply), envelope=[peer or b"door"], name=name,
-                           implicit_reason=lost)
-        session = self.service.sessions.get(name)
-        if self.mirror is not None and session is not None and self._version(name) != before:
-            # Reset implicitly, or a baseline captured: stored before the reply, so a replica lost
-            # after it loses no baseline.
-            session.version += 1
-            await self.mirror.save(session)
-        out = await reply
-        timing = out.get("timing")
-        if isinstance(timing, dict):  # the door's decoding included
-            timing["total_ms"] = timing.get("total_ms", 0.0) + decode_ms
-        return out
-
-    def _version(self, name: str) -> tuple[str, int] | None:
-        session = self.service.sessions.get(name)
-        return (session.episode, len(session.baselines)) if session is not None else None
-
-    async def _take_over(self, name: str, owner: bytes) -> str | None:
-        """Bring this replica's copy of the session up to date with Redis (one round trip): read it
-        back where this replica does not hold it or Redis holds a newer version. Returns why the
-        session is lost where it is (an implicit reset follows), else None."""
+    def before(self, name: str, owner: bytes, request: Request) -> str | None:
+        """One round trip at most: `touch` for a session held here (the step written, a newer
+        stored version returned), `load` for one that is not."""
+        if isinstance(request, ResetRequest) and self.mirror is None:
+            return None
         if self.mirror is None:
             return None if name in self.service.sessions else LOST_NO_STORE
+        if request.cmd == "close":
+            return None
         local = self.service.sessions.get(name)
         if local is None:
-            state = await self.mirror.load(name)
+            state = self.mirror.load(name)
             if state is None:
                 return LOST_NOT_STORED if self.mirror.available else LOST_STORE_DOWN
         else:
-            state = await self.mirror.touch(local)
+            predict = isinstance(request, PredictRequest)
+            state = self.mirror.touch(local) if predict else self.mirror.load(name)
             if state is None:  # Redis lost it (restarted, or was down at a write): write it again
                 if local.was_reset and self.mirror.available:
-                    await self.mirror.save(local)
+                    self.mirror.save(local)
                 return None
-            if state is True:
+            if state is True or state["version"] <= local.version:
                 return None
-        with self.service.lock:
+        with self.service.lock:  # a reset continues the stored version; a predict its episode
             session = self.service.sessions.open(name, owner)
             restore_session(session, state)
         self.rehomed += 1
@@ -199,23 +93,136 @@ class PolicyReplica:
                  session.step)
         return None
 
-    def _deliver(self, job: Any, reply: dict[str, Any]) -> None:
-        """The batcher's reply (worker thread) -> the awaiting request (the event loop)."""
-        loop, future = job.reply_to
-        loop.call_soon_threadsafe(_settle, future, reply)
-
-    def _tick(self) -> None:
-        now = time.monotonic()
-        if now < self._next_tick:
+    def after(self, name: str, request: Request, answer: Any, changed: bool) -> None:
+        if self.mirror is None:
             return
-        self._next_tick = now + 1.0
-        self.service.batcher.watch()
-        self.service.expire()
-        if now >= self._next_summary:
-            log.info("summary: %s", self.service.summary())
-            self._next_summary = now + self.config.log_interval_s
+        if answer is not None and answer.reply.get("status") != "ok":
+            return
+        if request.cmd == "close":
+            self.mirror.delete(name)
+            return
+        session = self.service.sessions.get(name)
+        if session is not None and (changed or isinstance(request, ResetRequest)):
+            session.version += 1
+            self.mirror.save(session)
 
 
-def _settle(future: asyncio.Future, reply: dict[str, Any]) -> None:
-    if not future.done():
-        future.set_result(reply)
+class ReplicaServer:
+    """A replica without Ray: the model's `n0-serve` on a data endpoint for the doors (relay framing,
+    the fleet's token), the mirror around its sessions and, with Redis, its registry entry."""
+
+    def __init__(self, policy: Any, config: ServerConfig, replica_id: str, token: str, host: str,
+                 redis_url: str | None = None) -> None:
+        from server.transport import Server
+
+        self.config = config
+        self.replica_id = replica_id
+        self.pid = os.getpid()
+        # Doors are few and trusted: their links are never closed as idle.
+        data = dataclasses.replace(config, bind=f"tcp://{host}:0", idle_timeout_s=DOOR_LINK_IDLE_S)
+        self.server = Server(policy, data, relay_token=token, reply_extra={"replica": replica_id},
+                             before_bind=_door_link_buffers, extra_info=self._extra_info)
+        self.service = self.server.service
+        self.endpoint = self.server.address
+        # A different noise stream per replica (seeded like n0-serve's; the id keeps restarts apart).
+        salt = int.from_bytes(replica_id.encode()[:8], "little")
+        self.service._rng = np.random.default_rng([config.seed, salt])
+        size = policy.config.tactile.encoder.image_size
+        self.mirror = SessionMirror(redis_url, config.session_ttl_s, views=policy.spec.tactile_views,
+                                    baseline_shape=(3, size, size)) if redis_url else None
+        self.keeper = MirrorKeeper(self.service, self.mirror)
+        self.service.keeper = self.keeper
+        self.registry = ReplicaRegistry(redis_url) if redis_url else None
+        self._stop = threading.Event()
+        self.serving = threading.Thread(target=self.server.serve, name="data-endpoint", daemon=True)
+        self._publisher = threading.Thread(target=self._publish, name="registry", daemon=True)
+
+    def start(self) -> None:
+        self.serving.start()
+        self._publisher.start()
+
+    def stop(self) -> None:
+        """Leave the registry, answer what is owed, close the endpoint."""
+        self._stop.set()
+        if self.registry is not None:
+            try:
+                self.registry.withdraw(self.replica_id)
+            except Exception as exc:  # Redis gone: the entry expires by itself
+                log.warning("could not withdraw replica %s from the registry: %s", self.replica_id, exc)
+        self.server.stop()
+        self.serving.join(30)
+
+    def entry(self) -> dict[str, Any]:
+        """What the registry holds for this replica (and what a door's lister returns)."""
+        return {"endpoint": self.endpoint, "pid": self.pid, "info": self.service.info()}
+
+    def _extra_info(self) -> dict[str, Any]:
+        return {"replica": {"id": self.replica_id, "pid": self.pid, "device": self.service.policy.device,
+                            "endpoint": self.endpoint, "rehomed_sessions": self.keeper.rehomed},
+                "session_store": self.mirror.describe() if self.mirror is not None
+                else {"url": None, "available": False}}
+
+    def _publish(self) -> None:
+        """Keep this replica's registry entry fresh (with Redis; without, doors ask Ray)."""
+        failing = False
+        while self.registry is not None and not self._stop.is_set():
+            try:
+                self.registry.publish(self.replica_id, self.endpoint, self.pid, self.service.info())
+                if failing:
+                    log.info("replica registry at %s reachable again", self.registry.url)
+                failing = False
+            except Exception as exc:  # Redis down: doors keep the links they have; try again
+                if not failing:
+                    log.warning("cannot publish this replica in the registry at %s (%s: %s)",
+                                self.registry.url, type(exc).__name__, exc)
+                failing = True
+            self._stop.wait(PUBLISH_EVERY_S)
+
+
+class PolicyReplica:
+    """The Ray Serve deployment: one `ReplicaServer`. Ray places, checks and restarts it; Ray calls
+    carry only `info` (a door's view, without a registry) and health checks."""
+
+    def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any], redis_url: str | None,
+                 token: str, host: str | None = None) -> None:
+        """`host`: where the data endpoint binds and the doors connect (default: the Ray node's
+        address, which other nodes reach)."""
+        import ray
+        from ray import serve
+
+        from server.policy import Policy
+
+        configure_logging()
+        config = ServerConfig(**server)
+        policy = Policy.load(source, **load)
+        replica_id = serve.get_replica_context().replica_id.unique_id
+        host = host or ray.util.get_node_ip_address()
+        self.replica = ReplicaServer(policy, config, replica_id, token, host, redis_url)
+        self.replica.start()
+        log.info("replica %s (pid %d) serving %s on %s, data endpoint %s", replica_id, self.replica.pid,
+                 policy.name, policy.device, self.replica.endpoint)
+
+    def info(self) -> dict[str, Any]:
+        return self.replica.service.info()
+
+    def check_health(self) -> None:
+        """Serve's health check: a replica whose data endpoint stopped is restarted."""
+        if not self.replica.serving.is_alive():
+            raise RuntimeError("the replica's data endpoint has stopped")
+
+    def __del__(self) -> None:  # Serve's graceful shutdown of the replica
+        replica = getattr(self, "replica", None)
+        if replica is not None:
+            replica.stop()
+
+
+DOOR_LINK_IDLE_S = 10 * 365 * 86400.0
+PUBLISH_EVERY_S = 2.0
+
+
+def _door_link_buffers(router: Any) -> None:
+    """A door's link carries many clients' requests: queue more of them than a client's link would
+    (the door's own book bounds how many it sends)."""
+    import zmq
+
+    router.setsockopt(zmq.RCVHWM, 0)

@@ -20,13 +20,14 @@ costly half of preprocessing (images) runs before the lock is taken.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -147,6 +148,73 @@ class ServerStats:
             return text
 
 
+class SessionKeeper(Protocol):
+    """Keeps sessions beyond this process (a fleet replica's Redis mirror, `server.replica`). Both
+    run on the reader thread, with the session's lock held (never the service's)."""
+
+    def before(self, name: str, owner: bytes, request: Request) -> str | None:
+        """Bring session `name` up to date before `request` applies; why it is lost where it is
+        (a predict then resets it implicitly and says so), else None."""
+
+    def after(self, name: str, request: Request, answer: Answer | None, changed: bool) -> None:
+        """`request` applied (`answer`: None for a queued predict); `changed`: the session's
+        episode or baselines changed."""
+
+
+class _ReplyGate:
+    """Holds a predict's reply until its session is stored (`open`), then lets it go."""
+
+    def __init__(self, target: Any) -> None:
+        self._target = target
+        self._lock = threading.Lock()
+        self._held: tuple | None = None
+        self._open = False
+
+    def reply(self, body: dict[str, Any], after: Callable[[], None] | None = None) -> None:
+        with self._lock:
+            if not self._open:
+                self._held = (body, after)
+                return
+        self._target.reply(body, after)
+
+    def open(self) -> None:
+        with self._lock:
+            self._open, held = True, self._held
+            self._held = None
+        if held is not None:
+            self._target.reply(*held)
+
+
+class SessionLocks:
+    """One lock per session name, held while a request of that session is applied and stored; a
+    name's lock is dropped when nobody holds or waits for it (so idle sessions cost nothing)."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[str, tuple[threading.Lock, int]] = {}  # name -> (lock, holders and waiters)
+
+    @contextlib.contextmanager
+    def hold(self, name: str) -> Iterator[None]:
+        with self._guard:
+            lock, users = self._locks.get(name, (None, 0))
+            lock = lock or threading.Lock()
+            self._locks[name] = (lock, users + 1)
+        try:
+            with lock:
+                yield
+        finally:
+            with self._guard:
+                lock, users = self._locks[name]
+                if users == 1:
+                    del self._locks[name]
+                else:
+                    self._locks[name] = (lock, users - 1)
+
+    def __len__(self) -> int:
+        with self._guard:
+            return len(self._locks)
+
+
 @dataclass
 class Answer:
     """A request's reply, and what runs as it leaves (a closed session's hook)."""
@@ -172,8 +240,12 @@ class Service:
                  *, on_result: Callable[..., None] | None = None,
                  on_close: Callable[[str], None] | None = None,
                  extra_info: Callable[[], dict[str, Any]] | None = None,
-                 reply_extra: dict[str, Any] | None = None) -> None:
+                 reply_extra: dict[str, Any] | None = None, keeper: SessionKeeper | None = None) -> None:
+        """`keeper`: keeps sessions beyond this process (a fleet replica's Redis mirror), asked
+        around every reset, predict and close of a session (`SessionKeeper`)."""
         self.policy = policy
+        self.keeper = keeper
+        self._session_locks = SessionLocks()
         self._reply_extra = reply_extra or {}  # fields every predict reply carries (a replica's id)
         self.spec = policy.spec
         self.config = config
@@ -200,10 +272,10 @@ class Service:
 
     # ---- one message, end to end (reader threads) ----------------------------------------------
     def handle(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
-               reply_to: Any = None, envelope: list[bytes] | None = None,
-               wire: str = "msgpack") -> Answer | None:
+               reply_to: Any = None, wire: str = "msgpack", name: str | None = None) -> Answer | None:
         """Decode, validate and answer one message; None when a predict was queued (its reply comes
-        through `deliver`, with `reply_to`)."""
+        through `deliver`, with `reply_to`). `name`: the session, where the shell names it (a fleet
+        door routed the message by it), else the request's or the connection's."""
         msg: Any = None
         cmd = "?"
 
@@ -215,10 +287,9 @@ class Service:
             decoded = time.perf_counter()
             # The images resized and normalized for the network: preprocessing, timed as such.
             frames = self.policy.frames(request) if isinstance(request, PredictRequest) else None
-            return self.apply(request, peer=peer, owner=owner, received=received,
-                              decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
-                              envelope=envelope or [peer], wire=wire,
-                              frames_ms=(time.perf_counter() - decoded) * 1000.0)
+            return self._dispatch(request, peer=peer, owner=owner, received=received,
+                                  decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
+                                  wire=wire, name=name, frames_ms=(time.perf_counter() - decoded) * 1000.0)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -227,7 +298,8 @@ class Service:
             self._record(answer, received)
         return answer
 
-    def control(self, body: list[Any], *, peer: bytes, owner: bytes, received: float) -> Answer | None:
+    def control(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
+                name: str | None = None) -> Answer | None:
         """A small message answered without preprocessing (`info`, `ping`, `reset`, `close`, or any
         refusal), or None when it is a predict (a general reader reads it)."""
         msg: Any = None
@@ -240,8 +312,8 @@ class Service:
             request = parse_request(msg, self.spec, self.limits)
             if isinstance(request, PredictRequest):
                 return None
-            return self.apply(request, peer=peer, owner=owner, received=received,
-                              decode_ms=(time.perf_counter() - received) * 1000.0)
+            return self._dispatch(request, peer=peer, owner=owner, received=received,
+                                  decode_ms=(time.perf_counter() - received) * 1000.0, name=name)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -264,6 +336,30 @@ class Service:
             log.info("%s -> %s: %s", answer.cmd, code, answer.reply.get("message"))
 
     # ---- dispatch ------------------------------------------------------------------------------
+    def _dispatch(self, request: Request, *, peer: bytes, owner: bytes, name: str | None,
+                  reply_to: Any = None, **kwargs: Any) -> Answer | None:
+        """`apply`, with the keeper asked around it where there is one: before (bring the session up
+        to date; why it is lost, where it is), and after (store what changed) — a predict's reply
+        leaves only once its session is stored, so a replica lost after the reply loses nothing."""
+        name = name or request.session or identity_session(peer)
+        if self.keeper is None or request.cmd in ("info", "ping"):
+            return self.apply(request, peer=peer, owner=owner, name=name, reply_to=reply_to, **kwargs)
+        gate = _ReplyGate(reply_to) if isinstance(request, PredictRequest) else None
+        try:
+            with self._session_locks.hold(name):
+                lost = self.keeper.before(name, owner, request)
+                before = self.sessions.get(name)
+                version = before.changes() if before is not None else None
+                answer = self.apply(request, peer=peer, owner=owner, name=name, implicit_reason=lost,
+                                    reply_to=gate or reply_to, **kwargs)
+                session = self.sessions.get(name)
+                changed = session is not None and (session is not before or session.changes() != version)
+                self.keeper.after(name, request, answer, changed)
+        finally:
+            if gate is not None:
+                gate.open()
+        return answer
+
     def apply(self, request: Request, *, peer: bytes, owner: bytes, received: float, decode_ms: float,
               frames: Frames | None = None, reply_to: Any = None, envelope: list[bytes] | None = None,
               wire: str = "msgpack", name: str | None = None,

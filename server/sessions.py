@@ -67,6 +67,11 @@ class Session:
         self.episode = uuid.uuid4().hex[:16]
         self.was_reset = True
 
+    def changes(self) -> tuple[str, tuple[str, ...], bool]:
+        """What a session store must hear about when it changes: the episode, which baselines are
+        held, whether it was reset (the step moves on every predict and is written apart)."""
+        return self.episode, tuple(self.baselines), self.was_reset
+
     def tactile_differences(self, frames: dict[str, np.ndarray], model_views: Sequence[str],
                             preprocess: Callable[[np.ndarray], np.ndarray],
                             processed: Mapping[str, np.ndarray] | None = None) -> TactileDifferences:

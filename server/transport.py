@@ -18,6 +18,7 @@ copying, so the arrays of a multipart request are views of the received ZeroMQ f
 from __future__ import annotations
 
 import contextlib
+import hmac
 import logging
 import threading
 import time
@@ -32,11 +33,15 @@ from client.protocol import INTERNAL, NOT_READY, encode_body, error_reply, wire_
 from server.config import ServerConfig
 from server.readers import Message, RequestReaders
 from server.wire import (
+    RELAY_HEADER_BYTES,
     ConnectionBook,
     ConnectionGuard,
+    RelayHeader,
     connection_limit,
     make_router,
+    parse_relay_header,
     receive_bounded,
+    relay_reply_ref,
     split_envelope,
 )
 
@@ -69,11 +74,18 @@ class Handler(Protocol):
 class Transport:
     def __init__(self, config: ServerConfig, handler: Handler, ctx: zmq.Context | None = None,
                  before_bind: Callable[[zmq.Socket], None] | None = None,
-                 on_summary: Callable[[], str] | None = None) -> None:
+                 on_summary: Callable[[], str] | None = None, relay_token: str | None = None) -> None:
+        """`relay_token`: serve a fleet's front doors instead of clients (a replica's data endpoint,
+        `server.wire`'s relay framing); messages without this token are dropped."""
         self.config = config
         self.handler = handler
         self.ctx = ctx or zmq.Context.instance()
         self.limits = Limits(max_message_bytes=config.max_message_bytes)
+        self.relay_token = relay_token
+        self.relay_refused = 0  # relayed messages dropped: no valid header or the wrong token
+        if relay_token is not None:  # room for the relay header beside the client's frames
+            self.limits = Limits(max_message_bytes=config.max_message_bytes + RELAY_HEADER_BYTES,
+                                 max_frames=self.limits.max_frames + 1)
         self._on_summary = on_summary
         self._stop = threading.Event()
         self.router = make_router(self.ctx, config, before_bind)
@@ -173,20 +185,51 @@ class Transport:
 
     def _take(self, frames: list[zmq.Frame], refusal: list[Any] | None) -> None:
         envelope, body = split_envelope(frames)
-        peer = envelope[0]
-        self.guard.seen(frames[0], peer)
+        self.guard.seen(frames[0], envelope[0])
+        header = None
+        if self.relay_token is not None:
+            taken = self._relayed(envelope, body)
+            if taken is None:
+                return
+            if refusal is not None:  # the refusal's body, behind the relay envelope
+                refusal = [*taken[0], *refusal[len(envelope):]]
+            envelope, body, header = taken
         if refusal is not None:  # too large: answered at once, never admitted
             self._send(refusal)
             return
         nbytes = sum(len(f) for f in body)
+        peer = envelope[0] + b"\0" + header.peer if header is not None else envelope[0]
         admitted = self.book.admit(peer, nbytes)
         if isinstance(admitted, str):
             self.book.refuse(envelope, body, admitted)
             return
-        message = Message(envelope, body, time.perf_counter(), nbytes, admitted, owner=self._owner(frames))
+        now = time.perf_counter()
+        if header is None:
+            message = Message(envelope, body, now, nbytes, admitted, owner=self._owner(frames))
+        else:
+            message = Message(envelope, body, now, nbytes, admitted, owner=header.owner, relayed_from=peer,
+                              session=header.session)
         message.reply = self._reply_for(message)
         if not self.readers.submit(message):
             message.reply(error_reply(NOT_READY, "the server is shutting down; request not read"))
+
+    def _relayed(self, envelope: list[bytes], body: list[Any]
+                 ) -> tuple[list[bytes], list[Any], RelayHeader] | None:
+        """A door's message -> (the envelope its reply goes back in, the client's body, the relay
+        header); None (dropped, counted) without a valid header and the fleet's token."""
+        try:
+            if not body:
+                raise ValueError("no relay header")
+            header = parse_relay_header(body[0])
+            if not hmac.compare_digest(header.token, self.relay_token or ""):
+                raise ValueError("wrong fleet token")
+        except ValueError as exc:
+            self.relay_refused += 1
+            if self.relay_refused <= 10 or self.relay_refused % 1000 == 0:
+                log.warning("a message on the replica endpoint was dropped (%d so far): %s",
+                            self.relay_refused, exc)
+            return None
+        return [envelope[0], b"", relay_reply_ref(header.ref)], body[1:], header
 
     def _owner(self, frames: list[zmq.Frame]) -> bytes:
         """Whose sessions a message may create: its CURVE key where CURVE names one, else its connection."""
@@ -234,6 +277,11 @@ class Transport:
                 except zmq.Again:
                     break
                 envelope, body = split_envelope(frames)
+                if self.relay_token is not None:
+                    taken = self._relayed(envelope, body)
+                    if taken is None:
+                        continue
+                    envelope, body, _ = taken
                 self._send([*envelope, *encode_body(error_reply(NOT_READY, "the server is shutting down"),
                                                     wire_of(body))])
         stopper.join()
@@ -259,20 +307,25 @@ class Server:
 
     `on_result(job, outcome, timing)` runs on the worker after each predict reply is made;
     `on_close(session)` when a session is closed or expires; `before_bind(router)` may configure
-    the socket (e.g. CURVE) before it binds; `extra_info()` adds fields to `info` and the summary."""
+    the socket (e.g. CURVE) before it binds; `extra_info()` adds fields to `info` and the summary.
+    A fleet replica runs one too, on its data endpoint: `relay_token` set (its clients are the
+    fleet's front doors) and `reply_extra` naming it in every predict reply."""
 
     def __init__(self, policy: Policy, config: ServerConfig, ctx: zmq.Context | None = None,
                  on_result: Callable[..., None] | None = None,
                  on_close: Callable[[str], None] | None = None,
                  before_bind: Callable[[zmq.Socket], None] | None = None,
-                 extra_info: Callable[[], dict[str, Any]] | None = None, curve: bool = False) -> None:
+                 extra_info: Callable[[], dict[str, Any]] | None = None, curve: bool = False,
+                 relay_token: str | None = None, reply_extra: dict[str, Any] | None = None) -> None:
         from server.service import Service
 
         self.config = config
         self.service = Service(policy, config, self._deliver, on_result=on_result, on_close=on_close,
                                extra_info=lambda: {**(extra_info() if extra_info else {}),
-                                                   **self.transport.guard.stats()})
-        self.transport = Transport(config, self, ctx, before_bind, on_summary=self.service.summary)
+                                                   **self.transport.guard.stats()},
+                               reply_extra=reply_extra)
+        self.transport = Transport(config, self, ctx, before_bind, on_summary=self.service.summary,
+                                   relay_token=relay_token)
         self.transport.curve = curve
         self.address = self.transport.address
         self.policy = policy
@@ -293,14 +346,14 @@ class Server:
     # ---- the Handler -----------------------------------------------------------------------
     def handle(self, message: Message) -> None:
         answer = self.service.handle(message.body, peer=message.peer, owner=message.owner,
-                                     received=message.received, reply_to=message, envelope=message.envelope,
-                                     wire=wire_of(message.body))
+                                     received=message.received, reply_to=message, wire=wire_of(message.body),
+                                     name=message.session)
         if answer is not None:
             message.reply(answer.reply, answer.after)
 
     def control(self, message: Message) -> bool:
         answer: Answer | None = self.service.control(message.body, peer=message.peer, owner=message.owner,
-                                                     received=message.received)
+                                                     received=message.received, name=message.session)
         if answer is None:
             return False
         message.reply(answer.reply, answer.after)

@@ -25,7 +25,7 @@ from typing import Any
 import zmq
 from zmq.utils.monitor import parse_monitor_message
 
-from client.codec import Limits
+from client.codec import Limits, packb, unpackb
 from client.protocol import OVERLOADED, TOO_LARGE, encode_body, error_reply, wire_of
 from server.config import ServerConfig
 
@@ -53,6 +53,53 @@ def make_router(ctx: zmq.Context, config: ServerConfig,
         before_bind(router)
     router.bind(config.bind)
     return router
+
+
+# ---------------------------------------------------------------------------------------------
+# The relay: a fleet's front door -> a replica's data endpoint
+#
+# A door forwards a client's body frames unchanged behind one header frame, on a DEALER socket:
+# the replica's ROUTER receives `[door, b"", header, body...]` and replies `[door, b"", ref, reply...]`.
+# The header names the client connection (which the replica orders and bounds by, as n0-serve
+# would), who owns the sessions it creates, the session name the door routed it by, and the fleet's
+# token (a replica serves only its doors).
+
+RELAY_HEADER_BYTES = 2048
+RELAY_FIELDS = {"ref": int, "peer": bytes, "owner": bytes, "session": str, "token": str}
+
+
+@dataclass(frozen=True)
+class RelayHeader:
+    ref: int  # the door's number for the request; the reply carries it back
+    peer: bytes  # the client connection at the door
+    owner: bytes
+    session: str
+    token: str
+
+    def pack(self) -> bytes:
+        return packb({"ref": self.ref, "peer": self.peer, "owner": self.owner, "session": self.session,
+                      "token": self.token})
+
+
+def parse_relay_header(frame: Any) -> RelayHeader:
+    """A relay header frame -> RelayHeader; ValueError saying what is wrong."""
+    data = _bytes(frame)
+    if len(data) > RELAY_HEADER_BYTES:
+        raise ValueError(f"relay header is {len(data)} bytes (limit {RELAY_HEADER_BYTES})")
+    try:
+        fields = unpackb(data, Limits(max_message_bytes=RELAY_HEADER_BYTES, max_map_len=8, max_depth=2))
+    except ValueError as exc:
+        raise ValueError(f"relay header does not decode: {exc}") from None
+    if not isinstance(fields, dict) or set(fields) != set(RELAY_FIELDS):
+        raise ValueError(f"relay header must hold exactly {sorted(RELAY_FIELDS)}")
+    for name, kind in RELAY_FIELDS.items():
+        if not isinstance(fields[name], kind) or isinstance(fields[name], bool):
+            raise ValueError(f"relay header field {name!r} must be {kind.__name__}")
+    return RelayHeader(**fields)
+
+
+def relay_reply_ref(ref: int) -> bytes:
+    return packb(ref)
 
 
 def split_envelope(frames: list[Any]) -> tuple[list[bytes], list[Any]]:

@@ -27,27 +27,34 @@ pytestmark = pytest.mark.slow
 
 
 def test_requests_of_one_session_run_one_at_a_time_in_order():
-    import asyncio
-
-    from server.replica import SessionLocks
+    from server.service import SessionLocks
 
     locks = SessionLocks()
     events: list[str] = []
+    started = threading.Barrier(2)
 
-    async def request(name: str, tag: str) -> None:
-        async with locks.hold(name):
+    def request(name: str, tag: str, wait: threading.Event | None = None) -> None:
+        with locks.hold(name):
             events.append(f"{tag}+")
-            await asyncio.sleep(0.01)
+            if wait is not None:
+                started.wait(30)
+                wait.wait(30)
             events.append(f"{tag}-")
 
-    async def main() -> int:
-        await asyncio.gather(request("a", "a1"), request("a", "a2"), request("b", "b1"), request("a", "a3"))
-        return len(locks)
-
-    assert asyncio.run(main()) == 0  # nothing kept once nobody holds or waits
+    release = threading.Event()
+    first = threading.Thread(target=request, args=("a", "a1", release))
+    first.start()
+    started.wait(30)  # a1 holds session a
+    second = threading.Thread(target=request, args=("a", "a2"))
+    second.start()
+    request("b", "b1")  # another session does not wait
+    release.set()
+    for t in (first, second):
+        t.join(30)
+    assert events.index("b1-") < events.index("a1-")
     a = [e for e in events if e.startswith("a")]
-    assert a == ["a1+", "a1-", "a2+", "a2-", "a3+", "a3-"]  # one at a time, in arrival order
-    assert events.index("b1+") < events.index("a1-")  # another session does not wait
+    assert a == ["a1+", "a1-", "a2+", "a2-"]  # one at a time
+    assert len(locks) == 0  # nothing kept once nobody holds or waits
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +117,7 @@ def _wait_for_replicas(address: str, running: int = 2, timeout_s: float = START_
 
 def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
     info = N0Client(fleet.addresses[0]).info()
-    assert info["fleet"]["replicas"] == 2 and "consistent hash" in info["fleet"]["placement"]
+    assert info["fleet"]["replicas"] == 2 and "sticky" in info["fleet"]["placement"]
     assert info["replica"]["device"] == "cpu" and info["session_store"]["available"] is True
     assert [r["device"] for r in info["fleet"]["replicas_seen"]] == ["cpu", "cpu"]
     homes = {}

@@ -3,7 +3,6 @@ validated reads (what Redis returns is never trusted)."""
 
 from __future__ import annotations
 
-import asyncio
 import shutil
 
 import numpy as np
@@ -38,35 +37,28 @@ def _session(name: str, version: int, fill: float = 0.5) -> Session:
     return session
 
 
-def _run(coro):
-    return asyncio.run(coro)
-
-
 def test_a_stale_write_never_wins(redis_url):
     from server.mirror import SessionMirror
 
-    async def main():
-        mirror = SessionMirror(redis_url, 60.0, views=VIEWS, baseline_shape=SHAPE)
-        newer, older = _session("fence", 5, fill=0.9), _session("fence", 4, fill=0.1)
-        assert await mirror.save(newer)
-        assert not await mirror.save(older)  # a late write of an older version: refused
-        assert not await mirror.save(_session("fence", 5, fill=0.2))  # the same version: refused too
-        state = await mirror.load("fence")
-        assert state["version"] == 5 and state["baselines"][VIEWS[0]][0, 0, 0] == pytest.approx(0.9)
-        assert mirror.stale_writes == 2
-        # touch: the replica's copy at the stored version -> agreed (the step written); an older copy
-        # -> the stored state comes back; a newer copy -> agreed, nothing read.
-        newer.step = 7
-        assert await mirror.touch(newer) is True
-        assert (await mirror.load("fence"))["step"] == 8  # the step this predict leaves
-        behind = _session("fence", 3)
-        back = await mirror.touch(behind)
-        assert isinstance(back, dict) and back["version"] == 5
-        assert await mirror.touch(_session("fence", 6)) is True
-        assert await mirror.touch(_session("absent", 1)) is None
-        await mirror.client.aclose()
-
-    _run(main())
+    mirror = SessionMirror(redis_url, 60.0, views=VIEWS, baseline_shape=SHAPE)
+    newer, older = _session("fence", 5, fill=0.9), _session("fence", 4, fill=0.1)
+    assert mirror.save(newer)
+    assert not mirror.save(older)  # a late write of an older version: refused
+    assert not mirror.save(_session("fence", 5, fill=0.2))  # the same version: refused too
+    state = mirror.load("fence")
+    assert state["version"] == 5 and state["baselines"][VIEWS[0]][0, 0, 0] == pytest.approx(0.9)
+    assert mirror.stale_writes == 2
+    # touch: the replica's copy at the stored version -> agreed (the step written); an older copy
+    # -> the stored state comes back; a newer copy -> agreed, nothing read.
+    newer.step = 7
+    assert mirror.touch(newer) is True
+    assert mirror.load("fence")["step"] == 8  # the step this predict leaves
+    behind = _session("fence", 3)
+    back = mirror.touch(behind)
+    assert isinstance(back, dict) and back["version"] == 5
+    assert mirror.touch(_session("fence", 6)) is True
+    assert mirror.touch(_session("absent", 1)) is None
+    mirror.client.close()
 
 
 @pytest.mark.parametrize(("field", "value", "why"), [
@@ -97,13 +89,10 @@ def test_what_redis_returns_is_validated_and_a_bad_session_is_lost(redis_url, fi
     client = redis.Redis.from_url(redis_url)
     client.hset(f"n0:session:{name}", mapping={"version": version, "state": blob, "step": 2})
 
-    async def main():
-        mirror = SessionMirror(redis_url, 60.0, views=VIEWS, baseline_shape=SHAPE)
-        loaded = await mirror.load(name) if field != "version" else await mirror.touch(_session(name, 1))
-        await mirror.client.aclose()
-        return loaded, mirror.invalid
-
-    loaded, invalid = _run(main())
+    mirror = SessionMirror(redis_url, 60.0, views=VIEWS, baseline_shape=SHAPE)
+    loaded = mirror.load(name) if field != "version" else mirror.touch(_session(name, 1))
+    mirror.client.close()
+    invalid = mirror.invalid
     assert loaded is None and invalid == 1
     assert not client.exists(f"n0:session:{name}")  # deleted: never used, never refreshed
     assert why in caplog.text

@@ -1,0 +1,298 @@
+"""The fleet's data plane without Ray: replicas (`server.replica.ReplicaServer`, n0-serve on a data
+endpoint) and a front door (`server.front_door.FrontDoor`) forwarding to them over real ZeroMQ
+sockets on loopback, with a real redis-server for the session mirror and the replica registry.
+Placement is sticky, a lost replica's sessions move (counted) and go on, a replica added later takes
+only new sessions, and only the fleet's doors are served. The last test runs a door as a pod
+would: its own PID and mount namespaces, no Ray, no raylet, replicas found in Redis."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import zmq
+
+from client.codec import packb
+from client.n0_client import N0Client
+from server.config import ServerConfig
+
+pytest.importorskip("redis", reason="the mirror needs the fleet extra: pip install -e '.[fleet]'")
+
+TOKEN = "test-fleet-token"
+CONFIG = ServerConfig(bind="tcp://127.0.0.1:0", batch_wait_ms=0.0, log_interval_s=3600)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    from server.policy import Policy
+
+    return Policy.load("tiny", device="cpu")
+
+
+@pytest.fixture(scope="module")
+def redis_url() -> Iterator[str]:
+    if shutil.which("redis-server") is None:
+        pytest.fail("redis-server is not installed (Debian: apt-get install redis-server; .ci/run does)")
+    from tests.fleet_harness import RedisProcess
+
+    server = RedisProcess()
+    yield server.url
+    server.stop()
+
+
+class Fleet:
+    """Replicas and one door in this process; `lister` is what discovery sees."""
+
+    def __init__(self, policy, redis_url: str | None, replicas: int) -> None:
+        from server.front_door import FrontDoor
+
+        self.policy, self.redis_url = policy, redis_url
+        self.replicas: dict[str, object] = {}
+        for i in range(replicas):
+            self.add(f"r{i}")
+        self.door = FrontDoor(CONFIG, TOKEN, replicas, self.lister)
+        self.door.wait_for_replicas(60.0)
+        self._door_thread = threading.Thread(target=self.door.serve, daemon=True)
+        self._door_thread.start()
+        self.address = self.door.address
+
+    def add(self, rid: str):
+        from server.replica import ReplicaServer
+
+        replica = ReplicaServer(self.policy, CONFIG, rid, TOKEN, "127.0.0.1", self.redis_url)
+        replica.start()
+        self.replicas[rid] = replica
+        return replica
+
+    def lister(self) -> dict:
+        return {rid: r.entry() for rid, r in self.replicas.items()}
+
+    def kill(self, rid: str) -> None:
+        self.replicas.pop(rid).stop()
+
+    def stop(self) -> None:
+        self.door.stop()
+        self._door_thread.join(30)
+        for replica in self.replicas.values():
+            replica.stop()
+
+
+class Robot:
+    def __init__(self, address: str, session: str) -> None:
+        self.client = N0Client(address, session=session, timeout_s=60.0)
+        self.spec = self.client.describe()
+        rng = np.random.default_rng(abs(hash(session)) % 2**32)
+        self.images = {c: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for c in self.spec.cameras}
+        self.noise = rng.standard_normal((self.spec.action_horizon, self.spec.action_dim)).astype(np.float32)
+        self.state = np.zeros(self.spec.state_dim, np.float32)
+
+    def predict(self, contact: bool):
+        frame = np.full((64, 64, 3), 90, np.uint8)
+        if contact:
+            frame[16:48, 16:48] = 220
+        return self.client.predict(self.images, {v: frame for v in self.spec.tactile_views}, self.state,
+                                   noise=self.noise)
+
+
+def _wait(condition, what: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, redis_url):
+    fleet = Fleet(policy, redis_url, replicas=2)
+    try:
+        robots = [Robot(fleet.address, f"sticky-{i}") for i in range(8)]
+        homes, before = {}, {}
+        for robot in robots:
+            robot.client.reset(prompt="pick up the ball")
+            assert robot.predict(False).baseline_captured
+            seen = {robot.predict(True).extra["replica"] for _ in range(2)}
+            assert len(seen) == 1
+            homes[robot.client.session] = seen.pop()
+        assert set(homes.values()) == {"r0", "r1"}, homes  # the ring spreads them
+
+        # A third replica: no session moves to it; new ones may land there.
+        fleet.add("r2")
+        _wait(lambda: fleet.door.links.reachable() == 3, "the third replica's link")
+        for robot in robots:
+            assert robot.predict(True).extra["replica"] == homes[robot.client.session]
+        assert fleet.door.links.placement.moves == 0
+        newcomers = {Robot(fleet.address, f"new-{i}").predict(False).extra["replica"] for i in range(12)}
+        assert "r2" in newcomers
+
+        # r0 is gone: its sessions move (each once, counted), their episodes go on from Redis.
+        for robot in robots:
+            before[robot.client.session] = robot.predict(True)
+        on_r0 = [r for r in robots if homes[r.client.session] == "r0"]
+        fleet.kill("r0")
+        _wait(lambda: fleet.door.links.reachable() == 2, "the door to notice r0 is gone")
+        for robot in robots:
+            result = robot.predict(True)
+            name = robot.client.session
+            assert result.implicit_reset is False and result.baseline_captured == ()
+            assert result.step == before[name].step + 1
+            np.testing.assert_allclose(result.actions, before[name].actions, atol=1e-5)
+            if homes[name] == "r0":
+                assert result.extra["replica"] in ("r1", "r2")
+            else:
+                assert result.extra["replica"] == homes[name]
+        assert fleet.door.links.placement.moves == len(on_r0)
+        info = N0Client(fleet.address).info()
+        assert info["fleet"]["session_moves"] == len(on_r0)
+        assert info["fleet"]["replica_states"] == {"RUNNING": 2, "UNREACHABLE": 0}
+    finally:
+        fleet.stop()
+
+
+SLOW_REPLICA = """
+import sys, time
+from server.config import ServerConfig
+from server.policy import Policy
+from server.replica import ReplicaServer
+config = ServerConfig(batch_wait_ms=0.0, log_interval_s=3600)
+policy = Policy.load("tiny", device="cpu")
+replica = ReplicaServer(policy, config, "victim", sys.argv[2], "127.0.0.1", sys.argv[1])
+replica.service.batcher._infer = lambda batch: time.sleep(600)  # never answers a predict
+replica.start()
+print(replica.endpoint, flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.slow
+def test_a_request_in_flight_on_a_lost_replica_is_answered_by_the_next(policy, redis_url):
+    """A replica process killed (SIGKILL) while it holds a predict: the door sends the predict again,
+    the next replica reads the session back from Redis, and the robot gets its one reply."""
+    from server.front_door import HashRing
+
+    victim = subprocess.Popen([sys.executable, "-c", SLOW_REPLICA, redis_url, TOKEN], stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    fleet = None
+    try:
+        assert victim.stdout is not None
+        endpoint = victim.stdout.readline().strip()
+        assert endpoint.startswith("tcp://"), endpoint
+        fleet = Fleet.__new__(Fleet)
+        fleet.policy, fleet.redis_url, fleet.replicas = policy, redis_url, {}
+        fleet.add("r1")
+        entries = {"victim": {"endpoint": endpoint, "pid": victim.pid, "info": {}}}
+        fleet_lister = fleet.lister
+
+        def lister() -> dict:
+            return {**fleet_lister(), **(entries if victim.poll() is None else {})}
+
+        from server.front_door import FrontDoor
+
+        fleet.door = FrontDoor(CONFIG, TOKEN, 2, lister)
+        fleet.door.wait_for_replicas(60.0)
+        fleet._door_thread = threading.Thread(target=fleet.door.serve, daemon=True)
+        fleet._door_thread.start()
+        ring = HashRing(["r1", "victim"])
+        name = next(f"held-{i}" for i in range(1000) if ring.owner(f"held-{i}") == "victim")
+        robot = Robot(fleet.door.address, name)
+        robot.client.reset(prompt="pick up the ball")  # stored in Redis by the victim
+        result: list = []
+        sender = threading.Thread(target=lambda: result.append(robot.predict(False)))
+        sender.start()
+        _wait(lambda: fleet.door.links.snapshot()["in_flight"] == 1, "the predict to be held by the victim")
+        time.sleep(0.5)  # let it arrive there
+        victim.kill()
+        sender.join(60)
+        assert result, "the predict was not answered"
+        assert result[0].extra["replica"] == "r1" and result[0].attempts == 1
+        assert result[0].implicit_reset is False  # the reset was read back from Redis
+        assert fleet.door.links.retried == 1 and fleet.door.links.placement.moves == 1
+    finally:
+        victim.kill()
+        victim.wait(30)
+        if fleet is not None:
+            fleet.stop()
+
+
+def test_only_the_fleets_doors_are_served(policy):
+    from server.replica import ReplicaServer
+    from server.wire import RelayHeader
+
+    replica = ReplicaServer(policy, CONFIG, "lone", TOKEN, "127.0.0.1")
+    replica.start()
+    ctx = zmq.Context.instance()
+    try:
+        for token in ("wrong", TOKEN):
+            sock = ctx.socket(zmq.DEALER)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.connect(replica.endpoint)
+            header = RelayHeader(ref=7, peer=b"client", owner=b"client", session="s", token=token)
+            sock.send_multipart([b"", header.pack(), packb({"cmd": "ping", "id": 1})])
+            answered = sock.poll(3000 if token == "wrong" else 60_000)
+            sock.close()
+            assert bool(answered) == (token == TOKEN)
+        assert replica.server.transport.relay_refused == 1
+        # Headers that are not relay headers: dropped and counted, never a crash.
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(replica.endpoint)
+        for bad in (b"\xc1", packb({"ref": "x"}), packb([1, 2]), b"x" * 5000):
+            sock.send_multipart([b"", bad, packb({"cmd": "ping"})])
+        sock.send_multipart([b""])
+        _wait(lambda: replica.server.transport.relay_refused == 6, "the bad headers to be counted")
+        sock.close()
+    finally:
+        replica.stop()
+
+
+DOOR_IN_A_POD = """
+import os, sys
+sys.modules["ray"] = None  # `import ray` fails here: the door must not need it
+assert os.getpid() == 1, "not in a PID namespace of its own"
+assert not os.listdir("/tmp"), "the Ray session directory is visible"
+from server.front_door import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform != "linux" or os.geteuid() != 0 or shutil.which("unshare") is None,
+                    reason="needs Linux namespaces (unshare, root)")
+def test_a_door_runs_without_ray_as_a_pod_would(policy, redis_url):
+    """No raylet, no Ray session directory, no Ray import: the door finds the replicas in Redis."""
+    from server.replica import ReplicaServer
+
+    replicas = [ReplicaServer(policy, CONFIG, f"pod-{i}", TOKEN, "127.0.0.1", redis_url) for i in range(2)]
+    for replica in replicas:
+        replica.start()
+    # The door's /tmp (where a Ray node keeps its session and sockets) is an empty tmpfs.
+    door = subprocess.Popen(
+        ["unshare", "--pid", "--mount", "--fork", "--mount-proc", "sh", "-c",
+         'mount -t tmpfs tmpfs /tmp && exec "$@"', "sh", sys.executable, "-c", DOOR_IN_A_POD,
+         "--redis", redis_url, "--replicas", "2", "--bind", "tcp://127.0.0.1:0", "--wait-s", "120"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "N0_FLEET_TOKEN": TOKEN, "PYTHONPATH": os.getcwd()})
+    try:
+        assert door.stdout is not None
+        line = door.stdout.readline()
+        assert line.startswith("n0-fleet front door listening on "), (line, door.stderr.read()
+                                                                       if door.poll() is not None else "")
+        address = line.split(" on ", 1)[1].strip()
+        robot = Robot(address, "pod")
+        robot.client.reset(prompt="pick up the ball")
+        assert robot.predict(False).extra["replica"] in ("pod-0", "pod-1")
+        info = N0Client(address).info()
+        assert info["fleet"]["discovery"] == "redis" and info["fleet"]["replica_states"]["RUNNING"] == 2
+    finally:
+        with open(f"/proc/{door.pid}/task/{door.pid}/children") as f:  # the door: PID 1 in there
+            for child in f.read().split():
+                os.kill(int(child), signal.SIGTERM)
+        door.communicate(timeout=60)
+        for replica in replicas:
+            replica.stop()
