@@ -482,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _main(argv)
     except KeyboardInterrupt:
-        interrupted("n0-check", "the check did not finish; nothing was reported")
+        interrupted("n0-check", "stopped before the check finished (no verdict)")
 
 
 def _main(argv: Sequence[str] | None) -> int:

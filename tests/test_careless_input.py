@@ -302,6 +302,6 @@ def test_ctrl_c_ends_check_in_one_line(tmp_path):
     finally:
         proc.kill()
         proc.wait()
-    one_line(proc.returncode, stderr, 130, "n0-check: interrupted:", "nothing was reported")
+    one_line(proc.returncode, stderr, 130, "n0-check: interrupted:", "before the check finished")
     assert stdout == ""
 
