@@ -1,18 +1,21 @@
-"""What the fleet path costs and gives: n0-fleet against a single n0-serve on the same model.
+"""What the fleet path costs and gives: n0-fleet against a single n0-serve on the same model, in one run.
 
-    python benchmarks/bench_fleet.py                       # the bundled grasp-tiny, 200 requests
-    python benchmarks/bench_fleet.py --preset tiny --requests 300 --clients 8
+    python benchmarks/bench_fleet.py                      # the bundled grasp-tiny
+    python benchmarks/bench_fleet.py --rounds 200 --affinity-predicts 10000
 
-Three figures, each from processes started here in this run (Ray and Redis included):
-  1. added latency: one client, predicts back to back (fixed noise, the model's cameras and two
-     tactile views), against `n0-serve` and then against `n0-fleet --replicas 1` with Redis; the
-     fleet minus the single server, median and p99 of the round trip.
-  2. throughput: `--clients` robots (one session each, each waiting for its reply before sending the
-     next) for `--seconds`, against the single `n0-serve` and fleets of 1 and 2 replicas.
-  3. re-homing: on the 2-replica fleet, kill the replica holding a session mid-episode; the time of
-     that session's next predict, which another replica answers from the session read back from Redis.
-Every model process computes with one intra-op thread (OMP_NUM_THREADS=1, what Ray gives a replica
-of one CPU), so the single server and the replicas compare like for like.
+Every process is started here (Ray and Redis included); every model process computes with one
+intra-op thread (OMP_NUM_THREADS=1, what Ray gives a replica of one CPU), so n0-serve and the
+replicas compare like for like. The figures, each against the issue's targets:
+  1. round trip, one client: n0-serve and a 1-replica fleet (with Redis) running side by side,
+     predicts sent to each in turn (interleaved rounds, so load on the machine hits both alike);
+     median and p99 of each and the fleet minus n0-serve.                     target: <= +1 ms
+  2. CPU per predict: CPU time of every process of each (the fleet: its Ray cluster, replica,
+     door and redis-server) over a block of predicts to it alone.              target: <= 1.15x
+  3. an idle fleet's CPU per second, over `--idle-s` without requests.        target: <= 30 ms/s
+  4. affinity: a 2-replica fleet, `--sessions` robots sending `--affinity-predicts` predicts in all,
+     concurrently; sessions that changed replica (the door's count and the replies').  target: 0
+  5. re-homing: SIGKILL of the replica holding a session mid-episode; that session's next predict
+     (the same observation and noise): its time, chunk difference and step.   target: <= 0.5 s
 """
 
 from __future__ import annotations
@@ -22,12 +25,15 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
 from client.local_server import call, start_server
 from client.n0_client import N0Client
 from tests.fleet_harness import FleetProcess, RedisProcess
+
+TICKS = os.sysconf("SC_CLK_TCK")
 
 
 class Robot:
@@ -48,54 +54,83 @@ class Robot:
     def predict(self, contact: bool = True):
         return self.client.predict(self.images, self.tactile[int(contact)], self.state, noise=self.noise)
 
-
-def round_trips(address: str | list[str], requests: int, warmup: int) -> np.ndarray:
-    robot = Robot(address, "latency")
-    for _ in range(warmup):
-        robot.predict()
-    out = []
-    for _ in range(requests):
+    def timed(self) -> float:
         started = time.perf_counter()
+        self.predict()
+        return (time.perf_counter() - started) * 1e3
+
+
+# ---- CPU of a process tree, from /proc --------------------------------------------------------
+def _stat(pid: int) -> list[str] | None:
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return text[text.rindex(")") + 2:].split()  # fields from the state on (the name may hold spaces)
+
+
+def session_cpu_s(sid: int, also: tuple[int, ...] = ()) -> float:
+    """User + system CPU seconds of every live process of session `sid` (and of `also`)."""
+    total = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        fields = _stat(int(entry.name))
+        if fields is not None and (int(fields[3]) == sid or int(entry.name) in also):
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+    return total / TICKS
+
+
+def fmt(a: np.ndarray) -> str:
+    return f"median {np.median(a):8.2f} ms  p99 {np.percentile(a, 99):8.2f} ms"
+
+
+def cpu_per_predict(robot: Robot, cpu, predicts: int) -> float:
+    before = cpu()
+    for _ in range(predicts):
         robot.predict()
-        out.append((time.perf_counter() - started) * 1e3)
-    return np.asarray(out)
+    return (cpu() - before) / predicts * 1e3
 
 
-def throughput(addresses: list[str], clients: int, seconds: float) -> tuple[float, float]:
-    """(predicts/s, median batch) of `clients` robots running back to back for `seconds`."""
-    robots = [Robot(addresses[i % len(addresses)], f"robot-{i}") for i in range(clients)]
-    done: list[int] = [0] * clients
-    batches: list[int] = []
-    stop = time.monotonic() + seconds
+def affinity(addresses: list[str], sessions: int, predicts: int) -> tuple[int, int, float]:
+    """(sessions served by more than one replica, the doors' move count, seconds)."""
+    robots = [Robot(addresses[i % len(addresses)], f"affinity-{i}") for i in range(sessions)]
+    homes: list[set[str]] = [set() for _ in robots]
+    left = [predicts]
+    lock = threading.Lock()
 
     def run(i: int) -> None:
-        while time.monotonic() < stop:
-            batches.append(int(robots[i].predict().extra.get("batch", 1)))
-            done[i] += 1
+        while True:
+            with lock:
+                if left[0] <= 0:
+                    return
+                left[0] -= 1
+            homes[i].add(robots[i].predict().extra["replica"])
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(sessions)]
     started = time.monotonic()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    return sum(done) / (time.monotonic() - started), float(np.median(batches))
+    elapsed = time.monotonic() - started
+    moves = sum(call(a, {"cmd": "info"}, 60.0)["fleet"]["session_moves"] for a in addresses)
+    return sum(1 for h in homes if len(h) > 1), moves, elapsed
 
 
-def rehome(addresses: list[str]) -> tuple[float, bool, bool]:
-    """Seconds of the first predict after the session's replica is killed; (s, implicit reset, same
-    replica)."""
+def rehome(addresses: list[str]) -> tuple[float, float, float, int, bool]:
+    """(ms of a normal predict, ms of the first predict after the session's replica was killed, max
+    |chunk difference|, step advance, answered by another replica)."""
     robot = Robot(addresses, "rehome")
-    robot.predict()
+    normal = float(np.median([robot.timed() for _ in range(5)]))
+    before = robot.predict()
     home = call(addresses[0], {"cmd": "info", "session": "rehome"}, 60.0)["replica"]
     os.kill(home["pid"], signal.SIGKILL)
     started = time.perf_counter()
-    result = robot.predict()
-    return time.perf_counter() - started, result.implicit_reset, result.extra.get("replica") == home["id"]
-
-
-def fmt(a: np.ndarray) -> str:
-    return f"median {np.median(a):7.2f} ms  p99 {np.percentile(a, 99):7.2f} ms"
+    after = robot.predict()
+    took = (time.perf_counter() - started) * 1e3
+    diff = float(np.max(np.abs(after.actions - before.actions)))
+    return normal, took, diff, after.step - before.step, after.extra.get("replica") != home["id"]
 
 
 def main() -> int:
@@ -103,10 +138,12 @@ def main() -> int:
     source = p.add_mutually_exclusive_group()
     source.add_argument("--preset", help="serve a preset (default: the bundled checkpoint)")
     source.add_argument("--checkpoint", help="serve this checkpoint directory")
-    p.add_argument("--requests", type=int, default=200)
+    p.add_argument("--rounds", type=int, default=200, help="interleaved round-trip rounds")
     p.add_argument("--warmup", type=int, default=10)
-    p.add_argument("--clients", type=int, default=8)
-    p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--cpu-predicts", type=int, default=100)
+    p.add_argument("--idle-s", type=float, default=10.0)
+    p.add_argument("--sessions", type=int, default=16)
+    p.add_argument("--affinity-predicts", type=int, default=10_000)
     args = p.parse_args()
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by n0-serve, n0-fleet and its Ray workers
     what = (["--preset", args.preset] if args.preset else
@@ -116,36 +153,53 @@ def main() -> int:
     redis = RedisProcess()
     try:
         with start_server(*common) as single:
-            base = round_trips(single.address, args.requests, args.warmup)
-            alone = throughput([single.address], args.clients, args.seconds)
+            fleet = FleetProcess(*common, "--replicas", "1", "--redis", redis.url, "--bind", "tcp://127.0.0.1:0")
+            try:
+                serve_robot = Robot(single.address, "latency")
+                fleet_robot = Robot(fleet.addresses[0], "latency")
+                for _ in range(args.warmup):
+                    serve_robot.predict()
+                    fleet_robot.predict()
+                base, via = [], []
+                for i in range(args.rounds):  # alternate which goes first
+                    pair = (serve_robot, base), (fleet_robot, via)
+                    for robot, out in (pair if i % 2 == 0 else pair[::-1]):
+                        out.append(robot.timed())
+                base_a, via_a = np.asarray(base), np.asarray(via)
+                fleet_sid = os.getsid(fleet.proc.pid)
+                serve_cpu = cpu_per_predict(serve_robot, lambda: session_cpu_s(-1, (single.proc.pid,)),
+                                            args.cpu_predicts)
+                fleet_cpu = cpu_per_predict(fleet_robot, lambda: session_cpu_s(fleet_sid, (redis.proc.pid,)),
+                                            args.cpu_predicts)
+                idle_before = session_cpu_s(fleet_sid, (redis.proc.pid,))
+                time.sleep(args.idle_s)
+                idle = (session_cpu_s(fleet_sid, (redis.proc.pid,)) - idle_before) / args.idle_s * 1e3
+            finally:
+                fleet.stop()
             single.stop()
-        fleet = FleetProcess(*common, "--replicas", "1", "--redis", redis.url, "--bind", "tcp://127.0.0.1:0")
-        try:
-            fleet_rt = round_trips(fleet.addresses[0], args.requests, args.warmup)
-            one = throughput(fleet.addresses, args.clients, args.seconds)
-        finally:
-            fleet.stop()
         fleet = FleetProcess(*common, "--replicas", "2", "--cpus-per-replica", "0.5", "--redis", redis.url,
                              "--bind", "tcp://127.0.0.1:0", "--front-doors", "2")
         try:
-            two = throughput(fleet.addresses, args.clients, args.seconds)
-            rehome_s, implicit, same = rehome(fleet.addresses)
+            moved, moves, affinity_s = affinity(fleet.addresses, args.sessions, args.affinity_predicts)
+            normal, took, diff, advance, elsewhere = rehome(fleet.addresses)
         finally:
             fleet.stop()
     finally:
         redis.stop()
 
-    print(f"round trip, one client, {args.requests} predicts after {args.warmup} warm-up:")
-    print(f"  n0-serve             {fmt(base)}")
-    print(f"  n0-fleet, 1 replica  {fmt(fleet_rt)}")
-    print(f"  added by the fleet   median {np.median(fleet_rt) - np.median(base):+7.2f} ms  "
-          f"p99 {np.percentile(fleet_rt, 99) - np.percentile(base, 99):+7.2f} ms")
-    print(f"throughput, {args.clients} clients for {args.seconds:.0f} s:")
-    print(f"  n0-serve    {alone[0]:7.1f} predicts/s (median batch {alone[1]:.0f})")
-    print(f"  1 replica   {one[0]:7.1f} predicts/s (median batch {one[1]:.0f})")
-    print(f"  2 replicas  {two[0]:7.1f} predicts/s (median batch {two[1]:.0f}), x{two[0] / one[0]:.2f}")
-    print(f"re-homing: the first predict after its replica was killed took {rehome_s:.2f} s "
-          f"(implicit reset: {implicit}; answered by another replica: {not same})")
+    print(f"1. round trip, one client, {args.rounds} interleaved rounds after {args.warmup} warm-up:")
+    print(f"   n0-serve             {fmt(base_a)}")
+    print(f"   n0-fleet, 1 replica  {fmt(via_a)}")
+    print(f"   fleet - n0-serve     median {np.median(via_a) - np.median(base_a):+8.2f} ms  "
+          f"p99 {np.percentile(via_a, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
+    print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet "
+          f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}; target <= 1.15)")
+    print(f"3. idle fleet: {idle:.1f} ms CPU per second over {args.idle_s:.0f} s (target <= 30)")
+    print(f"4. affinity: {args.affinity_predicts} predicts over {args.sessions} sessions, 2 replicas, "
+          f"{affinity_s:.0f} s: {moved} sessions served by two replicas, {moves} moves counted (target 0)")
+    print(f"5. re-homing: normal predict {normal:.1f} ms; first after SIGKILL of its replica {took:.1f} ms "
+          f"(+{(took - normal) / 1e3:.3f} s; target <= 0.5 s), max |chunk diff| {diff:.2e}, step +{advance}, "
+          f"answered by the other replica: {elsewhere}")
     return 0
 
 

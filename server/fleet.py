@@ -165,14 +165,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         _check_redis(parser.prog, args.redis)
     for name, value in RAY_ENVIRONMENT.items():  # a cluster started here; KubeRay's manifests set them too
         os.environ.setdefault(name, value)
-    local = args.ray_address is None
-    loopback = _is_loopback(args.bind)
-    # A cluster started here listens where the fleet does: on loopback for a loopback --bind.
-    where_ray = {"_node_ip_address": "127.0.0.1"} if local and loopback else {}
+    # Ray's own servers listen on every interface whatever is asked (it replaces a loopback node
+    # address by the host's): docs/security.md. What is ours stays on loopback for a loopback --bind.
     ray.init(address=args.ray_address, include_dashboard=False, log_to_driver=True,
-             logging_level=logging.WARNING, **where_ray)
+             logging_level=logging.WARNING)
     source, load, server, fleet, gpus = _plan(args)
-    if fleet.replica_host is None and local and loopback:
+    if fleet.replica_host is None and args.ray_address is None and _is_loopback(args.bind):
         fleet = dataclasses.replace(fleet, replica_host="127.0.0.1")
     token = os.environ.get(TOKEN_ENV) or secrets.token_hex(16)
     gcs = ray.get_runtime_context().gcs_address

@@ -291,8 +291,14 @@ def test_a_door_runs_without_ray_as_a_pod_would(policy, redis_url):
         assert info["fleet"]["discovery"] == "redis" and info["fleet"]["replica_states"]["RUNNING"] == 2
     finally:
         with open(f"/proc/{door.pid}/task/{door.pid}/children") as f:  # the door: PID 1 in there
-            for child in f.read().split():
-                os.kill(int(child), signal.SIGTERM)
-        door.communicate(timeout=60)
+            children = [int(child) for child in f.read().split()]
+        for child in children:
+            os.kill(child, signal.SIGTERM)
+        try:
+            door.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # it never got as far as its signal handler
+            for child in children:
+                os.kill(child, signal.SIGKILL)
+            door.communicate(timeout=30)
         for replica in replicas:
             replica.stop()
