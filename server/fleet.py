@@ -161,6 +161,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.checkpoint is not None and not os.path.isdir(args.checkpoint):
         fail(parser.prog, f"--checkpoint {args.checkpoint}: no such directory (a checkpoint is a folder "
                           "with config.json and model.safetensors; see docs/model.md)")
+    last_port = door_address(args.bind, args.front_doors - 1).rpartition(":")[2]
+    if last_port.isdigit() and int(last_port) > 65535:
+        fail(parser.prog, f"--bind {args.bind} with --front-doors {args.front_doors}: the last door would "
+                          f"listen on port {last_port}, past 65535 (lower the port)")
     if args.redis:
         _check_redis(parser.prog, args.redis)
     for name, value in RAY_ENVIRONMENT.items():  # a cluster started here; KubeRay's manifests set them too

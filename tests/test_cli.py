@@ -66,6 +66,11 @@ def test_fleet_wrong_checkpoint_path_is_one_line_before_any_cluster(tmp_path):
     assert_one_line_error(proc, "n0-fleet", "no such directory", "nowhere")
 
 
+def test_fleet_doors_past_the_last_port_are_one_line_before_any_cluster():
+    proc = run(entry("server.fleet"), "--bind", "tcp://127.0.0.1:65535", "--front-doors", "2")
+    assert_one_line_error(proc, "n0-fleet", "past 65535", "--front-doors 2")
+
+
 def test_serve_empty_checkpoint_directory_is_one_line(tmp_path):
     proc = run(entry("server.cli"), "--checkpoint", str(tmp_path))
     assert_one_line_error(proc, "n0-serve", "cannot load", "missing config.json")
