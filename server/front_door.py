@@ -101,12 +101,22 @@ def _hash(text: str) -> int:
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big")
 
 
+@dataclass
+class Placed:
+    """Where a session lives, and what the door has seen of it there."""
+
+    replica: str
+    confirmed: bool = False  # the replica has answered it through this door since it was placed
+    step: int = -1  # the step of its last predict reply (-1: none since its last reset)
+    episode: str = ""
+
+
 class Placement:
     """Which replica owns each session: sticky, moved only when its replica is gone. Used on the
     links' thread only."""
 
     def __init__(self, max_placed: int = MAX_PLACED) -> None:
-        self._placed: OrderedDict[str, str] = OrderedDict()  # session -> replica id, least recent first
+        self._placed: OrderedDict[str, Placed] = OrderedDict()  # least recently used first
         self._max = max_placed
         self.live: set[str] = set()
         self._ring = HashRing()
@@ -117,30 +127,39 @@ class Placement:
             self.live = set(live)
             self._ring = HashRing(sorted(self.live))
 
-    def place(self, name: str) -> str | None:
-        """The session's replica (None when no replica is reachable)."""
-        rid = self._placed.get(name)
-        if rid is not None and rid in self.live:
+    def place(self, name: str) -> Placed | None:
+        """The session's placement (None when no replica is reachable)."""
+        placed = self._placed.get(name)
+        if placed is not None and placed.replica in self.live:
             self._placed.move_to_end(name)
-            return rid
+            return placed
         new = self._ring.owner(name)
         if new is None:
             return None
-        if rid is not None:
+        if placed is None:
+            placed = self._placed[name] = Placed(new)
+        else:
             self.moves += 1
-            log.warning("session %r moves from replica %s (gone) to %s (%d moves so far)", name, rid, new,
-                        self.moves)
-        self._placed[name] = new
+            log.warning("session %r moves from replica %s (gone) to %s (%d moves so far)", name,
+                        placed.replica, new, self.moves)
+            placed.replica, placed.confirmed = new, False
         self._placed.move_to_end(name)
         while len(self._placed) > self._max:
             self._placed.popitem(last=False)
-        return new
+        return placed
 
-    def forget(self, name: str) -> None:
-        self._placed.pop(name, None)
-
-    def sessions_on(self, rid: str) -> int:
-        return sum(1 for r in self._placed.values() if r == rid)
+    def answered(self, name: str, replica: str, cmd: str, reply: dict[str, Any]) -> None:
+        """A reply of `replica` to a request of session `name` came back."""
+        placed = self._placed.get(name)
+        if placed is None or placed.replica != replica or reply.get("status") != "ok":
+            return
+        placed.confirmed = True
+        if cmd == "reset":
+            placed.step, placed.episode = -1, str(reply.get("episode", ""))
+        elif cmd == "predict" and isinstance(reply.get("step"), int):
+            placed.step, placed.episode = reply["step"], str(reply.get("episode", ""))
+        elif cmd == "close":
+            self._placed.pop(name, None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -375,19 +394,20 @@ class ReplicaLinks:
                                     "(each was lost); try again")
             self._answer(pending, refusal.reply(pending.request_id))
             return
-        rid = self.placement.place(pending.name)
-        if rid is None:
+        placed = self.placement.place(pending.name)
+        if placed is None:
             refusal = ProtocolError(NOT_READY, "no replica is reachable from this front door; try again")
             self._answer(pending, refusal.reply(pending.request_id))
             return
-        pending.ref, pending.replica = next(self._refs), rid
+        pending.ref, pending.replica = next(self._refs), placed.replica
         pending.attempts += 1
         pending.sent = time.monotonic()
         message = pending.message
         header = RelayHeader(ref=pending.ref, peer=message.peer, owner=message.owner, session=pending.name,
-                             token=self.token)
+                             token=self.token, placed=not placed.confirmed, last_step=placed.step,
+                             last_episode=placed.episode)
         self._pending[pending.ref] = pending
-        self._links[rid].sock.send_multipart([b"", header.pack(), *message.body], copy=False)
+        self._links[placed.replica].sock.send_multipart([b"", header.pack(), *message.body], copy=False)
 
     def _replies(self, link: _Link) -> None:
         while True:
@@ -409,8 +429,8 @@ class ReplicaLinks:
                 reply = unpack_body(frames[2:], self.limits)
             except ValueError as exc:
                 reply = reply_for(exc, pending.request_id, "a replica's reply")
-            if pending.cmd == "close" and isinstance(reply, dict) and reply.get("status") == "ok":
-                self.placement.forget(pending.name)
+            if isinstance(reply, dict):
+                self.placement.answered(pending.name, link.replica, pending.cmd, reply)
             self._answer(pending, reply)
 
     def _answer(self, pending: Pending, reply: Any) -> None:

@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 REDIS_RETRY_S = 5.0  # after a failure, Redis is not asked again for this long (no request waits on it)
 MAX_STATE_BYTES = 64 << 20  # a stored session larger than this is not read
+STEP_FLUSH_S = 0.05  # how often the steps of owned sessions are written (StepWriter)
 
 # KEYS[1] the session; ARGV: version, state, step, ttl. Written only above the stored version.
 _SAVE = """
@@ -235,6 +236,69 @@ def restore_session(session: Any, state: dict[str, Any]) -> None:
     session.frame_shapes = {v: tuple(s) for v, s in state["frame_shapes"].items()}
     session.was_reset, session.episode = state["was_reset"], state["episode"]
     session.version, session.step = state["version"], state["step"]
+
+
+class StepWriter:
+    """The steps of sessions a replica owns, written to Redis off the predict's path: `mark` a session
+    after its predict; a thread writes every marked session once per `STEP_FLUSH_S`, in one
+    pipeline (the `_TOUCH` script: step and TTL, fenced by version). What the write finds is acted
+    on there: Redis lost the session -> written again whole; Redis holds a newer version (another
+    replica changed it) -> `on_stale(name, version)`, so the next request reads it back."""
+
+    def __init__(self, mirror: SessionMirror, on_stale: Any) -> None:
+        import threading
+
+        self.mirror = mirror
+        self.on_stale = on_stale
+        self._dirty: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.flushes = 0
+        self._thread = threading.Thread(target=self._run, name="step-writer", daemon=True)
+        self._thread.start()
+
+    def mark(self, session: Any) -> None:
+        with self._lock:
+            self._dirty[session.name] = session
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.flush()
+
+    def _run(self) -> None:
+        while not self._stop.wait(STEP_FLUSH_S):
+            try:
+                self.flush()
+            except Exception:  # a bug here must not end step writing for good
+                log.exception("writing session steps failed")
+
+    def flush(self) -> None:
+        with self._lock:
+            dirty, self._dirty = self._dirty, {}
+        if not dirty:
+            return
+        sessions = list(dirty.values())
+
+        def run() -> list[Any]:
+            pipe = self.mirror.client.pipeline(transaction=False)
+            for session in sessions:  # its version and step now, not when marked
+                self.mirror._touch(keys=[self.mirror.key(session.name)],
+                                   args=[session.version, session.step, self.mirror.ttl_s], client=pipe)
+            return pipe.execute(raise_on_error=False)
+
+        results = self.mirror._run("steps", run)
+        self.flushes += 1
+        if results is None:  # Redis down: logged by _run; the steps are written with the next change
+            return
+        for session, result in zip(sessions, results, strict=True):
+            if isinstance(result, Exception):
+                log.warning("session %r: writing its step failed (%s)", session.name, result)
+            elif result == []:  # Redis lost it (restarted, or was down at a write): written whole again
+                if session.was_reset:
+                    self.mirror.save(session)
+            elif len(result) == 3:
+                self.on_stale(session.name, int(result[0]))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -54,6 +54,13 @@ class Message:
     # door, which orders and bounds it, and the session name the door routed it by.
     relayed_from: bytes = b""
     session: str | None = None
+    placed: bool = True  # the door has just placed the session here (see server.wire.RelayHeader)
+    last_step: int = -1
+    last_episode: str = ""
+
+    @property
+    def placement(self) -> tuple[bool, int, str]:
+        return self.placed, self.last_step, self.last_episode
 
     @property
     def peer(self) -> bytes:

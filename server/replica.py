@@ -25,7 +25,7 @@ import numpy as np
 
 from client.protocol import PredictRequest, Request, ResetRequest
 from server.config import ServerConfig
-from server.mirror import ReplicaRegistry, SessionMirror, restore_session
+from server.mirror import ReplicaRegistry, SessionMirror, StepWriter, restore_session
 from server.service import Service
 
 log = logging.getLogger(__name__)
@@ -53,31 +53,36 @@ def configure_logging() -> None:
 
 class MirrorKeeper:
     """The replica's `SessionKeeper` (`server.service`): a session read back from Redis where this
-    replica does not hold it or holds an older version, and written there whenever its reset or
-    baselines change (before the predict's reply leaves). Without Redis it only says why a session
-    new to this replica starts again."""
+    replica does not hold it, or where a door has just placed it here and Redis holds a newer version;
+    written there whenever its reset or baselines change (before the predict's reply leaves). While
+    ownership is unchanged a predict costs no Redis round trip: its step is written in the
+    background (`StepWriter`), and a takeover continues from the door's last seen step where that is
+    ahead. Without Redis it only says why a session new to this replica starts again."""
 
     def __init__(self, service: Service, mirror: SessionMirror | None) -> None:
         self.service = service
         self.mirror = mirror
+        self.steps = StepWriter(mirror, self._stale) if mirror is not None else None
         self.rehomed = 0  # sessions read back from Redis
+        self.dropped_stale = 0  # copies dropped because another replica changed the session
 
-    def before(self, name: str, owner: bytes, request: Request) -> str | None:
-        """One round trip at most: `touch` for a session held here (the step written, a newer
-        stored version returned), `load` for one that is not."""
-        if isinstance(request, ResetRequest) and self.mirror is None:
-            return None
+    def before(self, name: str, owner: bytes, request: Request, placed: bool = True,
+               last_step: int = -1, last_episode: str = "") -> str | None:
         if self.mirror is None:
-            return None if name in self.service.sessions else LOST_NO_STORE
+            if isinstance(request, ResetRequest) or name in self.service.sessions:
+                return None
+            return LOST_NO_STORE
         if request.cmd == "close":
             return None
         local = self.service.sessions.get(name)
+        predict = isinstance(request, PredictRequest)
+        if local is not None and predict and not placed:
+            return None  # owned, and nobody else has had it: no round trip
         if local is None:
             state = self.mirror.load(name)
             if state is None:
                 return LOST_NOT_STORED if self.mirror.available else LOST_STORE_DOWN
         else:
-            predict = isinstance(request, PredictRequest)
             state = self.mirror.touch(local) if predict else self.mirror.load(name)
             if state is None:  # Redis lost it (restarted, or was down at a write): write it again
                 if local.was_reset and self.mirror.available:
@@ -88,6 +93,8 @@ class MirrorKeeper:
         with self.service.lock:  # a reset continues the stored version; a predict its episode
             session = self.service.sessions.open(name, owner)
             restore_session(session, state)
+            if last_step >= 0 and last_episode == session.episode:
+                session.step = max(session.step, last_step + 1)  # the store's step may lag the door's
         self.rehomed += 1
         log.info("session %r taken over from Redis (version %d, step %d)", name, session.version,
                  session.step)
@@ -102,9 +109,31 @@ class MirrorKeeper:
             self.mirror.delete(name)
             return
         session = self.service.sessions.get(name)
-        if session is not None and (changed or isinstance(request, ResetRequest)):
+        if session is None:
+            return
+        if changed or isinstance(request, ResetRequest):
             session.version += 1
             self.mirror.save(session)
+        elif isinstance(request, PredictRequest) and self.steps is not None:
+            self.steps.mark(session)
+
+    def _stale(self, name: str, stored_version: int) -> None:
+        """Another replica changed the session (Redis holds a newer version): drop this copy, so the
+        next request reads the session back."""
+        with self.service._session_locks.hold(name):
+            local = self.service.sessions.get(name)
+            if local is None or local.version >= stored_version:
+                return
+            with self.service.lock:
+                self.service.sessions.close(name)
+        self.dropped_stale += 1
+        log.warning("session %r: Redis holds version %d, newer than this replica's %d (another replica "
+                    "changed it); this copy is dropped and read back at the next request", name,
+                    stored_version, local.version)
+
+    def stop(self) -> None:
+        if self.steps is not None:
+            self.steps.stop()
 
 
 class ReplicaServer:
@@ -151,6 +180,7 @@ class ReplicaServer:
                 log.warning("could not withdraw replica %s from the registry: %s", self.replica_id, exc)
         self.server.stop()
         self.serving.join(30)
+        self.keeper.stop()
 
     def entry(self) -> dict[str, Any]:
         """What the registry holds for this replica (and what a door's lister returns)."""

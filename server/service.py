@@ -152,9 +152,12 @@ class SessionKeeper(Protocol):
     """Keeps sessions beyond this process (a fleet replica's Redis mirror, `server.replica`). Both
     run on the reader thread, with the session's lock held (never the service's)."""
 
-    def before(self, name: str, owner: bytes, request: Request) -> str | None:
+    def before(self, name: str, owner: bytes, request: Request, placed: bool, last_step: int,
+               last_episode: str) -> str | None:
         """Bring session `name` up to date before `request` applies; why it is lost where it is
-        (a predict then resets it implicitly and says so), else None."""
+        (a predict then resets it implicitly and says so), else None. `placed`: a fleet door has
+        just placed the session here (ownership may have changed); `last_step`, `last_episode`: the
+        step and episode of its last predict reply the door saw (-1, "": none)."""
 
     def after(self, name: str, request: Request, answer: Answer | None, changed: bool) -> None:
         """`request` applied (`answer`: None for a queued predict); `changed`: the session's
@@ -272,10 +275,12 @@ class Service:
 
     # ---- one message, end to end (reader threads) ----------------------------------------------
     def handle(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
-               reply_to: Any = None, wire: str = "msgpack", name: str | None = None) -> Answer | None:
+               reply_to: Any = None, wire: str = "msgpack", name: str | None = None,
+               placement: tuple[bool, int, str] = (True, -1, "")) -> Answer | None:
         """Decode, validate and answer one message; None when a predict was queued (its reply comes
         through `deliver`, with `reply_to`). `name`: the session, where the shell names it (a fleet
-        door routed the message by it), else the request's or the connection's."""
+        door routed the message by it), else the request's or the connection's. `placement`: what a
+        fleet door says of the session (just placed here; the last step it saw), for the keeper."""
         msg: Any = None
         cmd = "?"
 
@@ -289,7 +294,8 @@ class Service:
             frames = self.policy.frames(request) if isinstance(request, PredictRequest) else None
             return self._dispatch(request, peer=peer, owner=owner, received=received,
                                   decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
-                                  wire=wire, name=name, frames_ms=(time.perf_counter() - decoded) * 1000.0)
+                                  wire=wire, name=name, frames_ms=(time.perf_counter() - decoded) * 1000.0,
+                                  placement=placement)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -299,7 +305,7 @@ class Service:
         return answer
 
     def control(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
-                name: str | None = None) -> Answer | None:
+                name: str | None = None, placement: tuple[bool, int, str] = (True, -1, "")) -> Answer | None:
         """A small message answered without preprocessing (`info`, `ping`, `reset`, `close`, or any
         refusal), or None when it is a predict (a general reader reads it)."""
         msg: Any = None
@@ -313,7 +319,8 @@ class Service:
             if isinstance(request, PredictRequest):
                 return None
             return self._dispatch(request, peer=peer, owner=owner, received=received,
-                                  decode_ms=(time.perf_counter() - received) * 1000.0, name=name)
+                                  decode_ms=(time.perf_counter() - received) * 1000.0, name=name,
+                                  placement=placement)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -337,7 +344,8 @@ class Service:
 
     # ---- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, request: Request, *, peer: bytes, owner: bytes, name: str | None,
-                  reply_to: Any = None, **kwargs: Any) -> Answer | None:
+                  reply_to: Any = None, placement: tuple[bool, int, str] = (True, -1, ""),
+                  **kwargs: Any) -> Answer | None:
         """`apply`, with the keeper asked around it where there is one: before (bring the session up
         to date; why it is lost, where it is), and after (store what changed) — a predict's reply
         leaves only once its session is stored, so a replica lost after the reply loses nothing."""
@@ -347,7 +355,7 @@ class Service:
         gate = _ReplyGate(reply_to) if isinstance(request, PredictRequest) else None
         try:
             with self._session_locks.hold(name):
-                lost = self.keeper.before(name, owner, request)
+                lost = self.keeper.before(name, owner, request, *placement)
                 before = self.sessions.get(name)
                 version = before.changes() if before is not None else None
                 answer = self.apply(request, peer=peer, owner=owner, name=name, implicit_reason=lost,

@@ -208,7 +208,8 @@ class Transport:
             message = Message(envelope, body, now, nbytes, admitted, owner=self._owner(frames))
         else:
             message = Message(envelope, body, now, nbytes, admitted, owner=header.owner, relayed_from=peer,
-                              session=header.session)
+                              session=header.session, placed=header.placed, last_step=header.last_step,
+                              last_episode=header.last_episode)
         message.reply = self._reply_for(message)
         if not self.readers.submit(message):
             message.reply(error_reply(NOT_READY, "the server is shutting down; request not read"))
@@ -347,13 +348,14 @@ class Server:
     def handle(self, message: Message) -> None:
         answer = self.service.handle(message.body, peer=message.peer, owner=message.owner,
                                      received=message.received, reply_to=message, wire=wire_of(message.body),
-                                     name=message.session)
+                                     name=message.session, placement=message.placement)
         if answer is not None:
             message.reply(answer.reply, answer.after)
 
     def control(self, message: Message) -> bool:
         answer: Answer | None = self.service.control(message.body, peer=message.peer, owner=message.owner,
-                                                     received=message.received, name=message.session)
+                                                     received=message.received, name=message.session,
+                                                     placement=message.placement)
         if answer is None:
             return False
         message.reply(answer.reply, answer.after)

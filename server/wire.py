@@ -61,11 +61,13 @@ def make_router(ctx: zmq.Context, config: ServerConfig,
 # A door forwards a client's body frames unchanged behind one header frame, on a DEALER socket:
 # the replica's ROUTER receives `[door, b"", header, body...]` and replies `[door, b"", ref, reply...]`.
 # The header names the client connection (which the replica orders and bounds by, as n0-serve
-# would), who owns the sessions it creates, the session name the door routed it by, and the fleet's
-# token (a replica serves only its doors).
+# would), who owns the sessions it creates, the session name the door routed it by, whether the
+# door has just placed the session there, the last step (and episode) the door saw, and the token
+# (a replica serves only its doors).
 
 RELAY_HEADER_BYTES = 2048
-RELAY_FIELDS = {"ref": int, "peer": bytes, "owner": bytes, "session": str, "token": str}
+RELAY_FIELDS = {"ref": int, "peer": bytes, "owner": bytes, "session": str, "placed": bool, "last_step": int,
+                "last_episode": str, "token": str}
 
 
 @dataclass(frozen=True)
@@ -75,9 +77,15 @@ class RelayHeader:
     owner: bytes
     session: str
     token: str
+    # True until this replica has answered the session through this door: the replica then checks
+    # the session store, which it skips while ownership is unchanged.
+    placed: bool = True
+    last_step: int = -1  # the step of the session's last predict reply the door forwarded (-1: none)
+    last_episode: str = ""  # ... and its episode
 
     def pack(self) -> bytes:
         return packb({"ref": self.ref, "peer": self.peer, "owner": self.owner, "session": self.session,
+                      "placed": self.placed, "last_step": self.last_step, "last_episode": self.last_episode,
                       "token": self.token})
 
 
@@ -93,7 +101,7 @@ def parse_relay_header(frame: Any) -> RelayHeader:
     if not isinstance(fields, dict) or set(fields) != set(RELAY_FIELDS):
         raise ValueError(f"relay header must hold exactly {sorted(RELAY_FIELDS)}")
     for name, kind in RELAY_FIELDS.items():
-        if not isinstance(fields[name], kind) or isinstance(fields[name], bool):
+        if not isinstance(fields[name], kind) or (kind is not bool and isinstance(fields[name], bool)):
             raise ValueError(f"relay header field {name!r} must be {kind.__name__}")
     return RelayHeader(**fields)
 

@@ -4,6 +4,7 @@ validated reads (what Redis returns is never trusted)."""
 from __future__ import annotations
 
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -96,3 +97,38 @@ def test_what_redis_returns_is_validated_and_a_bad_session_is_lost(redis_url, fi
     assert loaded is None and invalid == 1
     assert not client.exists(f"n0:session:{name}")  # deleted: never used, never refreshed
     assert why in caplog.text
+
+
+def test_steps_of_owned_sessions_are_written_in_the_background_and_a_newer_copy_is_noticed(redis_url):
+    import threading
+
+    from server.mirror import SessionMirror, StepWriter
+
+    mirror = SessionMirror(redis_url, 60.0, views=VIEWS, baseline_shape=SHAPE)
+    owned, changed = _session("owned", 2), _session("changed", 2)
+    for session in (owned, changed):
+        assert mirror.save(session)
+    newer = _session("changed", 9)
+    assert mirror.save(newer)  # another replica changed it meanwhile
+    stale: list[tuple[str, int]] = []
+    seen = threading.Event()
+    writer = StepWriter(mirror, lambda name, version: (stale.append((name, version)), seen.set()))
+    try:
+        owned.step = changed.step = 11
+        writer.mark(owned)
+        writer.mark(changed)
+        assert seen.wait(30), "the newer stored version was not noticed"
+        assert stale == [("changed", 9)]
+        assert mirror.load("owned")["step"] == 11  # the owned session's step, fenced by its version
+        assert mirror.load("changed")["step"] == 3  # the newer copy is left as it is
+        mirror.client.delete(mirror.key("owned"))  # Redis lost it: the next write stores it whole
+        owned.step = 12
+        writer.mark(owned)
+        deadline = time.monotonic() + 30
+        while mirror.load("owned") is None:
+            assert time.monotonic() < deadline, "a session Redis lost was not written again"
+            time.sleep(0.05)
+        assert mirror.load("owned")["step"] == 12
+    finally:
+        writer.stop()
+        mirror.client.close()
