@@ -202,3 +202,37 @@ def test_the_label_sidecar_is_written_read_and_checked(tmp_path):
     assert any("episode 2 has no labels" in p for p in problems)
     (tmp_path / "meta" / "n0_advantage.json").write_text(json.dumps({"stages": ["a"]}))
     assert any("stage indices outside 0..0" in p for p in check_labels(tmp_path, {0: 12, 1: 8}))
+
+
+def test_auc_is_the_chance_a_success_scores_above_a_failure():
+    from training.alter import auc
+
+    assert auc([0.9, 0.8], [0.1, 0.2]) == 1.0 and auc([0.1], [0.9]) == 0.0
+    assert auc([0.5, 0.9], [0.5, 0.1]) == pytest.approx((0.5 + 1 + 1 + 1) / 4)  # a tie counts half
+    with pytest.raises(ValueError, match="both classes"):
+        auc([], [0.1])
+
+
+def test_the_label_check_refuses_labels_that_favour_failures_or_do_not_separate_outcomes():
+    from training.alter import check_labels
+
+    def row(category, success, positive, final, frames=100):
+        return {"category": category, "success": success, "positive": positive, "frames": frames,
+                "final_progress": final, "mean_local_change": final / 10}
+
+    good = [row("demonstration", True, 40, 1.0), row("autonomous", True, 35, 0.95),
+            row("hil", True, 30, 0.9), row("autonomous", False, 20, 0.5), row("hil", False, 25, 0.6)]
+    result = check_labels(good, min_auc=0.7)
+    assert result["passed"] and result["reasons"] == []
+    assert result["auc_final_progress"] == 1.0 and result["positive_share"]["demonstration"] == 0.4
+    assert result["positive_share"]["policy_failure"] == pytest.approx(0.225)
+    # The shipped corpus's failure: demonstrations fewer positives than failing rollouts, and a final
+    # progress that does not tell a crushed ball from a held one.
+    bad = [row("demonstration", True, 23, 0.7), row("autonomous", True, 30, 0.6),
+           row("autonomous", False, 31, 0.7), row("autonomous", False, 31, 0.6)]
+    result = check_labels(bad, min_auc=0.7)
+    assert not result["passed"] and len(result["reasons"]) == 2
+    assert "fewer positives (0.23) than failing policy episodes (0.31)" in result["reasons"][1]
+    assert "AUC 0.25 < 0.7" in result["reasons"][0]
+    only_demos = check_labels([row("demonstration", True, 40, 1.0)], min_auc=0.7)
+    assert not only_demos["passed"] and "both outcomes" in only_demos["reasons"][0]

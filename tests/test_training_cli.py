@@ -230,6 +230,22 @@ def test_plot_names_the_episodes_a_dataset_holds(alter_env, tmp_path):
     assert not (tmp_path / "p.png").exists()
 
 
+@pytest.mark.slow
+def test_check_refuses_labels_it_cannot_vouch_for(alter_env, tmp_path):
+    demos, one, ann, pm = alter_env
+    report = tmp_path / "check.json"
+    proc = run([str(BIN / "n0-alter"), "check", str(demos), str(one), "--progress-model", str(pm),
+                "--annotations", str(ann), "--out", str(report), "--no-progress"])
+    assert proc.returncode == 1, proc.stderr  # demonstrations only: no policy episode to tell apart
+    assert proc.stderr.strip().splitlines() == [
+        "n0-alter check: failed: needs policy episodes of both outcomes (0 successes, 0 failures); needs "
+        "demonstrations and failing policy episodes to compare positive shares; do not train a policy on "
+        "these labels"]
+    result = json.loads(report.read_text())
+    assert not result["passed"] and result["episodes"]["demonstration"] == 3 and len(result["rows"]) == 3
+    assert all(0 <= r["positive"] <= r["frames"] == 170 for r in result["rows"])
+
+
 def test_a_stage_no_frame_reached_says_no_samples():
     from training.alter import stage_summary
 

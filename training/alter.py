@@ -31,6 +31,9 @@ import numpy as np
 from client.cli import HelpFormatter, fail, interrupted, progress
 from episodes.layout import category_from_notes
 
+# L_prog's event settings (training.progress; repeated so that --help needs no torch)
+EVENT_FRACTION, MARGIN, EVENT_WEIGHT = 0.05, 0.02, 0.1
+
 # ---------------------------------------------------------------------------------------------
 # annotate
 
@@ -101,7 +104,8 @@ def stage_weights_for(annotations: dict[str, Any], targets: str) -> np.ndarray:
 
 def _pairs_sources(annotations: dict[str, Any], event_roots: Sequence[str], targets: str = "alter"
                    ) -> tuple[list, list, list]:
-    """(datasets, demonstration pairs' sources (dataset, episode, φ), events (dataset, episode, a, b, y))."""
+    """(datasets, demonstration pairs' sources (dataset, episode, φ), events (dataset, episode, a, b, y,
+    kind))."""
     from episodes.dataset import open_dataset
     from training.stages import EpisodeSignals, StageInterval, event_pairs
     from training.stages import progress as stage_progress
@@ -121,7 +125,7 @@ def _pairs_sources(annotations: dict[str, Any], event_roots: Sequence[str], targ
         datasets.append(ds)
         for index in ds.episodes:
             for pair in event_pairs(EpisodeSignals.from_episode(ds.episode(index))):
-                events.append((len(datasets) - 1, index, pair.a, pair.b, pair.y))
+                events.append((len(datasets) - 1, index, pair.a, pair.b, pair.y, pair.kind))
     return datasets, demos, events
 
 
@@ -140,15 +144,19 @@ def train_progress_command(args: argparse.Namespace) -> int:
         f"progress model from {args.init}: {sum(p.numel() for p in model.parameters()):,} parameters; "
         f"{len(demos)} demonstrations, {len(events)} event pairs"
     )
+    kinds = sorted({kind for *_, kind in events})
     log = train_progress_model(
         model,
         obs,
         demos,
-        events,
+        [event[:5] for event in events],
         steps=args.steps,
         batch_size=args.batch_size,
         lr=args.lr,
         seed=args.seed,
+        event_fraction=args.event_fraction,
+        margin=args.margin,
+        event_weight=args.event_weight,
         progress=None if args.bar else False,
     )
     info = {
@@ -161,6 +169,10 @@ def train_progress_command(args: argparse.Namespace) -> int:
         "lr": args.lr,
         "demonstrations": len(demos),
         "event_pairs": len(events),
+        "event_pairs_by_kind": {kind: sum(e[5] == kind for e in events) for kind in kinds},
+        "event_fraction": args.event_fraction,
+        "margin": args.margin,
+        "event_weight": args.event_weight,
         "final_loss": float(np.mean([r["loss"] for r in log[-20:]])),
     }
     save_progress_model(model, args.out, info)
@@ -176,23 +188,18 @@ def train_progress_command(args: argparse.Namespace) -> int:
 # label
 
 
-def label_command(args: argparse.Namespace) -> int:
+def _score_datasets(args: argparse.Namespace, verb: str
+                    ) -> tuple[Any, list[Any], list[list[Any]], np.ndarray]:
+    """Score every frame of every episode of ``args.data`` with the progress model (φ̂, r̂, stage):
+    (annotations, datasets, scores per dataset, the stage weights)."""
     from episodes.dataset import open_dataset
     from model.preprocess import Preprocessor
-    from training.advantage import (
-        HORIZON,
-        RECOVERY_REFERENCES,
-        recovery_offset,
-        score_episode,
-        thresholds,
-        write_advantage_labels,
-    )
+    from training.advantage import HORIZON, RECOVERY_REFERENCES, recovery_offset, score_episode
     from training.progress import Observations, load_progress_model, score_pairs
 
     annotations = _load_annotations(args.annotations)
     info = json.loads((Path(args.progress_model) / "progress.json").read_text())
     weights = stage_weights_for(annotations, info.get("targets", "alter"))
-    names = annotations["template"]
     model = load_progress_model(args.progress_model)
     cfg = model.backbone.config
     pre = Preprocessor.from_checkpoint(args.progress_model, cfg, model.backbone.deploy)
@@ -201,13 +208,10 @@ def label_command(args: argparse.Namespace) -> int:
     references = _clean_references(annotations, datasets)
     print(f"scoring {sum(len(ds.episodes) for ds in datasets)} episodes of {len(datasets)} dataset(s) with "
           f"{args.progress_model}", flush=True)
-    all_scores = []
     per_dataset = []
     for d, ds in enumerate(datasets):
         scores = []
-        for index in progress(
-            ds.episodes, f"labelling {ds.root.name}", None if args.bar else False, unit="ep"
-        ):
+        for index in progress(ds.episodes, f"{verb} {ds.root.name}", None if args.bar else False, unit="ep"):
             length = ds.episode(index).length
 
             def score(a, b, d=d, index=index):
@@ -215,14 +219,20 @@ def label_command(args: argparse.Namespace) -> int:
 
             offset = 0.0
             if category_from_notes(ds.episode_meta(index).get("notes")) == "recovery" and references:
-                starts = [
-                    float(_cross_score(model, obs, (d, index), ref))
-                    for ref in references[:RECOVERY_REFERENCES]
-                ]
+                starts = [float(_cross_score(model, obs, (d, index), ref))
+                          for ref in references[:RECOVERY_REFERENCES]]
                 offset = recovery_offset(starts)
             scores.append(score_episode(index, length, score, weights, offset, args.horizon or HORIZON))
         per_dataset.append(scores)
-        all_scores.extend(scores)
+    return annotations, datasets, per_dataset, weights
+
+
+def label_command(args: argparse.Namespace) -> int:
+    from training.advantage import HORIZON, thresholds, write_advantage_labels
+
+    annotations, datasets, per_dataset, weights = _score_datasets(args, "labelling")
+    names = annotations["template"]
+    all_scores = [s for scores in per_dataset for s in scores]
     q = thresholds(all_scores, len(names), args.rho)
     for ds, scores in zip(datasets, per_dataset, strict=True):
         meta = {
@@ -246,6 +256,111 @@ def label_command(args: argparse.Namespace) -> int:
         frames = np.concatenate([label_of(s, q) for s in scores]) if scores else np.zeros(0, bool)
         share = f"positive {frames.mean():.2f}" if frames.size else "no samples"
         print(f"  {ds.root}: {len(scores)} episodes, {frames.size} frames, {share}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# check
+
+
+def auc(positives: Sequence[float], negatives: Sequence[float]) -> float:
+    """The area under the ROC curve of a score separating `positives` from `negatives`: the chance
+    that a random positive scores above a random negative (ties count half; Mann-Whitney U)."""
+    p, n = np.asarray(positives, np.float64), np.asarray(negatives, np.float64)
+    if p.size == 0 or n.size == 0:
+        raise ValueError(f"auc: needs both classes, got {p.size} positives and {n.size} negatives")
+    above = (p[:, None] > n[None, :]).sum() + 0.5 * (p[:, None] == n[None, :]).sum()
+    return float(above / (p.size * n.size))
+
+
+POLICY_CATEGORIES = ("autonomous", "hil")  # episodes a policy drove: the ones success must be told from
+
+
+def check_labels(rows: Sequence[dict[str, Any]], min_auc: float) -> dict[str, Any]:
+    """The label check on scored held-out episodes (`rows`: category, success, positive, frames,
+    final_progress, mean_local_change each): demonstrations must get a larger share of positive
+    frames than failing policy episodes, and the final φ̂ of policy episodes must separate success
+    from failure with an AUC of at least `min_auc`. Returns the figures and `passed`, `reasons`."""
+    def share(selected: list[dict[str, Any]]) -> float | None:
+        frames = sum(r["frames"] for r in selected)
+        return None if not frames else sum(r["positive"] for r in selected) / frames
+
+    demos = [r for r in rows if r["category"] == "demonstration"]
+    policy = [r for r in rows if r["category"] in POLICY_CATEGORIES]
+    won, lost = [r for r in policy if r["success"]], [r for r in policy if not r["success"]]
+    result: dict[str, Any] = {
+        "episodes": {"demonstration": len(demos), "policy_success": len(won), "policy_failure": len(lost)},
+        "positive_share": {"demonstration": share(demos), "policy_success": share(won),
+                           "policy_failure": share(lost)},
+        "auc_final_progress": None, "auc_mean_local_change": None, "auc_positive_share": None,
+        "min_auc": min_auc,
+    }
+    reasons = []
+    if won and lost:
+        result["auc_final_progress"] = auc([r["final_progress"] for r in won],
+                                           [r["final_progress"] for r in lost])
+        result["auc_mean_local_change"] = auc([r["mean_local_change"] for r in won],
+                                              [r["mean_local_change"] for r in lost])
+        result["auc_positive_share"] = auc([r["positive"] / r["frames"] for r in won],
+                                           [r["positive"] / r["frames"] for r in lost])
+        if result["auc_final_progress"] < min_auc:
+            reasons.append(f"final progress separates policy successes from failures with AUC "
+                           f"{result['auc_final_progress']:.2f} < {min_auc}")
+    else:
+        reasons.append(f"needs policy episodes of both outcomes ({len(won)} successes, {len(lost)} failures)")
+    d, f = result["positive_share"]["demonstration"], result["positive_share"]["policy_failure"]
+    if d is None or f is None:
+        reasons.append("needs demonstrations and failing policy episodes to compare positive shares")
+    elif not d > f:
+        reasons.append(f"demonstrations got fewer positives ({d:.2f}) than failing policy episodes ({f:.2f})")
+    result["passed"], result["reasons"] = not reasons, reasons
+    return result
+
+
+def check_command(args: argparse.Namespace) -> int:
+    from episodes.labels import read_labels
+    from training.advantage import labels as label_of
+    from training.advantage import thresholds
+
+    annotations, datasets, per_dataset, _ = _score_datasets(args, "checking")
+    names = annotations["template"]
+    if args.thresholds_from:
+        stored = read_labels(args.thresholds_from)[1].get("thresholds") or []
+        if len(stored) != len(names):
+            raise ValueError(f"--thresholds-from {args.thresholds_from}: {len(stored)} thresholds for "
+                             f"{len(names)} stages; label the corpus with these annotations first")
+        q = np.array([np.nan if v is None else float(v) for v in stored])
+    else:
+        q = thresholds([s for scores in per_dataset for s in scores], len(names), args.rho)
+    rows = []
+    for ds, scores in zip(datasets, per_dataset, strict=True):
+        last = max(1, round(ds.fps))  # the final second
+        for sc in scores:
+            meta = ds.episode_meta(sc.episode)
+            rows.append({"dataset": str(ds.root), "episode": sc.episode,
+                         "category": category_from_notes(meta.get("notes")),
+                         "success": meta.get("outcome") == "success",
+                         "positive": int(label_of(sc, q).sum()), "frames": int(sc.progress.size),
+                         "final_progress": float(sc.progress[-last:].mean()),
+                         "mean_local_change": float(sc.local_change.mean())})
+    result = check_labels(rows, args.min_auc)
+    result.update(progress_model=str(args.progress_model),
+                  thresholds=[None if np.isnan(v) else float(v) for v in q],
+                  thresholds_from=args.thresholds_from, rows=rows)
+    shares = result["positive_share"]
+    print("positive share: " + ", ".join(
+        f"{k} {'-' if v is None else f'{v:.2f}'} ({result['episodes'][k]} ep)" for k, v in shares.items()))
+    for key in ("auc_final_progress", "auc_mean_local_change", "auc_positive_share"):
+        value = result[key]
+        print(f"{key}: {'-' if value is None else f'{value:.3f}'} (policy successes vs failures)")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    if not result["passed"]:
+        print(f"n0-alter check: failed: {'; '.join(result['reasons'])}; do not train a policy on these "
+              "labels", file=sys.stderr)
+        return 1
+    print("passed: the labels may be trained on")
     return 0
 
 
@@ -507,6 +622,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=16)
     t.add_argument("--lr", type=float, default=1e-4)
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--event-fraction", type=float, default=EVENT_FRACTION,
+                   help=f"share of the pairs drawn from the events (default {EVENT_FRACTION})")
+    t.add_argument("--margin", type=float, default=MARGIN,
+                   help=f"the events' hinge margin m: A must exceed it in the event's order "
+                        f"(default {MARGIN})")
+    t.add_argument("--event-weight", type=float, default=EVENT_WEIGHT,
+                   help=f"weight of an event sample's loss beside a demonstration pair's "
+                        f"(default {EVENT_WEIGHT})")
     t.add_argument("--targets", choices=("alter", "chi0"), default="alter",
                    help="progress targets: ALTER's (duration-calibrated stages and event pairs) or the "
                         "chi0-style stage-advantage baseline's (every stage an equal share, elapsed time "
@@ -519,6 +642,21 @@ def build_parser() -> argparse.ArgumentParser:
     lab.add_argument("--annotations", required=True)
     lab.add_argument("--rho", type=float, default=0.3, help="share of each stage's frames labelled positive")
     lab.add_argument("--horizon", type=int, default=None, help="H of the local change (default 50)")
+    ch = sub.add_parser("check", help="check a progress model's labels on held-out episodes before any "
+                        "policy trains on them", formatter_class=HelpFormatter)
+    ch.add_argument("data", nargs="+", help="held-out datasets: demonstrations and policy rollouts "
+                    "(autonomous, hil), seeds the progress model never saw")
+    ch.add_argument("--progress-model", required=True)
+    ch.add_argument("--annotations", required=True)
+    ch.add_argument("--thresholds-from", default=None, metavar="DATASET",
+                    help="a dataset `label` wrote, whose per-stage thresholds to use (default: the top rho "
+                         "of the checked episodes themselves)")
+    ch.add_argument("--rho", type=float, default=0.3, help="without --thresholds-from: the positive share")
+    ch.add_argument("--horizon", type=int, default=None, help="H of the local change (default 50)")
+    ch.add_argument("--min-auc", type=float, default=0.7,
+                    help="the final progress must separate policy successes from failures at least this "
+                         "well (default 0.7)")
+    ch.add_argument("--out", default=None, help="write the figures and every episode's scores here (JSON)")
     pl = sub.add_parser("plot", help="plot predicted progress over episodes", formatter_class=HelpFormatter)
     pl.add_argument("data")
     pl.add_argument("--episodes", type=_episodes, default=None)
@@ -528,7 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--title", default=None, help="the figure's title (default: predicted progress, and the "
                     "dataset's path from its corpus folder)")
     pl.add_argument("--rerun", default=None, help="also log the curves to Rerun: spawn | save:DIR")
-    for sp in (a, t, lab, pl):
+    for sp in (a, t, lab, ch, pl):
         sp.add_argument("--cache-dir", default=None, help="decoded-frame cache (default: memory)")
         sp.add_argument(
             "--no-progress", dest="bar", action="store_false", help="no progress bar (shown on a terminal)"
@@ -542,6 +680,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "annotate": annotate_command,
         "train-progress": train_progress_command,
         "label": label_command,
+        "check": check_command,
         "plot": plot_command,
     }
     try:
@@ -560,6 +699,7 @@ INTERRUPTED_KEEPS = {
     "label": "no labels written (they are written once every dataset is scored: the thresholds are "
              "over the whole corpus); existing labels are unchanged",
     "plot": "no figure written",
+    "check": "nothing written",
 }
 
 

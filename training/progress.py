@@ -280,9 +280,15 @@ def train_progress_model(model: PairwiseProgress, obs: Observations,
                          demos: Sequence[tuple[int, int, np.ndarray]],
                          events: Sequence[tuple[int, int, int, int, int]], *, steps: int,
                          batch_size: int = 16, lr: float = 1e-4, seed: int = 0,
-                         event_fraction: float = EVENT_FRACTION,
+                         event_fraction: float = EVENT_FRACTION, margin: float = MARGIN,
+                         event_weight: float = EVENT_WEIGHT,
                          progress: bool | None = None) -> list[dict[str, float]]:
     """Optimize L_prog for `steps` steps (AdamW; the encoder and the head train); returns the log."""
+    if not 0.0 <= event_fraction <= 1.0:
+        raise ValueError(f"event_fraction: expected a share in [0, 1], got {event_fraction}")
+    for name, value in (("margin", margin), ("event_weight", event_weight)):
+        if not value >= 0.0:
+            raise ValueError(f"{name}: expected a number >= 0, got {value}")
     from tqdm import tqdm
 
     rng = np.random.default_rng(seed)
@@ -297,7 +303,7 @@ def train_progress_model(model: PairwiseProgress, obs: Observations,
         batch = obs.batch(sample_pairs(rng, demos, events, batch_size, event_fraction))
         a = model(batch["images_a"], batch["masks_a"], batch["images_b"], batch["masks_b"], batch["tokens"],
                   batch["token_mask"])
-        loss, terms = progress_loss(a, batch["target"], batch["is_event"], batch["y"])
+        loss, terms = progress_loss(a, batch["target"], batch["is_event"], batch["y"], margin, event_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
