@@ -3,10 +3,14 @@
     python benchmarks/bench_model.py                     # tiny and mid presets on this machine
     python benchmarks/bench_model.py --presets tiny --repeats 50
     python benchmarks/bench_model.py --load-rss          # full-size n0-vtla bf16 checkpoint: RSS / size
+    python benchmarks/bench_model.py --compile           # eager vs torch.compile'd predict, same run
+    python benchmarks/bench_model.py --compile max-autotune --batches 1 4
 
 Latency parts of one predict (batch 1, 3 cameras, 4 tactile views with contact, 10 steps):
 preprocess (frames -> tensors, prompt -> tokens), prefix (SigLIP + llm, K/V cached), z (tactile
 encoder + predictor), denoise (10 expert steps). Figures are medians and p99 over the repeats.
+With --compile: only predict, eager `sample_actions` against `model.compiled.CompiledSampler` at
+each batch size (one bucket each, compiled first: its warm-up time is printed), and their max |Δ|.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import torch
 
 import model as n0
 from model.checkpoint import WEIGHTS_FILE, checkpoint_specs, write_safetensors
+from model.compiled import CompiledSampler
 from model.config import DeployConfig, apply_overrides, dump_config_json, preset
 from model.preprocess import Preprocessor
 
@@ -103,6 +108,40 @@ def bench_preset(name: str, repeats: int) -> None:
     print(f"  tactile on / off predict: {np.median(total_ms) / np.median(off_ms):.2f}x")
 
 
+def batched(obs: dict, noise: torch.Tensor, batch: int) -> dict:
+    """One observation repeated `batch` times, each row with its own noise."""
+    out = {k: [x.expand(batch, *x.shape[1:]).contiguous() for x in v] if isinstance(v, list)
+           else v.expand(batch, *v.shape[1:]).contiguous() for k, v in obs.items()}
+    gen = torch.Generator().manual_seed(batch)
+    out["noise"] = torch.randn(batch, *noise.shape[1:], generator=gen)
+    return out
+
+
+def bench_compiled(name: str, mode: str, batches: list[int], repeats: int) -> None:
+    """Eager against compiled predict, in this process, at each batch size."""
+    cfg = preset(name)
+    m = n0.load(name)
+    pre = Preprocessor.from_checkpoint(None, cfg, DeployConfig())
+    obs = preprocess(pre, cfg, raw_request(cfg, np.random.default_rng(0)))
+    noise = torch.zeros(1, cfg.action_horizon, cfg.action_dim)
+    sampler = CompiledSampler(m, mode, buckets=batches)
+    print(f"\n== preset {name}: eager vs --compile {mode} (torch.compile mode {sampler.torch_mode}), "
+          f"{sum(p.numel() for p in m.parameters()) / 1e6:.1f} M parameters, 3 cameras, 4 tactile views, "
+          f"{cfg.num_steps} steps")
+    t0 = time.perf_counter()
+    warm = sampler.warm_up()
+    print(f"  warm-up (compile) {time.perf_counter() - t0:.1f} s: "
+          + ", ".join(f"batch {b} {s:.1f} s" for b, s in warm.items()))
+    for b in batches:
+        inputs = batched(obs, noise, b)
+        eager_ms, ref = timed(lambda inputs=inputs: m.sample_actions(**inputs), repeats)
+        compiled_ms, out = timed(lambda inputs=inputs: sampler.sample_actions(**inputs), repeats)
+        print(f"  batch {b} eager     {stats(eager_ms)}")
+        print(f"  batch {b} compiled  {stats(compiled_ms)}   eager / compiled "
+              f"{np.median(eager_ms) / np.median(compiled_ms):.2f}x, max |delta| "
+              f"{(ref - out).abs().max().item():.2e}")
+
+
 # ------------------------------------------------------------------ peak RSS at load
 # Each child prints ru_maxrss (KiB) and VmHWM (KiB, its own address space's high-water mark).
 PEAKS = """
@@ -172,6 +211,9 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--presets", nargs="+", default=["tiny", "mid"])
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--compile", nargs="?", const="default", choices=("default", "max-autotune"),
+                        help="only eager vs compiled predict (default mode when given without a value)")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1], help="batch sizes with --compile")
     parser.add_argument("--load-rss", action="store_true", help="only the peak-RSS-at-load measurement")
     parser.add_argument("--rss-preset", default="n0-vtla")
     parser.add_argument("--keep", type=Path, default=None,
@@ -188,8 +230,13 @@ def main() -> None:
     if args.load_rss:
         bench_load_rss(args.rss_preset, args.keep)
         return
+    if min(args.batches) < 1:
+        parser.error(f"--batches: expected positive integers, got {args.batches}")
     for name in args.presets:
-        bench_preset(name, args.repeats)
+        if args.compile:
+            bench_compiled(name, args.compile, args.batches, args.repeats)
+        else:
+            bench_preset(name, args.repeats)
 
 
 if __name__ == "__main__":

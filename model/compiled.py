@@ -121,6 +121,9 @@ class CompiledSampler:
         self.torch_mode = None if mode is None else torch_mode(mode, self.device)
         self.cuda_graphs = self.torch_mode in ("reduce-overhead", "max-autotune")
         self.warmup_s: dict[int, float] = {}
+        # num_steps -> (t of each step, dt) on the device, made once: a host-to-device copy inside
+        # the loop would make the host wait between CUDA graph replays
+        self._schedules: dict[int, tuple[list[Tensor], Tensor]] = {}
         self._eager_batches = 0  # batches wider than the largest bucket (run by the eager sampler)
 
         def prefix(*args: Any) -> Any:
@@ -203,7 +206,7 @@ class CompiledSampler:
              warm: bool, tactile: Tensor | None = None, tactile_masks: Tensor | None = None,
              tactile_zero: Tensor | None = None) -> Tensor | tuple[Tensor, Tensor | None]:
         m = self.model
-        times = flow_times(num_steps)
+        times, dt = self._schedule(num_steps)
         # The checks (and their host syncs) all happen here, before any graph runs.
         images, image_masks, lang_tokens, lang_masks = m._check_prefix_inputs(
             images, image_masks, lang_tokens, lang_masks)
@@ -250,15 +253,21 @@ class CompiledSampler:
                     tactile = torch.zeros(rows, views, 3, s, s, device=device)
                 z, z_tokens = self._latent(pad, hidden, tactile.to(device)[row_index], present[row_index],
                                            zero[row_index])
-            dt = torch.tensor(-1.0 / num_steps, dtype=torch.float32, device=device)
             x_t = noise[row_index]
             for t in times:
-                x_t = self._step(pad, kv, z_tokens, x_t, t.to(device), dt)
+                x_t = self._step(pad, kv, z_tokens, x_t, t, dt)
         # Out of the CUDA graphs' memory pool before the next predict overwrites it.
         actions = x_t[:rows].clone()
         if return_latent:
             return actions, None if z is None else z[:rows].clone()
         return actions
+
+    def _schedule(self, num_steps: int) -> tuple[list[Tensor], Tensor]:
+        if num_steps not in self._schedules:
+            times = [t.to(self.device) for t in flow_times(num_steps)]  # each its own (aligned) tensor
+            dt = torch.tensor(-1.0 / num_steps, dtype=torch.float32, device=self.device)
+            self._schedules[num_steps] = (times, dt)
+        return self._schedules[num_steps]
 
     def _no_recompile(self, warm: bool) -> contextlib.AbstractContextManager[Any]:
         """After warm-up a compiled call must find its graph: compiling again would stall a predict."""

@@ -49,7 +49,7 @@ def observation(cfg, batch: int, seed: int = 0, views: str = "mixed") -> dict:
             masks = torch.ones(batch, v, dtype=torch.bool)
             masks[0, 1] = False
             zero = torch.zeros(batch, v, dtype=torch.bool)
-            zero[-1, 2] = True
+            zero[-1, v - 1] = True
             obs["tactile_masks"], obs["tactile_zero"] = masks, zero
     return obs
 
@@ -310,7 +310,8 @@ def test_n0_serve_core_serves_compiled_and_says_so():
     robot, tokens, mask = policy.tokens("pick up the cube", np.full(10, 0.1, np.float32), None)
     size = policy.config.tactile.encoder.image_size
     diffs = TactileDifferences(views=views[:3], zero=frozenset(views[1:2]), captured=[],
-                               diffs={views[0]: rng.uniform(-1, 1, (3, size, size)).astype(np.float32)})
+                               diffs={v: rng.uniform(-1, 1, (3, size, size)).astype(np.float32)
+                                      for v in (views[0], views[2])})
     noise = rng.standard_normal((2, policy.config.action_horizon, policy.config.action_dim), np.float32)
     plain = [policy.inputs(frames, tokens, mask, diffs, noise[i], robot, "p", None) for i in range(2)]
     probed = policy.inputs(frames, tokens, mask, diffs, noise[0], robot, "p", "zero_contact")
