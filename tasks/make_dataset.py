@@ -121,6 +121,7 @@ def record_episode(recorder, seed: int, config: GraspConfig | None = None,
     outcome = env.outcome()
     outcome["driver"] = "expert" if policy is None else "policy"
     outcome["category"] = "demonstration" if policy is None else "hil" if hil else "autonomous"
+    outcome["chunk_starts"] = labels.chunk_starts
     if policy is not None:
         outcome["policy_chunks"] = driver.policy_chunks
     if hil:
@@ -223,12 +224,15 @@ class _Labels(Subscriber):
         # Same per-episode perception and timing as the expert (seeded alike), its own noise stream,
         # so labelling never changes what the expert executes.
         self.labeller = ScriptedExpert(env.seed, env.config, action_noise=False)
+        self.chunk_starts: list[int] = []  # frames where a chunk began (a plan, or a takeover)
 
     def on_episode_start(self, observation: Any) -> None:
         self.recorder.start_episode(self.prompt)
 
     def on_tick(self, tick: Tick) -> None:
         obs = tick.observation
+        if tick.new_chunk:
+            self.chunk_starts.append(int(tick.index))
         if tick.new_chunk and tick.chunk.source in ("expert", "correction", "recovery"):
             label = tick.chunk.steps  # the plan that runs
         else:

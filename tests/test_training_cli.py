@@ -253,3 +253,56 @@ def test_a_stage_no_frame_reached_says_no_samples():
                           np.array([0.25, np.nan]))
     assert "positive 0.33" in lines[0] and "threshold 0.2500" in lines[0]
     assert "no samples" in lines[1] and "nan" not in lines[1]
+
+
+# ------------------------------------------------------------------------------ a fair fine-tuning protocol
+@pytest.mark.slow
+def test_norm_stats_init_keeps_the_base_checkpoints_statistics(train_env, tmp_path):
+    from model.preprocess import load_norm_stats
+    from tests.synthetic import write_synthetic_dataset
+    from training.cli import main
+
+    root, init = train_env
+    common = ["--batch-size", "4", "--warmup", "1", "--lr", "1e-3", "--stage", "free", "--steps", "1"]
+    base = tmp_path / "base"
+    main(["--data", str(root), "--out", str(base), "--init", str(init), *common])
+    other = write_synthetic_dataset(tmp_path / "other", episodes=3, length=40, baseline_s=0.2)
+    kept, fresh = tmp_path / "kept", tmp_path / "fresh"
+    main(["--data", str(other), "--out", str(kept), "--init", str(base), "--norm-stats", "init", *common])
+    main(["--data", str(other), "--out", str(fresh), "--init", str(base), *common])
+    (robot, want), = load_norm_stats(base).items()
+    got, recomputed = load_norm_stats(kept)[robot], load_norm_stats(fresh)[robot]
+    np.testing.assert_array_equal(got["actions"].q99, want["actions"].q99)
+    assert not np.array_equal(recomputed["actions"].q99, want["actions"].q99)  # the new data's scale differs
+    with pytest.raises(SystemExit):  # a preset has no statistics to keep
+        main(["--data", str(other), "--out", str(tmp_path / "x"), "--init", "tiny", "--norm-stats", "init",
+              *common])
+
+
+def test_chunk_start_frames_are_recorded_and_are_the_only_samples_asked_for(tmp_path):
+    from episodes.dataset import DatasetError, open_dataset
+    from model.config import DeployConfig
+    from model.preprocess import Preprocessor, PromptTokenizer
+    from tasks.grasp import ROBOT_NAME, GraspConfig
+    from tasks.make_dataset import write_dataset
+    from tests.test_train import small_config
+    from training.data import TrainingData, compute_norm_stats
+
+    root = tmp_path / "demo"
+    write_dataset(root, [3], GraspConfig(episode_ticks=120), progress=False)
+    ds = open_dataset(root)
+    assert json.loads(ds.episode_meta(0)["notes"])["chunk_starts"] == [0, 50, 100]
+    cfg = small_config()
+    pre = Preprocessor(cfg, DeployConfig(), PromptTokenizer.bundled_tiny(),
+                       {ROBOT_NAME: compute_norm_stats(ds, cfg.action_horizon)})
+    every = TrainingData(ds, pre, ROBOT_NAME, tactile=False, decode=False)
+    starts = TrainingData(ds, pre, ROBOT_NAME, tactile=False, decode=False, frames="chunk-starts")
+    assert len(every) == 120 and starts.index == [(0, 0), (0, 50), (0, 100)]
+    from tests.synthetic import write_synthetic_dataset
+
+    bare = open_dataset(write_synthetic_dataset(tmp_path / "bare", episodes=1, length=16, baseline_s=0.2))
+    stats = compute_norm_stats(bare, cfg.action_horizon)
+    with pytest.raises(DatasetError, match="no chunk_starts"):
+        TrainingData(bare, Preprocessor(cfg, DeployConfig(), PromptTokenizer.bundled_tiny(),
+                                        {"synthetic_arm": stats}), "synthetic_arm", decode=False,
+                     frames="chunk-starts")

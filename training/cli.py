@@ -30,6 +30,31 @@ RECON_MODES = ("magnitude", "signed")
 # What a sample's action chunk is: the actions executed after the frame, or the chunk recorded on it
 # (a planner's or a relabelling expert's, which needs no executed future: DAgger-style data).
 TARGETS = ("executed", "recorded")
+# Which frames of a dataset are samples: all, or only where a chunk started (a policy served with
+# full-chunk execution is asked there; a corrector's takeover starts one too): the frames a
+# deployment's own decisions were made at.
+FRAMES = ("all", "chunk-starts")
+NORM_STATS = ("data", "init")
+
+
+def check_frames(text: str) -> str:
+    """`--frames`: one of FRAMES, or a comma-separated list of them."""
+    for frames in text.split(","):
+        if frames not in FRAMES:
+            raise argparse.ArgumentTypeError(f"expected {' or '.join(FRAMES)} (or a comma-separated list, "
+                                             f"one per --data), got {frames!r}")
+    return text
+
+
+def per_dataset(text: str, datasets: int, flag: str) -> list[str]:
+    """One value of a per-dataset option (`--target`, `--frames`) for each of `datasets` datasets."""
+    values = text.split(",")
+    if len(values) == 1:
+        return values * datasets
+    if len(values) != datasets:
+        raise ValueError(f"{flag}: {len(values)} values given ({text!r}) for {datasets} --data; give one, or "
+                         "one per --data")
+    return values
 
 
 def check_targets(text: str) -> str:
@@ -153,6 +178,13 @@ class TrainConfig:
                              "n0-serve for the positive tag at deployment")
     advantage_dropout: float = option(ADVANTAGE_DROPOUT, "with --advantage, the probability that a sample "
                                       "is trained without its tag (the plain prompt)", type=float)
+    frames: str = option("all", "the frames that are samples: all, or chunk-starts (where a chunk began: "
+                         "the policy's decisions under full-chunk execution and each takeover tick, from the "
+                         "episode's notes); one for every --data, or a comma-separated list, one per --data",
+                         type=lambda text: check_frames(text))
+    norm_stats: str = option("data", "normalization statistics: computed on the training data, or the --init "
+                             "checkpoint's own (every fine-tune of one base then sees its action scale)",
+                             choices=NORM_STATS)
     resume: bool = option(False, "continue an interrupted run from its last checkpoint in "
                           "OUT/checkpoints/step_N (Ctrl-C saves one there; so does --save-every): weights "
                           "and optimizer state, up to the same --steps (or a new total); the data order "

@@ -274,6 +274,22 @@ class _Episode:
     chunks: np.ndarray | None = None  # (T, H, D) recorded chunks in the training convention ("recorded")
 
 
+def chunk_starts(ds: LeRobotDataset, episode: int) -> set[int]:
+    """The frames of an episode where a chunk started (its notes' ``chunk_starts``: the recording of a
+    policy-driven episode writes them)."""
+    import json
+
+    try:
+        notes = json.loads(ds.episode_meta(episode).get("notes") or "{}")
+    except json.JSONDecodeError:
+        notes = {}
+    starts = notes.get("chunk_starts") if isinstance(notes, dict) else None
+    if not isinstance(starts, list) or not all(isinstance(t, int) for t in starts):
+        raise DatasetError(f"{ds.root}: episode {episode}: its notes list no chunk_starts (frames "
+                           "chunk-starts needs episodes recorded by n0-make-task-data since it writes them)")
+    return set(starts)
+
+
 class TrainingData(torch.utils.data.Dataset):
     """Frames of a LeRobot dataset as training samples (a dict of numpy arrays per frame).
 
@@ -287,7 +303,8 @@ class TrainingData(torch.utils.data.Dataset):
                  tactile: bool = True, future: bool = False, future_offset: int | None = None,
                  recon_mode: str = "magnitude", cache_dir: str | Path | None = None, decode: bool = True,
                  progress: bool = False, chunk_weight: int = 1, target: str = "executed",
-                 advantage: bool = False, advantage_dropout: float = ADVANTAGE_DROPOUT):
+                 advantage: bool = False, advantage_dropout: float = ADVANTAGE_DROPOUT,
+                 frames: str = "all"):
         self.ds = dataset if isinstance(dataset, LeRobotDataset) else open_dataset(dataset)
         self.pre = pre
         self.cfg = pre.cfg
@@ -335,6 +352,13 @@ class TrainingData(torch.utils.data.Dataset):
         if chunk_weight > 1:
             self.index += [(k, int(t)) for k, ep in enumerate(self.episodes)
                            for t in ep.planned] * (chunk_weight - 1)
+        if frames not in ("all", "chunk-starts"):
+            raise ValueError(f"frames: expected 'all' or 'chunk-starts', got {frames!r}")
+        if frames == "chunk-starts":
+            starts = {k: chunk_starts(self.ds, ep.index) for k, ep in enumerate(self.episodes)}
+            self.index = [(k, t) for k, t in self.index if t in starts[k]]
+            if not self.index:
+                raise DatasetError(f"{self.ds.root}: frames chunk-starts: no sample left")
         # ALTER: each sample's prompt ends with its advantage tag (meta/n0_advantage.parquet), left off
         # with probability `advantage_dropout` so the policy also sees the plain prompt.
         if not 0.0 <= advantage_dropout < 1.0:

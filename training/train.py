@@ -46,7 +46,7 @@ from model.dinov2 import hub_to_hf_keys
 from model.n0vtla import N0VTLA
 from model.preprocess import NormStats, Preprocessor, PromptTokenizer, save_norm_stats
 from model.tactile import TactileReconHead, pool_tokens
-from training.cli import STAGES, TrainConfig, TrainingInterrupted, targets_for
+from training.cli import STAGES, TrainConfig, TrainingInterrupted, per_dataset, targets_for
 from training.data import TrainingData, compute_norm_stats, split_episodes
 from training.losses import LossSettings, TrainStep, future_target, latent_of, prefix_of, to_device
 
@@ -315,7 +315,7 @@ class _Corpus:
     pre: Preprocessor
 
     def part(self, i: int, *, future: bool, chunk_weight: int = 1, target: str = "executed",
-             held: bool = False) -> TrainingData:
+             held: bool = False, frames: str = "all") -> TrainingData:
         """Dataset ``i``'s training samples (``held``: its held-out episodes, or its training ones
         when it holds none out)."""
         cfg = self.cfg
@@ -324,7 +324,8 @@ class _Corpus:
                             episodes=(held_eps or train_eps) if held else train_eps, tactile=cfg.tactile,
                             future=future, future_offset=cfg.future_offset, recon_mode=cfg.recon_mode,
                             cache_dir=cfg.cache_dir, decode=False, chunk_weight=chunk_weight, target=target,
-                            advantage=cfg.advantage and not held, advantage_dropout=cfg.advantage_dropout)
+                            advantage=cfg.advantage and not held, advantage_dropout=cfg.advantage_dropout,
+                            frames=frames)
 
 
 def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
@@ -334,9 +335,12 @@ def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
     datasets = open_datasets(cfg.data)
     robot = dataset_robot(datasets[0].root, cfg.robot)
     splits = [split_episodes(ds.episodes, cfg.holdout) for ds in datasets]
-    stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
-                               episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
-                               seed=cfg.seed, target=cfg.target)
+    if cfg.norm_stats == "init":
+        stats = _init_stats(model, robot)
+    else:
+        stats = compute_norm_stats(datasets, model.config.action_horizon, convention,
+                                   episodes=[train for train, _ in splits], max_frames=cfg.max_stats_frames,
+                                   seed=cfg.seed, target=cfg.target)
     # Trained advantage-conditioned, the checkpoint asks for the positive tag at deployment.
     model.deploy = DeployConfig(
         action_convention=convention, advantage_tag=model.deploy.advantage_tag or cfg.advantage,
@@ -346,6 +350,20 @@ def _open_corpus(cfg: TrainConfig, model: N0VTLA) -> _Corpus:
     tokenizer = _tokenizer_for(model)
     pre = Preprocessor(model.config, model.deploy, tokenizer, {robot: stats})
     return _Corpus(cfg, datasets, splits, robot, convention, stats, tokenizer, pre)
+
+
+def _init_stats(model: N0VTLA, robot: str) -> dict[str, NormStats]:
+    """The --init checkpoint's own statistics for `robot` (--norm-stats init)."""
+    from model.preprocess import load_norm_stats
+
+    if model.checkpoint_dir is None:
+        raise ValueError("--norm-stats init: --init is not a checkpoint (a preset or a config has no "
+                         "statistics)")
+    stored = load_norm_stats(model.checkpoint_dir)
+    if robot not in stored:
+        raise ValueError(f"--norm-stats init: {model.checkpoint_dir} has statistics for {sorted(stored)}, "
+                         f"not for robot {robot!r}")
+    return stored[robot]
 
 
 def _prepared(parts: list[TrainingData], main: bool, cache_dir: str | None) -> torch.utils.data.Dataset:
@@ -446,8 +464,9 @@ def _train(cfg: TrainConfig, saved: list[Path]) -> Path:
         model = build_for_stage(resume[0], cfg.stage, tactile=cfg.tactile, device=device, seed=cfg.seed)
     corpus = _open_corpus(cfg, model)
     targets = targets_for(cfg.target, len(corpus.datasets))
-    parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=targets[i])
-             for i in range(len(corpus.datasets))]
+    frames = per_dataset(cfg.frames, len(corpus.datasets), "--frames")
+    parts = [corpus.part(i, future=cfg.stage == "1", chunk_weight=cfg.chunk_weight, target=targets[i],
+                         frames=frames[i]) for i in range(len(corpus.datasets))]
     data = _prepared(parts, main, cfg.cache_dir)
     loader, sampler = _loader(data, cfg, world, device, seed=cfg.seed + start)
 
