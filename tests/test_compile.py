@@ -320,3 +320,24 @@ def test_n0_serve_core_serves_compiled_and_says_so():
             assert np.abs(a.actions - b.actions).max() <= 1e-4 * max(1.0, np.abs(b.actions).max())
             if b.probe is not None:
                 assert abs(a.probe["latent_divergence"] - b.probe["latent_divergence"]) <= 1e-5
+
+
+@pytest.mark.slow
+def test_n0_serve_compile_flag_compiles_before_serving():
+    """`n0-serve --compile default` as a real process: each bucket's warm-up is logged with its time
+    before the server answers, `info` says it is compiled, and a predict is served."""
+    from client.local_server import call, start_server
+
+    server = start_server("--preset", "tiny", "--compile", "default", "--max-batch", "1", "--batch-wait-ms",
+                          "0", timeout_s=1800.0)
+    try:
+        info = call(server.address, {"cmd": "info"}, timeout_s=60.0)
+        assert info["compiled"] is True and info["compile"]["buckets"] == [1]
+        assert "compiled bucket 1 (default) in " in server.log()
+        image = np.zeros((48, 64, 3), np.uint8)
+        reply = call(server.address, {"cmd": "predict", "session": "a", "images": {"base_0_rgb": image},
+                                      "state": [0.0] * 10}, timeout_s=120.0)
+        assert reply.get("code") is None, reply
+        assert np.asarray(reply["actions"]).shape == (50, 32)
+    finally:
+        assert server.stop() == 0
