@@ -57,7 +57,7 @@ def build_app(source: str, load: dict[str, Any], server: ServerConfig, fleet: Fl
         PolicyReplica, name=DEPLOYMENT, num_replicas=fleet.replicas,
         ray_actor_options={"num_cpus": fleet.cpus_per_replica, "num_gpus": gpus},
         max_ongoing_requests=16,  # Ray calls are `info` and health checks only
-        health_check_period_s=2.0, health_check_timeout_s=30.0, graceful_shutdown_timeout_s=5.0,
+        health_check_period_s=10.0, health_check_timeout_s=30.0, graceful_shutdown_timeout_s=5.0,
         logging_config={"enable_access_log": False, "log_level": "INFO"},
     )
     return deployment.bind(source, load, asdict(server), fleet.redis, token, fleet.replica_host)
@@ -228,10 +228,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-# Replicas at the priority of the rest (Ray starts workers at nice 15: inference is the work here).
-# Not Serve's throughput mode (RAY_SERVE_THROUGHPUT_OPTIMIZED): its gRPC handle calls refuse
-# messages above 4 MiB, and a predict's decoded images are larger (docs/scaling.md).
-RAY_ENVIRONMENT = {"RAY_worker_niceness": "0", "RAY_DEDUP_LOGS": "0"}
+# Ray for a fleet whose requests never cross it: replicas at the priority of the rest (Ray starts
+# workers at nice 15; inference is the work here), and Ray's own polling slowed down, since it only
+# places, checks and restarts replicas (an idle fleet's CPU: docs/benchmarks.md). Serve's controller
+# loop from 0.1 s to 1 s, its metrics exported every 5 s, no core metrics collection.
+RAY_ENVIRONMENT = {"RAY_worker_niceness": "0", "RAY_DEDUP_LOGS": "0",
+                   "RAY_SERVE_CONTROL_LOOP_INTERVAL_S": "1.0", "RAY_SERVE_METRICS_EXPORT_INTERVAL_MS": "5000",
+                   "RAY_enable_metrics_collection": "0"}
 
 
 def _is_loopback(bind: str) -> bool:

@@ -556,7 +556,8 @@ class FrontDoor:
         # another session there (a door's identities are its own too).
         self.scope = uuid.uuid4().hex[:12]
         self.spec: ModelSpec | None = None
-        self.transport = Transport(config, self)
+        # No model here: the readers are the door's work, at the process's priority.
+        self.transport = Transport(config, self, reader_nice=0)
         self.address = self.transport.address
 
     def wait_for_replicas(self, timeout_s: float, all_within_s: float = 60.0) -> None:

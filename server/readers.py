@@ -76,11 +76,14 @@ class RequestReaders:
 
     def __init__(self, handle: Callable[[Message], None], control: Callable[[Message], bool],
                  threads: int = 2, small_bytes: int = SMALL_BYTES,
-                 on_failure: Callable[[Message], None] | None = None) -> None:
+                 on_failure: Callable[[Message], None] | None = None, nice: int = READER_NICE) -> None:
+        """`nice`: how much nicer the general readers run than the process (0 where reading is
+        the process's only work, as in a fleet's front door)."""
         if threads < 1:
             raise ValueError("threads must be at least 1")
         self._handle = handle
         self._control = control
+        self._nice = nice
         self._on_failure = on_failure
         self.small_bytes = small_bytes
         self._cond = threading.Condition()
@@ -161,8 +164,8 @@ class RequestReaders:
             return peer, self._waiting[peer].popleft()
 
     def _run(self, control: bool) -> None:
-        if not control:
-            _lower_priority(READER_NICE)
+        if not control and self._nice:
+            _lower_priority(self._nice)
         while True:
             taken = self._take(control)
             if taken is None:

@@ -31,7 +31,7 @@ import zmq
 from client.codec import Limits
 from client.protocol import INTERNAL, NOT_READY, encode_body, error_reply, wire_of
 from server.config import ServerConfig
-from server.readers import Message, RequestReaders
+from server.readers import READER_NICE, Message, RequestReaders
 from server.wire import (
     RELAY_HEADER_BYTES,
     ConnectionBook,
@@ -74,9 +74,11 @@ class Handler(Protocol):
 class Transport:
     def __init__(self, config: ServerConfig, handler: Handler, ctx: zmq.Context | None = None,
                  before_bind: Callable[[zmq.Socket], None] | None = None,
-                 on_summary: Callable[[], str] | None = None, relay_token: str | None = None) -> None:
+                 on_summary: Callable[[], str] | None = None, relay_token: str | None = None,
+                 reader_nice: int | None = None) -> None:
         """`relay_token`: serve a fleet's front doors instead of clients (a replica's data endpoint,
-        `server.wire`'s relay framing); messages without this token are dropped."""
+        `server.wire`'s relay framing); messages without this token are dropped. `reader_nice`: the
+        readers' niceness (default `server.readers.READER_NICE`: they yield to inference)."""
         self.config = config
         self.handler = handler
         self.ctx = ctx or zmq.Context.instance()
@@ -103,7 +105,8 @@ class Transport:
         self._waker_sockets: list[zmq.Socket] = []
         self._wake_address = wake_address
         self.readers = RequestReaders(handler.handle, handler.control, threads=config.readers,
-                                      on_failure=self._answer_failure)
+                                      on_failure=self._answer_failure,
+                                      nice=READER_NICE if reader_nice is None else reader_nice)
         self.curve = False  # set when CURVE is on: sessions are then owned by the client's key
 
     # ---- replies, from any thread --------------------------------------------------------------

@@ -134,6 +134,9 @@ def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
         assert len(seen) == 1, f"{name} was served by {seen}"
         homes[name] = seen.pop()
     assert len(set(homes.values())) == 2, f"8 sessions all on one replica: {homes}"
+    for address in fleet.addresses:  # both doors placed every session alike, and moved none
+        fleet_info = N0Client(address).info()["fleet"]
+        assert fleet_info["session_moves"] == 0 and fleet_info["replica_states"]["RUNNING"] == 2
 
 
 def test_sessions_on_one_replica_share_a_forward_pass(fleet):
@@ -234,6 +237,13 @@ def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
     np.testing.assert_allclose(after.actions, before.actions, atol=1e-5)
     still = bystander.predict(True)
     assert still.implicit_reset is False and still.baseline_captured == ()
+    # The replica's own log lines reach the fleet's log; the door counted the move.
+    deadline = time.monotonic() + 60
+    while "taken over from Redis" not in fleet.log():
+        assert time.monotonic() < deadline, "the replica's takeover was not logged"
+        time.sleep(0.2)
+    moves = sum(N0Client(a).info()["fleet"]["session_moves"] for a in fleet.addresses)
+    assert moves >= 1
     _wait_for_replicas(fleet.addresses[0])
 
 
