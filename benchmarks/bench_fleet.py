@@ -72,16 +72,32 @@ def _stat(pid: int) -> list[str] | None:
     return text[text.rindex(")") + 2:].split()  # fields from the state on (the name may hold spaces)
 
 
-def session_cpu_s(sid: int, also: tuple[int, ...] = ()) -> float:
-    """User + system CPU seconds of every live process of session `sid` (and of `also`)."""
-    total = 0
+def session_cpu(sid: int, also: tuple[int, ...] = ()) -> dict[int, tuple[str, float]]:
+    """pid -> (command line, user + system CPU seconds) of every live process of session `sid`
+    (and of `also`)."""
+    found = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         fields = _stat(int(entry.name))
         if fields is not None and (int(fields[3]) == sid or int(entry.name) in also):
-            total += int(fields[11]) + int(fields[12])  # utime, stime
-    return total / TICKS
+            try:
+                name = Path(f"/proc/{entry.name}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:80]
+            except OSError:
+                name = "?"
+            found[int(entry.name)] = (name, (int(fields[11]) + int(fields[12])) / TICKS)  # utime, stime
+    return found
+
+
+def session_cpu_s(sid: int, also: tuple[int, ...] = ()) -> float:
+    return sum(cpu for _, cpu in session_cpu(sid, also).values())
+
+
+def breakdown(before: dict, after: dict, per: float, unit: str) -> list[str]:
+    """The processes that used CPU between two `session_cpu` snapshots, most first."""
+    rows = sorted(((cpu - before.get(pid, (name, 0.0))[1]) / per * 1e3, name)
+                  for pid, (name, cpu) in after.items())
+    return [f"     {ms:7.1f} ms {unit}  {name}" for ms, name in reversed(rows) if ms > 0.05][:12]
 
 
 def fmt(a: np.ndarray) -> str:
@@ -172,11 +188,17 @@ def main() -> int:
                 fleet_sid = os.getsid(fleet.proc.pid)
                 serve_cpu = cpu_per_predict(serve_robot, lambda: session_cpu_s(-1, (single.proc.pid,)),
                                             args.cpu_predicts)
+                busy_before = session_cpu(fleet_sid, (redis.proc.pid,))
                 fleet_cpu = cpu_per_predict(fleet_robot, lambda: session_cpu_s(fleet_sid, (redis.proc.pid,)),
                                             args.cpu_predicts)
-                idle_before = session_cpu_s(fleet_sid, (redis.proc.pid,))
+                busy = breakdown(busy_before, session_cpu(fleet_sid, (redis.proc.pid,)), args.cpu_predicts,
+                                 "per predict")
+                idle_before = session_cpu(fleet_sid, (redis.proc.pid,))
                 time.sleep(args.idle_s)
-                idle = (session_cpu_s(fleet_sid, (redis.proc.pid,)) - idle_before) / args.idle_s * 1e3
+                idle_after = session_cpu(fleet_sid, (redis.proc.pid,))
+                idle = sum(c for _, c in idle_after.values()) - sum(c for _, c in idle_before.values())
+                idle = idle / args.idle_s * 1e3
+                quiet = breakdown(idle_before, idle_after, args.idle_s, "per second")
             finally:
                 fleet.stop()
             single.stop()
@@ -197,7 +219,9 @@ def main() -> int:
           f"p99 {np.percentile(via_a, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
     print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet "
           f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}; target <= 1.15)")
+    print("   the fleet's processes, per predict:", *busy, sep="\n")
     print(f"3. idle fleet: {idle:.1f} ms CPU per second over {args.idle_s:.0f} s (target <= 30)")
+    print(*quiet, sep="\n")
     print(f"4. affinity: {args.affinity_predicts} predicts over {args.sessions} sessions, 2 replicas, "
           f"{affinity_s:.0f} s: {moved} sessions served by two replicas, {moves} moves counted (target 0)")
     print(f"5. re-homing: normal predict {normal:.1f} ms; first after SIGKILL of its replica {took:.1f} ms "
