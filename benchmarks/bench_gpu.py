@@ -8,7 +8,8 @@ For each dtype (fp32, then bf16: the same seeded weights, the backbone cast as s
 and each batch size (1, 4, 8): `sample_actions` eager, then `model.compiled.CompiledSampler`
 (--compile default: torch.compile mode reduce-overhead, CUDA graphs) with one bucket per batch
 size, compiled first (the warm-up time is printed). Every row: predict p50 / p99 over --repeats
-(the device synchronized after each predict), peak GPU memory since the model was built, and the
+(the device synchronized after each predict), peak GPU memory during the row (the weights, every
+compiled bucket's CUDA graph memory pool, and the row's predicts), and the
 max |Δ| of the compiled actions against eager ones on the same inputs and noise. Then bf16 against
 fp32 eager on the same inputs, and the `n0-serve` round trip (a real server process on this
 machine, one client, 3 cameras and 4 tactile views at 224x224, sequential predicts) for each
@@ -70,6 +71,8 @@ def sync(device: torch.device) -> None:
 
 
 def timed(fn, device: torch.device, repeats: int, warmup: int = 3) -> tuple[list[float], torch.Tensor]:
+    if device.type == "cuda":  # each row's peak: the weights, what is held (graph pools) and this batch
+        torch.cuda.reset_peak_memory_stats(device)
     out = None
     for _ in range(warmup):
         out = fn()
@@ -120,6 +123,7 @@ def bench_dtype(m: n0.N0VTLA, dtype_name: str, args, device: torch.device,
             print(f"  {dtype_name:8s} {mode:8s} batch {b}  {figures(ms)}  {peak_gib(device)}  "
                   f"max |delta| vs eager {delta:.2e}", flush=True)
         del sampler
+        torch._dynamo.reset()  # drop the graphs (and their CUDA graph memory pools) before the next mode
         gc.collect()
 
 
@@ -195,13 +199,14 @@ def main() -> None:
     order = [d for d in ("float32", "bfloat16") if d in args.dtypes]
     m = None
     for dtype_name in order:
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(device)
         t0 = time.perf_counter()
         if m is None:
             m = n0.load(args.preset, device=str(device), dtype=DTYPES[dtype_name], seed=0).eval()
         else:  # the fp32 weights, cast: the same model in bf16
             cast_to(m, DTYPES[dtype_name])
+        if device.type == "cuda":  # peaks from here on: the weights plus what predicting needs
+            torch.cuda.empty_cache()
+            torch.cuda.reset_peak_memory_stats(device)
         print(f"\n== {dtype_name}: {sum(p.numel() for p in m.parameters()) / 1e9:.2f} B parameters, "
               f"{len(cfg.cameras)} cameras, {len(cfg.tactile_views) if cfg.tactile.enabled else 0} tactile "
               f"views, {cfg.num_steps} steps (model ready in {time.perf_counter() - t0:.1f} s)", flush=True)
