@@ -13,7 +13,10 @@ from dataclasses import dataclass
 
 from client.cli import bind_address, option
 from client.protocol import PROBE_MODES
-from model.config import COMPILE_MODES
+
+# The compiled path's modes (`model.config.COMPILE_MODES`, which tests/test_import_light.py holds this
+# to): stated here too, so a fleet's front door, which reads this config, imports nothing of the model.
+COMPILE_MODES = ("off", "default", "max-autotune")
 
 MIB = 1 << 20
 

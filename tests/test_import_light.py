@@ -119,6 +119,9 @@ def test_the_wire_names_have_one_home():
     assert platforms.DUAL_ARM_CAMERAS == protocol.CAMERAS and features.CAMERAS is protocol.CAMERAS
     assert set(grasp.CAMERAS) <= set(protocol.CAMERAS)
     assert set(grasp.TACTILE_VIEWS) <= set(protocol.TACTILE_VIEWS)
+    from server import config as server_config
+
+    assert server_config.COMPILE_MODES == config.COMPILE_MODES  # the door's config, without the model
 
 
 def test_a_fleet_front_door_loads_no_model():
