@@ -225,6 +225,7 @@ class PolicyReplica:
         configure_logging()
         config = ServerConfig(**server)
         policy = Policy.load(source, **load)
+        policy.compile(config.compile, config.max_batch)  # --compile: every bucket warmed before serving
         replica_id = serve.get_replica_context().replica_id.unique_id
         host = host or ray.util.get_node_ip_address()
         self.replica = ReplicaServer(policy, config, replica_id, token, host, redis_url)
