@@ -77,7 +77,8 @@ def main() -> int:
             args.plot_dir.mkdir(parents=True, exist_ok=True)
             alter(["plot", root, "--progress-model", args.progress_model, "--annotations", args.annotations,
                    "--episodes", ",".join(str(e) for e in ds.episodes[:6]),
-                   "--title", f"predicted progress, held-out {plot_name(root)} episodes ({root})",
+                   "--title", f"predicted progress, held-out {plot_name(root)} episodes "
+                              f"({'/'.join(Path(root).parts[-3:])})",
                    "--out", str(args.plot_dir / f"alter_progress_heldout_{plot_name(root)}.png"),
                    "--no-progress"])
     print(json.dumps({"events": events, "fell": fell, "rose_again": rose}))
