@@ -75,7 +75,7 @@ VIRTUAL_NODES = 100  # ring points per replica
 MAX_PLACED = 1 << 16  # sessions the door remembers; a forgotten one is placed by the ring again
 REPLICA_ATTEMPTS = 4  # a request whose replica was lost is sent to this many replicas at most
 REPLY_TIMEOUT_S = 120.0  # a replica holding a request longer than this is not answering it
-VIEW_REFRESH_S = 1.0  # discovery and the fleet view `info` answers from
+VIEW_REFRESH_S = 2.0  # discovery and the fleet view `info` answers from
 LINK_HEARTBEAT_MS = 2000  # ZMTP pings on each link: a replica silent for 3 of them is gone
 
 
@@ -284,7 +284,7 @@ class ReplicaLinks:
         next_sweep = time.monotonic() + 1.0
         try:
             while not self._stop.is_set():
-                events = dict(poller.poll(100))
+                events = dict(poller.poll(250))  # woken by every request, reply and link event
                 if self._wake in events:
                     while True:
                         try:

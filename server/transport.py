@@ -53,7 +53,7 @@ if TYPE_CHECKING:  # the model stays out of this module (a fleet's front door im
 log = logging.getLogger(__name__)
 
 WAKE_ADDRESS = "inproc://n0-outbox"
-POLL_MS = 50
+POLL_MS = 250  # the loop wakes for every message and reply; this is only its idle tick
 RECEIVE_BURST = 64  # messages read per wake-up, so replies are forwarded promptly
 
 
