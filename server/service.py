@@ -3,8 +3,9 @@
 `Service` holds the sessions (tactile baselines, robot, prompt, step) and the inference queue, and
 does the one job both shells share: decode and validate a request, dispatch it (`info`, `ping`,
 `reset`, `close`, `predict`), expire idle sessions, time it, and build its reply. `n0-serve`
-(`server.transport`) calls it from its reader threads; a fleet replica (`server.replica`) from
-its event loop. The model adapter (`server.policy`) only touches the model.
+(`server.transport`) calls it from its reader threads, and so does every fleet replica (the same
+server on its data endpoint, `server.replica`), whose `SessionKeeper` keeps each session in Redis
+around its requests. The model adapter (`server.policy`) only touches the model.
 
 The invariant: **every request gets exactly one reply**. `guarded` is the one exception ladder —
 a `ProtocolError` becomes its code and field, anything else `internal`, logged once with its
