@@ -151,7 +151,7 @@ def test_the_alter_commands_run_end_to_end_on_grasp_demonstrations(tmp_path):
     assert info["targets"] == "chi0" and info["event_pairs"] == 0
     assert main(["label", str(demos), "--progress-model", str(chi0), "--annotations", str(ann),
                  "--no-progress"]) == 0
-    assert read_labels(demos)[1]["weights"] == pytest.approx([1 / 6] * 6)
+    assert read_labels(demos)[1]["weights"] == pytest.approx([1 / 7] * 7)
     png = tmp_path / "progress.png"
     assert main(["plot", str(demos), "--episodes", "0,1", "--progress-model", str(pm), "--annotations",
                  str(ann), "--out", str(png), "--rerun", f"save:{tmp_path / 'rrd'}", "--no-progress"]) == 0
