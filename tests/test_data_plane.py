@@ -261,9 +261,18 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+def _namespaces_work() -> bool:
+    """Whether this machine lets us make PID and mount namespaces (root, and a kernel and container
+    that allow them)."""
+    if sys.platform != "linux" or shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "--pid", "--mount", "--fork", "--mount-proc", "true"],
+                           capture_output=True, timeout=30)
+    return probe.returncode == 0
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(sys.platform != "linux" or os.geteuid() != 0 or shutil.which("unshare") is None,
-                    reason="needs Linux namespaces (unshare, root)")
+@pytest.mark.skipif(not _namespaces_work(), reason="needs Linux PID and mount namespaces (unshare as root)")
 def test_a_door_runs_without_ray_as_a_pod_would(policy, redis_url):
     """No raylet, no Ray session directory, no Ray import: the door finds the replicas in Redis."""
     from server.replica import ReplicaServer
