@@ -20,6 +20,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -51,6 +52,15 @@ def _files(root: Path) -> dict[str, tuple[int, int, int]]:
             st = path.stat()
             out[path.relative_to(root).as_posix()] = (st.st_ino, st.st_size, st.st_mtime_ns)
     return out
+
+
+def _settled_open_files_under(root: Path, limit_s: float = 30.0) -> list[str]:
+    """`_open_files_under`, once files that background threads (pyarrow's, the encoders') are still
+    closing have closed: what is still open after `limit_s` is held for good."""
+    deadline = time.monotonic() + limit_s
+    while (held := _open_files_under(root)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return held
 
 
 def _open_files_under(root: Path) -> list[str]:
@@ -272,7 +282,7 @@ def test_a_failure_before_the_commit_loses_only_that_episode(dataset, hook, step
             _record(recorder, seed=3)
         assert not recorder.recording and recorder.num_episodes == 1
         assert _files(dataset) == before  # nothing of it visible, nothing of it left
-        assert _open_files_under(dataset) == []
+        assert _settled_open_files_under(dataset) == []
         _assert_reader_sees(dataset, 1)
         hook(None)
         assert _record(recorder, seed=4) == 1  # the recorder goes on
@@ -286,7 +296,7 @@ def test_a_failure_after_the_commit_reports_the_episode_kept(dataset, hook):
         with pytest.warns(EpisodeKeptWarning, match="episode 1 is in the dataset"):
             assert _record(recorder, seed=3) == 1
         assert recorder.num_episodes == 1 + 1 and 1 in recorder.kept_with_problems
-        assert _open_files_under(dataset) == []
+        assert _settled_open_files_under(dataset) == []
         hook(None)
         assert _record(recorder, seed=4) == 2
     _assert_reader_sees(dataset, 3)
@@ -330,7 +340,7 @@ def test_an_encoder_failure_mid_episode_drops_the_episode_and_frees_its_files(da
         assert not recorder.recording
         with pytest.raises(RecorderError, match="no episode is being recorded"):
             recorder.add_frame(**SyntheticEpisode(CONFIG).frame(0))
-        assert _open_files_under(dataset) == []
+        assert _settled_open_files_under(dataset) == []
         assert _files(dataset) == before
         monkeypatch.undo()
         assert _record(recorder, seed=4) == 1
@@ -407,7 +417,7 @@ def test_full_disk_open_and_mid_episode(small_disk):
         _fill(small_disk, leave=128 * 1024)  # room for some frames, not for the episode
         assert _record_until_lost(recorder, noise=True) > 0
         assert not recorder.recording
-        assert _open_files_under(root) == []  # the deleted videos' space is free again
+        assert _settled_open_files_under(root) == []  # the deleted videos' space is free again
         _no_temporaries(root)
         assert _files(root) == before
         _assert_reader_sees(root, 1)
@@ -430,7 +440,7 @@ def test_full_disk_at_end_episode(small_disk):
         with pytest.raises((RecorderError, OSError)):  # not committed: said so
             recorder.end_episode("success")
         assert not recorder.recording and recorder.num_episodes == 1
-        assert _open_files_under(root) == []
+        assert _settled_open_files_under(root) == []
         _no_temporaries(root)
         assert _files(root) == before
         _assert_reader_sees(root, 1)
@@ -571,5 +581,5 @@ def test_a_failing_recording_never_stops_the_control_loop(tmp_path, monkeypatch,
     assert reasons[1].startswith("recording tick ") or reasons[1] == "saving the episode", reasons
     assert len(reasons) == 2
     assert caplog.text.count("episode not recorded") == 2
-    assert _open_files_under(tmp_path / "corpus") == []
+    assert _settled_open_files_under(tmp_path / "corpus") == []
     _assert_reader_sees(tmp_path / "corpus", 1)
