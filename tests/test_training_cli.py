@@ -22,13 +22,19 @@ BIN = Path(sys.executable).parent
 GRASP_TINY = REPO / "model" / "assets" / "grasp-tiny"
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Running:
     """A command run in the background with its output collected line by line as it comes."""
 
     def __init__(self, cmd: list[str]) -> None:
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # Ctrl-C as a terminal would deliver it, even where this test runs as a background job (whose
+        # children inherit an ignored SIGINT, and would then never be interrupted).
         self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                     env=env)
+                                     env=env, preexec_fn=_default_sigint)
         self.out: list[str] = []
         self.err: list[str] = []
         self._readers = [threading.Thread(target=self._read, args=(stream, lines), daemon=True)
