@@ -209,8 +209,10 @@ class N0Client:
         self.robot = robot
         self.envelope = envelope
         self._curve = curve
-        self._own_context = context is None
-        self._context = context or zmq.Context()
+        # The process's shared context by default: a context of its own per client would be
+        # terminated by the garbage collector if a client were dropped unclosed, and terminating a
+        # context whose socket is collected in the same cycle blocks the collecting thread for good.
+        self._context = context or zmq.Context.instance()
         self._socket: zmq.Socket | None = None
         self._ids = itertools.count(1)
         self._closed = False
@@ -582,8 +584,6 @@ class N0Client:
         finally:
             self._closed = True
             self._drop_socket()
-            if self._own_context:
-                self._context.term()
 
     def __enter__(self) -> N0Client:
         return self

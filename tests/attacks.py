@@ -9,6 +9,7 @@ those of an unattacked run.
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import struct
 import threading
@@ -80,9 +81,11 @@ class Bystander:
     address: str
     ping_every_s: float = 0.01
     session: str = "bystander"
+    timeout_s: float = 120.0  # a request unanswered this long counts as lost
     pings: list[float] = field(default_factory=list)  # round trips, s
     predicts: list[float] = field(default_factory=list)
     refused: list[str] = field(default_factory=list)  # error replies the bystander got
+    lost: list[str] = field(default_factory=list)  # requests never answered (the loop then stops)
     actions_changed: int = 0  # replies whose actions differ from the reference at all
     max_action_diff: float = 0.0  # the largest |difference| from the reference (batch-mate rounding)
 
@@ -102,7 +105,7 @@ class Bystander:
         self._run_pings(50)
 
     def start(self) -> None:
-        self.pings, self.predicts, self.refused, self.actions_changed = [], [], [], 0
+        self.pings, self.predicts, self.refused, self.lost, self.actions_changed = [], [], [], [], 0
         self.max_action_diff = 0.0
         self._stop.clear()
         self._threads = [threading.Thread(target=self._ping_loop, daemon=True),
@@ -113,13 +116,22 @@ class Bystander:
     def stop(self) -> None:
         self._stop.set()
         for t in self._threads:
-            t.join(120)
+            t.join(self.timeout_s + 30)
 
-    def _call(self, sock: zmq.Socket, message: dict, timeout_s: float = 120.0) -> tuple[dict, float]:
+    def wait_in_loop(self, timeout_s: float = 120.0) -> None:
+        """Until both loops have been answered once (their connections are known to the server)."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.pings and self.predicts):
+            assert not self.lost and not self.refused, (self.lost, self.refused)
+            assert time.monotonic() < deadline, "the bystander got no reply to its loops"
+            time.sleep(0.02)
+
+    def _call(self, sock: zmq.Socket, message: dict) -> tuple[dict, float]:
         started = time.perf_counter()
         sock.send(packb(message))
-        if not sock.poll(int(timeout_s * 1000)):
-            raise TimeoutError(f"bystander {message['cmd']}: no reply in {timeout_s} s")
+        if not sock.poll(int(self.timeout_s * 1000)):
+            self.lost.append(message["cmd"])
+            raise TimeoutError(f"bystander {message['cmd']}: no reply in {self.timeout_s} s")
         reply = unpackb(sock.recv())
         return reply, time.perf_counter() - started
 
@@ -159,10 +171,12 @@ class Bystander:
             sock.close()
 
     def _ping_loop(self) -> None:
-        self._run_pings(None)
+        with contextlib.suppress(TimeoutError):  # counted in `lost`; the loop ends there
+            self._run_pings(None)
 
     def _predict_loop(self) -> None:
-        self._run_predicts(None)
+        with contextlib.suppress(TimeoutError):
+            self._run_predicts(None)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -148,9 +148,11 @@ def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, re
             else:
                 assert result.extra["replica"] == homes[name]
         assert fleet.door.links.placement.moves == len(on_r0)
-        info = N0Client(fleet.address).info()
-        assert info["fleet"]["session_moves"] == len(on_r0)
-        assert info["fleet"]["replica_states"] == {"RUNNING": 2, "UNREACHABLE": 0}
+        observer = N0Client(fleet.address)
+        assert observer.info()["fleet"]["session_moves"] == len(on_r0)
+        # r0 counts as UNREACHABLE until discovery stops listing it (the next refresh of the view).
+        _wait(lambda: observer.info()["fleet"]["replica_states"] == {"RUNNING": 2, "UNREACHABLE": 0},
+              "the fleet view to drop r0")
     finally:
         fleet.stop()
 

@@ -189,7 +189,8 @@ def test_a_front_door_keeps_the_transports_bounds(fleet, bystander, name, codes,
     finally:
         bystander.stop()
     assert seen["codes"] == codes and _says(seen["messages"][0], says), seen
-    assert bystander.refused == [] and bystander.predicts, bystander.refused
+    assert bystander.refused == [] and bystander.lost == [], (bystander.refused, bystander.lost)
+    assert bystander.predicts
     assert bystander.max_action_diff < 1e-4, bystander.max_action_diff
     # The door's loop only reads and routes: decoding runs on its readers, inference elsewhere.
     assert bystander.pings, "no ping was answered during the attack"  # latency: bench_fleet, fuzz_server
@@ -213,7 +214,7 @@ def test_a_flood_of_predicts_through_a_door_is_refused_to_the_flooder_alone(flee
         bystander.stop()
     assert seen["replies"] == 2_000
     assert seen["codes"].get("overloaded", 0) > 0 and seen["codes"].get("ok", 0) > 0
-    assert bystander.refused == [] and bystander.predicts
+    assert bystander.refused == [] and bystander.lost == [] and bystander.predicts
     assert BY_NAME["pipelined-order"].run(zmq.Context.instance(), fleet.addresses[0]) == \
         {"rounds": 5, "in_order": 5}
 

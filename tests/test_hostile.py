@@ -45,6 +45,7 @@ def attack(name: str, server, bystander: Bystander) -> dict:
     finally:
         bystander.stop()
     assert bystander.refused == [], f"{name}: the bystander was refused {bystander.refused}"
+    assert bystander.lost == [], f"{name}: the bystander's requests went unanswered: {bystander.lost}"
     # Identical but for the rounding of the rows it was batched with (kernels differ by batch size).
     assert bystander.max_action_diff < 1e-4 and bystander.predicts, (name, bystander.max_action_diff)
     assert server.proc.poll() is None, f"{name}: the server died"
@@ -125,7 +126,7 @@ def test_costly_connections_are_served_without_starving_a_bystander(server, byst
             time.sleep(0.05)
     finally:
         bystander.stop()
-    assert bystander.refused == [] and bystander.max_action_diff < 1e-4
+    assert bystander.refused == [] and bystander.lost == [] and bystander.max_action_diff < 1e-4
     assert seen["replies"] == 32 and set(seen["codes"]) <= {"ok", "overloaded"}, seen
     assert bystander.predicts and bystander.pings
 
@@ -145,14 +146,17 @@ def test_idle_and_trickling_connections_are_closed(tmp_path):
         cpu_before = _cpu_s(proc.proc.pid)
         robot.start()
         try:
+            robot.wait_in_loop()  # its connections have spoken before the flood begins
             held = BY_NAME["idle-connections"].run(ctx, proc.address)
-            deadline = time.monotonic() + 60  # a loaded machine may not have answered one predict yet
-            while not robot.predicts and time.monotonic() < deadline:
+            answered = len(robot.predicts)
+            deadline = time.monotonic() + 120  # a loaded machine may be slow to answer the next one
+            while len(robot.predicts) == answered and not robot.lost and time.monotonic() < deadline:
                 time.sleep(0.05)
         finally:
             robot.stop()
         assert held["opened"] == 64 and held["closed_by_server"] >= 64 - 16 + 2, held  # 2: the robot's
-        assert robot.refused == [] and robot.predicts and robot.actions_changed == 0
+        assert robot.refused == [] and robot.lost == [] and len(robot.predicts) > answered
+        assert robot.actions_changed == 0
         reply = call(proc.address, {"cmd": "ping"}, timeout_s=60)  # a new robot is served
         assert reply["status"] == "ok"
         info = call(proc.address, {"cmd": "info"}, timeout_s=60)
