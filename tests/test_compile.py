@@ -190,38 +190,44 @@ def test_a_batch_wider_than_every_bucket_runs_eagerly(tiny):
 
 
 # ------------------------------------------------------------------ compiled (inductor on this CPU)
+# Each bucket costs a compile (about a minute cold here), so the tests use two buckets, and pad
+# into bucket 2 where a padded row is what they check; the bucket logic itself is covered above
+# without compiling (buckets_for, the static graphs run eagerly for batches 1 to 4).
 @pytest.fixture(scope="module")
 def compiled_tiny(tiny) -> CompiledSampler:
-    sampler = CompiledSampler(tiny, "default", buckets=(1, 2, 4))
+    sampler = CompiledSampler(tiny, "default", buckets=(1, 2))
     seconds = sampler.warm_up()
-    assert sorted(seconds) == [1, 2, 4]
+    assert sorted(seconds) == [1, 2]
     return sampler
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("views", ["all", "mixed", "none"])
-@pytest.mark.parametrize("batch", [1, 2, 3, 4])
+@pytest.mark.parametrize("batch", [1, 2])
 def test_compiled_equals_eager_in_every_bucket(tiny, compiled_tiny, batch, views):
     assert compare(tiny, compiled_tiny, observation(tiny.config, batch, seed=batch, views=views)) <= TOL
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("batch", [1, 2])
-def test_compiled_probe_rows_equal_eager(tiny, compiled_tiny, batch):
-    """A probe's twin rows reuse their observation's prefix (rows 2 and 4: buckets 2 and 4)."""
-    probe = with_probe_rows(observation(tiny.config, batch, views="mixed"), tiny.config)
+def test_compiled_probe_rows_equal_eager(tiny, compiled_tiny):
+    """A probe's twin row reuses its observation's prefix (two rows: bucket 2)."""
+    probe = with_probe_rows(observation(tiny.config, 1, views="mixed"), tiny.config)
     assert compare(tiny, compiled_tiny, probe) <= TOL
 
 
 @pytest.mark.slow
 def test_a_padded_batch_returns_the_rows_it_would_alone(tiny, compiled_tiny):
-    """Three observations run in bucket 4 (one padded row); each alone runs in bucket 1."""
-    obs = observation(tiny.config, 3, seed=7)
+    """One observation padded into bucket 2 (a sampler with that bucket only) returns the row it
+    returns alone in bucket 1, and two observations in bucket 2 each return their own row."""
+    padded = CompiledSampler(tiny, "default", buckets=(2,))  # the bucket-2 graphs again: cached
+    padded.warm_up()
+    obs = observation(tiny.config, 2, seed=7)
     together = compiled_tiny.sample_actions(**obs)
-    assert together.shape[0] == 3
-    for r in range(3):
+    for r in range(2):
         alone = {k: [x[r:r + 1] for x in v] if isinstance(v, list) else v[r:r + 1] for k, v in obs.items()}
-        assert (compiled_tiny.sample_actions(**alone)[0] - together[r]).abs().max().item() <= TOL
+        in_bucket_1 = compiled_tiny.sample_actions(**alone)
+        assert (padded.sample_actions(**alone) - in_bucket_1).abs().max().item() <= TOL
+        assert (in_bucket_1[0] - together[r]).abs().max().item() <= TOL
 
 
 @pytest.mark.slow
@@ -230,12 +236,12 @@ def test_compiled_steps_take_the_flow_time_as_an_input(tiny, compiled_tiny):
     compile again raises, so this passing means it reused the bucket's graphs."""
     obs = observation(tiny.config, 2)
     assert compare(tiny, compiled_tiny, {**obs, "num_steps": 4}) <= TOL
-    assert sorted(compiled_tiny.describe()["warmup_s"]) == ["1", "2", "4"]
+    assert sorted(compiled_tiny.describe()["warmup_s"]) == ["1", "2"]
 
 
 @pytest.mark.slow
 def test_compiled_without_the_tactile_pathway(tiny_off):
-    sampler = CompiledSampler(tiny_off, "default", buckets=(1, 2))
+    sampler = CompiledSampler(tiny_off, "default", buckets=(2,))  # batch 1 padded, batch 2 exact
     sampler.warm_up()
     for batch in (1, 2):
         assert compare(tiny_off, sampler, observation(tiny_off.config, batch, seed=3)) <= TOL
@@ -245,7 +251,7 @@ def test_compiled_without_the_tactile_pathway(tiny_off):
 @pytest.mark.skipif(not (GRASP_CHECKPOINT / "model.safetensors").is_file(), reason="no bundled checkpoint")
 def test_compiled_grasp_tiny_equals_eager():
     m = n0.load(str(GRASP_CHECKPOINT)).eval()
-    sampler = CompiledSampler(m, "default", buckets=(1, 2))
+    sampler = CompiledSampler(m, "default", buckets=(2,))  # batch 1 padded, batch 2 and a probe exact
     sampler.warm_up()
     for batch in (1, 2):
         for views in ("all", "mixed", "none"):
