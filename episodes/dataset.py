@@ -38,6 +38,17 @@ log = logging.getLogger(__name__)
 # Small file helpers
 # --------------------------------------------------------------------------------------------------
 
+META_READ_ATTEMPTS = 50  # a recorder commits at most once per episode: a few tries see a whole state
+
+
+def _meta_identity(root: Path) -> tuple[int, int, int] | None:
+    """Which ``meta/`` directory ``root`` holds now, and its last change (None: there is none)."""
+    try:
+        st = (root / "meta").stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_ctime_ns
+
 
 def _load_json(path: Path) -> Any:
     try:
@@ -411,6 +422,26 @@ class LeRobotDataset:
             nested = find_nested_dataset_roots(self.root)
             hint = f"; datasets found nested below it: {[str(p) for p in nested]}" if nested else ""
             raise DatasetError(f"{self.root}: not a LeRobot dataset root ({INFO_PATH} missing){hint}")
+        # One published state: a recorder replaces meta/ whole (a directory swap) at each episode's
+        # commit, so a reader that read info.json before a swap and the episode rows after it would
+        # see totals that disagree. The metadata is read again until meta/ stayed the same directory,
+        # unchanged, from the first read to the last.
+        self._given_feature_map = feature_map
+        for attempt in range(META_READ_ATTEMPTS):
+            before = _meta_identity(self.root)
+            try:
+                self._read_metadata(info_path)
+            except DatasetError:
+                if attempt + 1 < META_READ_ATTEMPTS and _meta_identity(self.root) != before:
+                    continue  # a file vanished or changed under us: the next state is whole
+                raise
+            if _meta_identity(self.root) == before:
+                break
+        else:
+            raise DatasetError(f"{self.root / 'meta'}: changed {META_READ_ATTEMPTS} times while it was read")
+
+    def _read_metadata(self, info_path: Path) -> None:
+        """info.json, the tasks, the episode rows and stats.json, as one state (see __init__)."""
         self.info: dict[str, Any] = _load_json(info_path)
         self.version = dataset_version(self.info, info_path)
         fps = self.info.get("fps")
@@ -427,10 +458,13 @@ class LeRobotDataset:
         if self.video_keys and not isinstance(self.info.get("video_path"), str):
             raise DatasetError(f"{info_path}: video features {self.video_keys} but no 'video_path' template")
         self.chunks_size = int(self.info.get("chunks_size", 1000))
-        self.feature_map = feature_map if feature_map is not None else FeatureMap.guess(features)
+        given = self._given_feature_map
+        self.feature_map = given if given is not None else FeatureMap.guess(features)
         self.tasks: dict[int, str] = self._load_tasks()
         self._episode_meta: dict[int, dict[str, Any]] = self._load_episode_meta()
         self.episodes: list[int] = sorted(self._episode_meta)
+        stats_path = self.root / STATS_PATH
+        self._stats_json: Any = _load_json(stats_path) if stats_path.is_file() else None
 
     def __repr__(self) -> str:
         return f"LeRobotDataset({str(self.root)!r}, version={self.version}, episodes={len(self.episodes)})"
@@ -460,10 +494,13 @@ class LeRobotDataset:
         return Episode(self, index, self.episode_meta(index))
 
     def load_stats(self) -> dict[str, dict[str, np.ndarray]] | None:
-        path = self.root / STATS_PATH
-        if not path.is_file():
+        """meta/stats.json as read with the rest of the metadata (None: the dataset has none)."""
+        raw = self._stats_json
+        if raw is None:
             return None
-        raw = _load_json(path)
+        if not isinstance(raw, dict):
+            raise DatasetError(f"{self.root / STATS_PATH}: expected a JSON object of per-feature statistics, "
+                               f"got {type(raw).__name__}")
         return {
             key: {name: np.asarray(value, dtype=np.float64) for name, value in stats.items()}
             for key, stats in raw.items()

@@ -216,6 +216,31 @@ def test_a_reader_between_any_two_publishing_steps_sees_a_valid_dataset(dataset,
     assert not (dataset / ".staging").exists()
 
 
+def test_a_reader_whose_read_straddles_a_commit_sees_one_state(dataset, monkeypatch):
+    """A commit lands between the reader's info.json and its episode rows (and stats.json): what the
+    reader returns is one published state, as n0-check and a loader need."""
+    import episodes.dataset as dataset_module
+
+    read_rows = dataset_module.LeRobotDataset._load_episode_meta
+    commits: list[int] = []
+
+    def rows_after_a_commit(self):
+        if not commits:  # the first read of the rows: a whole episode is published first
+            with make_recorder(dataset, CONFIG) as recorder:
+                commits.append(_record(recorder, seed=1))
+        return read_rows(self)
+
+    monkeypatch.setattr(dataset_module.LeRobotDataset, "_load_episode_meta", rows_after_a_commit)
+    seen = open_dataset(dataset)
+    assert commits == [1]
+    assert seen.episodes == [0, 1] and seen.info["total_episodes"] == 2
+    assert seen.info["total_frames"] == seen.num_frames == 2 * CONFIG.length
+    stats = seen.load_stats()
+    assert stats is not None and int(stats["action"]["count"][0]) == 2 * CONFIG.length
+    monkeypatch.undo()
+    _assert_reader_sees(dataset, 2)
+
+
 def _quick(steps: list[str], keep: set[str]) -> list:
     """``steps`` as parameters, all but ``keep`` marked slow (the reader test checks every step)."""
     return [pytest.param(s, marks=() if s in keep else pytest.mark.slow) for s in steps]
