@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -71,11 +72,11 @@ class ServerStartError(RuntimeError):
     """`n0-serve` exited or did not come up; the message ends with the last line it logged (for a
     checkpoint that does not load, its one-line reason), `log` holds all of it."""
 
-    def __init__(self, what: str, log_path: Path) -> None:
+    def __init__(self, what: str, log_path: Path, program: str = "n0-serve") -> None:
         self.log = log_path.read_text(errors="replace")
         lines = [line for line in self.log.splitlines() if line.strip()]
         last = lines[-1] if lines else "(nothing logged)"
-        super().__init__(f"n0-serve {what}: {last} (full log: {log_path})")
+        super().__init__(f"{program} {what}: {last} (full log: {log_path})")
 
 
 def start_server(*args: str, timeout_s: float = 180.0, ping: bool = True) -> ServerProcess:
@@ -119,17 +120,34 @@ def _n0_serve() -> list[str]:
 
 
 def _read_address(proc: subprocess.Popen, deadline: float, log_path: Path) -> str:
+    line = wait_for_line(proc, lambda text: text.startswith(LISTENING), deadline, log_path)
+    return line[len(LISTENING):].strip()
+
+
+def wait_for_line(proc: subprocess.Popen, done: Callable[[str], bool], deadline: float, log_path: Path,
+                  program: str = "n0-serve", on_line: Callable[[str], None] | None = None) -> str:
+    """Read a text-mode child's stdout line by line (each given to `on_line`) until `done` holds
+    for one, which is returned. ServerStartError (naming `program`) when the child exits first or
+    `deadline` (time.monotonic) passes: a child that prints nothing cannot block the reader."""
+    assert proc.stdout is not None
     selector = selectors.DefaultSelector()
     selector.register(proc.stdout, selectors.EVENT_READ)
     try:
         while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise ServerStartError(f"exited with status {proc.returncode}", log_path)
             if selector.select(timeout=0.5):
                 line = proc.stdout.readline()
-                if line.startswith(LISTENING):
-                    return line[len(LISTENING):].strip()
-        raise ServerStartError("did not start in time", log_path)
+                if not line:  # end of its output: it has exited, or is about to
+                    proc.wait(10)
+                    break
+                if on_line is not None:
+                    on_line(line)
+                if done(line):
+                    return line
+            elif proc.poll() is not None:
+                break
+        if proc.poll() is not None:
+            raise ServerStartError(f"exited with status {proc.returncode}", log_path, program)
+        raise ServerStartError("did not start in time", log_path, program)
     finally:
         selector.close()
 

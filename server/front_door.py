@@ -45,7 +45,7 @@ from typing import Any
 import zmq
 from zmq.utils.monitor import parse_monitor_message
 
-from client.cli import HelpFormatter, add_options, options_from
+from client.cli import HelpFormatter, add_options, fail, options_from
 from client.codec import Limits, unpack_body, unpackb
 from client.protocol import (
     NOT_READY,
@@ -677,11 +677,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
     if not args.redis and not args.ray_address:
-        parser.error("give --redis (the replica registry) or --ray-address (or both)")
+        fail(parser.prog, "give --redis (the replica registry) or --ray-address (or both)")
     token = os.environ.get(TOKEN_ENV, "")
     if not token:
-        parser.error(f"${TOKEN_ENV} is not set: the fleet's token (n0-fleet sets it for its doors; "
-                     "docs/scaling.md)")
+        fail(parser.prog, f"${TOKEN_ENV} is not set: the fleet's token (n0-fleet sets it for its doors; "
+             "docs/scaling.md)")
     config = ServerConfig(**options_from(args, ServerConfig, only=WIRE_FIELDS))
     listers, kinds = [], []
     if args.redis:

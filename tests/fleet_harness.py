@@ -9,6 +9,7 @@ import sys
 import tempfile
 import threading
 import time
+from pathlib import Path
 
 START_TIMEOUT_S = 300.0
 
@@ -53,6 +54,8 @@ class FleetProcess:
     """`n0-fleet ARGS` as a child process: its front doors' (pid, address), stdout lines, stderr log."""
 
     def __init__(self, *args: str, log_path: str | None = None) -> None:
+        from client.local_server import wait_for_line
+
         self.log_path = log_path or tempfile.mkstemp(prefix="n0-fleet-", suffix=".log")[1]
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen([sys.executable, "-m", "server.fleet", *args], stdout=subprocess.PIPE,
@@ -60,22 +63,19 @@ class FleetProcess:
                                      env={**os.environ, "RAY_DEDUP_LOGS": "0"})
         self.doors: list[tuple[int, str]] = []
         self.lines: list[str] = []
-        deadline = time.monotonic() + START_TIMEOUT_S
-        assert self.proc.stdout is not None
-        while True:
-            line = self.proc.stdout.readline()
-            if not line:
-                status = self.proc.wait()
-                raise RuntimeError(f"n0-fleet exited ({status}):\n{self.log()[-4000:]}")
+
+        def seen(line: str) -> None:
             self.lines.append(line)
             if line.startswith("n0-fleet front door pid"):
                 words = line.split()
                 self.doors.append((int(words[4]), words[-1]))
-            if line.startswith("n0-fleet ready"):
-                break
-            if time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError("n0-fleet did not start in time")
+
+        try:
+            wait_for_line(self.proc, lambda line: line.startswith("n0-fleet ready"),
+                          time.monotonic() + START_TIMEOUT_S, Path(self.log_path), "n0-fleet", seen)
+        except BaseException:
+            self.stop()
+            raise
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:

@@ -191,6 +191,17 @@ def test_keys_refuses_a_file_as_its_directory(tmp_path):
     one_line(proc.returncode, proc.stderr, 2, "n0-keys: error:", "'cell/2'", "--dir")
 
 
+# ------------------------------------------------------------------ a front door started by hand
+@pytest.mark.parametrize("args, env, needles", [
+    (["--replicas", "1"], {"N0_FLEET_TOKEN": "t"}, ("give --redis", "--ray-address")),
+    (["--replicas", "1", "--redis", "redis://127.0.0.1:1/0"], {"N0_FLEET_TOKEN": ""},
+     ("$N0_FLEET_TOKEN is not set",)),
+])
+def test_a_front_door_missing_its_registry_or_token_is_one_line(args, env, needles):
+    proc = run([sys.executable, "-m", "server.front_door", *args], env=env)
+    one_line(proc.returncode, proc.stderr, 2, "python -m server.front_door: error:", *needles)
+
+
 # ------------------------------------------------------------------ the example against a real server
 @pytest.fixture(scope="module")
 def default_server():

@@ -71,6 +71,29 @@ def test_fleet_doors_past_the_last_port_are_one_line_before_any_cluster():
     assert_one_line_error(proc, "n0-fleet", "past 65535", "--front-doors 2")
 
 
+@pytest.mark.parametrize(("script", "says"), [
+    ("import time; time.sleep(60)", "did not start in time"),  # silent: the reader is not blocked
+    ("print('starting', flush=True); raise SystemExit(3)", "exited with status 3"),
+])
+def test_a_child_that_never_says_it_is_ready_is_reported_by_its_deadline(tmp_path, script, says):
+    """The launcher's reader (client.local_server, also the fleet harness's) ends at the deadline or
+    the child's exit, whatever the child prints or does not."""
+    from client.local_server import ServerStartError, wait_for_line
+
+    log = tmp_path / "child.log"
+    log.write_text("the child's last line\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    try:
+        with pytest.raises(ServerStartError, match=f"n0-fleet {says}: the child's last line"):
+            wait_for_line(proc, lambda line: line.startswith("ready"), time.monotonic() + 2.0, log,
+                          "n0-fleet", seen.append)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert seen == ([] if "sleep" in script else ["starting\n"])
+
+
 def test_serve_empty_checkpoint_directory_is_one_line(tmp_path):
     proc = run(entry("server.cli"), "--checkpoint", str(tmp_path))
     assert_one_line_error(proc, "n0-serve", "cannot load", "missing config.json")
