@@ -9,6 +9,9 @@ replicas compare like for like. The figures, each against the issue's targets:
   1. round trip, one client: n0-serve and a 1-replica fleet (with Redis) running side by side,
      predicts sent to each in turn (interleaved rounds, so load on the machine hits both alike);
      median and p99 of each and the fleet minus n0-serve.                     target: <= +1 ms
+     Then the same against the data plane alone, without Ray: one replica process
+     (`server.replica.ReplicaServer`) and one door (`python -m server.front_door --redis`), as a
+     KubeRay door pod runs: what the door's hop costs, apart from Ray's processes beside it.
   2. CPU per predict: CPU time of every process of each (the fleet: its Ray cluster, replica,
      door and redis-server) over a block of predicts to it alone.              target: <= 1.15x
   3. an idle fleet's CPU per second, over `--idle-s` without requests.        target: <= 30 ms/s
@@ -23,7 +26,9 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -36,6 +41,7 @@ from client.local_server import call, start_server
 from client.n0_client import N0Client
 from tests.fleet_harness import FleetProcess, RedisProcess
 
+REPO = Path(__file__).resolve().parent.parent
 TICKS = os.sysconf("SC_CLK_TCK")
 
 
@@ -152,6 +158,57 @@ def rehome(addresses: list[str]) -> tuple[float, float, float, int, bool]:
     return normal, took, diff, after.step - before.step, after.extra.get("replica") != home["id"]
 
 
+REPLICA = """
+import signal, sys, threading
+from server.config import ServerConfig
+from server.policy import Policy
+from server.replica import ReplicaServer
+source, redis_url, token = sys.argv[1:4]
+policy = Policy.load(source, device="cpu")
+config = ServerConfig(batch_wait_ms=2.0, log_interval_s=3600)
+replica = ReplicaServer(policy, config, "bench-r0", token, "127.0.0.1", redis_url)
+replica.start()
+print("replica ready", flush=True)
+done = threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: done.set())
+done.wait()
+replica.stop()
+"""
+
+
+def data_plane(source: str, redis_url: str) -> tuple[subprocess.Popen, subprocess.Popen, str]:
+    """A replica process and a front door process over Redis (no Ray): (replica, door, address)."""
+    from client.local_server import wait_for_line
+
+    token = "bench-data-plane"
+    env = {**os.environ, "N0_FLEET_TOKEN": token, "PYTHONPATH": str(REPO)}
+    log = Path(tempfile.mkstemp(prefix="n0-bench-dp-", suffix=".log")[1])
+    with open(log, "w") as err:
+        replica = subprocess.Popen([sys.executable, "-c", REPLICA, source, redis_url, token],
+                                   stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+        wait_for_line(replica, lambda line: line.startswith("replica ready"), time.monotonic() + 300, log,
+                      "replica")
+        door = subprocess.Popen([sys.executable, "-m", "server.front_door", "--redis", redis_url,
+                                 "--replicas", "1", "--bind", "tcp://127.0.0.1:0", "--log-level", "WARNING"],
+                                stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+        line = wait_for_line(door, lambda text: "front door listening on" in text, time.monotonic() + 300,
+                             log, "front door")
+    return replica, door, line.split()[-1]
+
+
+def interleaved(a: Robot, b: Robot, rounds: int, warmup: int) -> tuple[np.ndarray, np.ndarray]:
+    """Round trips of `a` and `b` in turns (which goes first alternates), after `warmup` each."""
+    for _ in range(warmup):
+        a.predict()
+        b.predict()
+    out_a, out_b = [], []
+    for i in range(rounds):
+        pair = (a, out_a), (b, out_b)
+        for robot, out in (pair if i % 2 == 0 else pair[::-1]):
+            out.append(robot.timed())
+    return np.asarray(out_a), np.asarray(out_b)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     source = p.add_mutually_exclusive_group()
@@ -167,6 +224,7 @@ def main() -> int:
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by n0-serve, n0-fleet and its Ray workers
     what = (["--preset", args.preset] if args.preset else
             ["--checkpoint", args.checkpoint] if args.checkpoint else [])
+    source = args.preset or args.checkpoint or str(REPO / "model" / "assets" / "grasp-tiny")
     common = [*what, "--batch-wait-ms", "2", "--log-interval-s", "3600", "--log-level", "WARNING"]
 
     redis = RedisProcess()
@@ -176,15 +234,7 @@ def main() -> int:
             try:
                 serve_robot = Robot(single.address, "latency")
                 fleet_robot = Robot(fleet.addresses[0], "latency")
-                for _ in range(args.warmup):
-                    serve_robot.predict()
-                    fleet_robot.predict()
-                base, via = [], []
-                for i in range(args.rounds):  # alternate which goes first
-                    pair = (serve_robot, base), (fleet_robot, via)
-                    for robot, out in (pair if i % 2 == 0 else pair[::-1]):
-                        out.append(robot.timed())
-                base_a, via_a = np.asarray(base), np.asarray(via)
+                base_a, via_a = interleaved(serve_robot, fleet_robot, args.rounds, args.warmup)
                 fleet_sid = os.getsid(fleet.proc.pid)
                 serve_cpu = cpu_per_predict(serve_robot, lambda: session_cpu_s(-1, (single.proc.pid,)),
                                             args.cpu_predicts)
@@ -201,6 +251,14 @@ def main() -> int:
                 quiet = breakdown(idle_before, idle_after, args.idle_s, "per second")
             finally:
                 fleet.stop()
+            replica, door, door_address = data_plane(source, redis.url)
+            try:
+                plane_robot = Robot(door_address, "latency-data-plane")
+                base_b, plane_a = interleaved(serve_robot, plane_robot, args.rounds, args.warmup)
+            finally:
+                for proc in (door, replica):
+                    proc.terminate()
+                    proc.wait(60)
             single.stop()
         fleet = FleetProcess(*common, "--replicas", "2", "--cpus-per-replica", "0.5", "--redis", redis.url,
                              "--bind", "tcp://127.0.0.1:0", "--front-doors", "2")
@@ -217,6 +275,10 @@ def main() -> int:
     print(f"   n0-fleet, 1 replica  {fmt(via_a)}")
     print(f"   fleet - n0-serve     median {np.median(via_a) - np.median(base_a):+8.2f} ms  "
           f"p99 {np.percentile(via_a, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
+    print(f"   then without Ray, {args.rounds} more rounds: n0-serve {fmt(base_b)}")
+    print(f"   replica + door       {fmt(plane_a)}")
+    print(f"   door hop - n0-serve  median {np.median(plane_a) - np.median(base_b):+8.2f} ms  "
+          f"p99 {np.percentile(plane_a, 99) - np.percentile(base_b, 99):+8.2f} ms")
     print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet "
           f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}; target <= 1.15)")
     print("   the fleet's processes, per predict:", *busy, sep="\n")
