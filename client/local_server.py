@@ -13,12 +13,13 @@ so this module needs no torch.
 from __future__ import annotations
 
 import os
-import selectors
+import queue
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -126,30 +127,45 @@ def _read_address(proc: subprocess.Popen, deadline: float, log_path: Path) -> st
 
 def wait_for_line(proc: subprocess.Popen, done: Callable[[str], bool], deadline: float, log_path: Path,
                   program: str = "n0-serve", on_line: Callable[[str], None] | None = None) -> str:
-    """Read a text-mode child's stdout line by line (each given to `on_line`) until `done` holds
-    for one, which is returned. ServerStartError (naming `program`) when the child exits first or
-    `deadline` (time.monotonic) passes: a child that prints nothing cannot block the reader."""
+    """Read a text-mode child's stdout until `done` holds for a line, which is returned. Every line,
+    then and later, goes to `on_line` (the child's output is drained until it ends, so a chatty child
+    never blocks on a full pipe). ServerStartError (naming `program`) when the child's output ends
+    first or `deadline` (time.monotonic) passes.
+
+    The lines are read on a thread of their own: a blocking read cannot hold up the caller past its
+    deadline, and lines that arrive together (held in the reader's buffer, where polling the pipe
+    cannot see them) are all seen."""
     assert proc.stdout is not None
-    selector = selectors.DefaultSelector()
-    selector.register(proc.stdout, selectors.EVENT_READ)
+    lines: queue.Queue[str | None] = queue.Queue()
+    waiting = threading.Event()
+    waiting.set()
+
+    def read() -> None:
+        for line in proc.stdout:
+            if on_line is not None:
+                on_line(line)
+            if waiting.is_set():
+                lines.put(line)
+        lines.put(None)  # the end of its output
+
+    threading.Thread(target=read, name=f"{program}-stdout", daemon=True).start()
     try:
-        while time.monotonic() < deadline:
-            if selector.select(timeout=0.5):
-                line = proc.stdout.readline()
-                if not line:  # end of its output: it has exited, or is about to
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                line = lines.get(timeout=min(left, 0.5))
+            except queue.Empty:
+                continue
+            if line is None:
+                try:
                     proc.wait(10)
-                    break
-                if on_line is not None:
-                    on_line(line)
-                if done(line):
-                    return line
-            elif proc.poll() is not None:
-                break
-        if proc.poll() is not None:
-            raise ServerStartError(f"exited with status {proc.returncode}", log_path, program)
+                except subprocess.TimeoutExpired:
+                    raise ServerStartError("closed its output", log_path, program) from None
+                raise ServerStartError(f"exited with status {proc.returncode}", log_path, program)
+            if done(line):
+                return line
         raise ServerStartError("did not start in time", log_path, program)
     finally:
-        selector.close()
+        waiting.clear()
 
 
 def call(address_or_socket: str | zmq.Socket, msg: Any, timeout_s: float = 30.0, raw: bool = False) -> Any:

@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -70,18 +69,12 @@ class FleetProcess:
                 words = line.split()
                 self.doors.append((int(words[4]), words[-1]))
 
-        try:
+        try:  # the reader goes on collecting the lines that follow
             wait_for_line(self.proc, lambda line: line.startswith("n0-fleet ready"),
                           time.monotonic() + START_TIMEOUT_S, Path(self.log_path), "n0-fleet", seen)
         except BaseException:
             self.stop()
             raise
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
 
     @property
     def addresses(self) -> list[str]:

@@ -94,6 +94,23 @@ def test_a_child_that_never_says_it_is_ready_is_reported_by_its_deadline(tmp_pat
     assert seen == ([] if "sleep" in script else ["starting\n"])
 
 
+def test_lines_written_together_are_each_seen_by_the_launcher(tmp_path):
+    """Several lines in one write sit in the reader's buffer, not the pipe: each is still seen."""
+    from client.local_server import wait_for_line
+
+    script = ("import sys, time; sys.stdout.write('door 1\\ndoor 2\\nready\\n'); sys.stdout.flush(); "
+              "time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    try:
+        line = wait_for_line(proc, lambda text: text.startswith("ready"), time.monotonic() + 60,
+                             tmp_path / "log", "n0-fleet", seen.append)
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert line == "ready\n" and seen == ["door 1\n", "door 2\n", "ready\n"]
+
+
 def test_serve_empty_checkpoint_directory_is_one_line(tmp_path):
     proc = run(entry("server.cli"), "--checkpoint", str(tmp_path))
     assert_one_line_error(proc, "n0-serve", "cannot load", "missing config.json")
