@@ -633,6 +633,8 @@ class FrontDoor:
             reply = reply_for(ValueError("a replica's reply is not a map"), pending.request_id, "a replica")
         timing = reply.get("timing")
         if isinstance(timing, dict):  # the fleet's whole time, the hop to the replica included
+            if isinstance(timing.get("total_ms"), (int, float)):
+                timing["replica_ms"] = timing["total_ms"]  # the replica's own: the hop is the rest
             timing["total_ms"] = (time.perf_counter() - message.received) * 1000.0
             if "infer_time_ms" in reply:
                 reply["infer_time_ms"] = timing["total_ms"]

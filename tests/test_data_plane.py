@@ -116,7 +116,10 @@ def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, re
         homes, before = {}, {}
         for robot in robots:
             robot.client.reset(prompt="pick up the ball")
-            assert robot.predict(False).baseline_captured
+            first = robot.predict(False)
+            assert first.baseline_captured
+            # The door's time and, inside it, the replica's own: the hop is the difference.
+            assert 0 < first.timing["replica_ms"] <= first.timing["total_ms"], first.timing
             seen = {robot.predict(True).extra["replica"] for _ in range(2)}
             assert len(seen) == 1
             homes[robot.client.session] = seen.pop()
