@@ -240,7 +240,7 @@ def restore_session(session: Any, state: dict[str, Any]) -> None:
 
 class StepWriter:
     """The steps of sessions a replica owns, written to Redis off the predict's path: `mark` a session
-    after its predict; a thread writes every marked session once per `STEP_FLUSH_S`, in one
+    after its predict; a thread writes every marked session within `STEP_FLUSH_S`, in one
     pipeline (the `_TOUCH` script: step and TTL, fenced by version). What the write finds is acted
     on there: Redis lost the session -> written again whole; Redis holds a newer version (another
     replica changed it) -> `on_stale(name, version)`, so the next request reads it back."""
@@ -252,6 +252,7 @@ class StepWriter:
         self.on_stale = on_stale
         self._dirty: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._marked = threading.Event()  # something to write: an idle replica's writer sleeps
         self._stop = threading.Event()
         self.flushes = 0
         self._thread = threading.Thread(target=self._run, name="step-writer", daemon=True)
@@ -260,14 +261,19 @@ class StepWriter:
     def mark(self, session: Any) -> None:
         with self._lock:
             self._dirty[session.name] = session
+            self._marked.set()
 
     def stop(self) -> None:
         self._stop.set()
+        self._marked.set()
         self._thread.join(5.0)
         self.flush()
 
     def _run(self) -> None:
-        while not self._stop.wait(STEP_FLUSH_S):
+        while True:
+            self._marked.wait()  # no wake-ups while nothing was predicted
+            if self._stop.wait(STEP_FLUSH_S):  # then the marks of the next STEP_FLUSH_S join in
+                return
             try:
                 self.flush()
             except Exception:  # a bug here must not end step writing for good
@@ -276,6 +282,7 @@ class StepWriter:
     def flush(self) -> None:
         with self._lock:
             dirty, self._dirty = self._dirty, {}
+            self._marked.clear()
         if not dirty:
             return
         sessions = list(dirty.values())
