@@ -183,16 +183,25 @@ def data_plane(source: str, redis_url: str) -> tuple[subprocess.Popen, subproces
     token = "bench-data-plane"
     env = {**os.environ, "N0_FLEET_TOKEN": token, "PYTHONPATH": str(REPO)}
     log = Path(tempfile.mkstemp(prefix="n0-bench-dp-", suffix=".log")[1])
+    started: list[subprocess.Popen] = []
     with open(log, "w") as err:
-        replica = subprocess.Popen([sys.executable, "-c", REPLICA, source, redis_url, token],
-                                   stdout=subprocess.PIPE, stderr=err, text=True, env=env)
-        wait_for_line(replica, lambda line: line.startswith("replica ready"), time.monotonic() + 300, log,
-                      "replica")
-        door = subprocess.Popen([sys.executable, "-m", "server.front_door", "--redis", redis_url,
-                                 "--replicas", "1", "--bind", "tcp://127.0.0.1:0", "--log-level", "WARNING"],
-                                stdout=subprocess.PIPE, stderr=err, text=True, env=env)
-        line = wait_for_line(door, lambda text: "front door listening on" in text, time.monotonic() + 300,
-                             log, "front door")
+        try:
+            replica = subprocess.Popen([sys.executable, "-c", REPLICA, source, redis_url, token],
+                                       stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+            started.append(replica)
+            wait_for_line(replica, lambda line: line.startswith("replica ready"), time.monotonic() + 300,
+                          log, "replica")
+            door = subprocess.Popen([sys.executable, "-m", "server.front_door", "--redis", redis_url,
+                                     "--replicas", "1", "--bind", "tcp://127.0.0.1:0", "--log-level",
+                                     "WARNING"], stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+            started.append(door)
+            line = wait_for_line(door, lambda text: "front door listening on" in text,
+                                 time.monotonic() + 300, log, "front door")
+        except BaseException:  # neither process outlives a failed start
+            for proc in started:
+                proc.kill()
+                proc.wait(30)
+            raise
     return replica, door, line.split()[-1]
 
 

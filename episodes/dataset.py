@@ -44,7 +44,7 @@ META_READ_ATTEMPTS = 50  # a recorder commits at most once per episode: a few tr
 def _meta_identity(root: Path) -> tuple[int, int, int] | None:
     """Which ``meta/`` directory ``root`` holds now, and its last change (None: there is none)."""
     try:
-        st = (root / "meta").stat()
+        st = (root / INFO_PATH).parent.stat()
     except OSError:
         return None
     return st.st_ino, st.st_mtime_ns, st.st_ctime_ns
@@ -426,11 +426,10 @@ class LeRobotDataset:
         # commit, so a reader that read info.json before a swap and the episode rows after it would
         # see totals that disagree. The metadata is read again until meta/ stayed the same directory,
         # unchanged, from the first read to the last.
-        self._given_feature_map = feature_map
         for attempt in range(META_READ_ATTEMPTS):
             before = _meta_identity(self.root)
             try:
-                self._read_metadata(info_path)
+                self._read_metadata(info_path, feature_map)
             except DatasetError:
                 if attempt + 1 < META_READ_ATTEMPTS and _meta_identity(self.root) != before:
                     continue  # a file vanished or changed under us: the next state is whole
@@ -438,9 +437,9 @@ class LeRobotDataset:
             if _meta_identity(self.root) == before:
                 break
         else:
-            raise DatasetError(f"{self.root / 'meta'}: changed {META_READ_ATTEMPTS} times while it was read")
+            raise DatasetError(f"{info_path.parent}: changed {META_READ_ATTEMPTS} times while it was read")
 
-    def _read_metadata(self, info_path: Path) -> None:
+    def _read_metadata(self, info_path: Path, feature_map: FeatureMap | None) -> None:
         """info.json, the tasks, the episode rows and stats.json, as one state (see __init__)."""
         self.info: dict[str, Any] = _load_json(info_path)
         self.version = dataset_version(self.info, info_path)
@@ -458,8 +457,7 @@ class LeRobotDataset:
         if self.video_keys and not isinstance(self.info.get("video_path"), str):
             raise DatasetError(f"{info_path}: video features {self.video_keys} but no 'video_path' template")
         self.chunks_size = int(self.info.get("chunks_size", 1000))
-        given = self._given_feature_map
-        self.feature_map = given if given is not None else FeatureMap.guess(features)
+        self.feature_map = feature_map if feature_map is not None else FeatureMap.guess(features)
         self.tasks: dict[int, str] = self._load_tasks()
         self._episode_meta: dict[int, dict[str, Any]] = self._load_episode_meta()
         self.episodes: list[int] = sorted(self._episode_meta)

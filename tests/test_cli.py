@@ -71,11 +71,11 @@ def test_fleet_doors_past_the_last_port_are_one_line_before_any_cluster():
     assert_one_line_error(proc, "n0-fleet", "past 65535", "--front-doors 2")
 
 
-@pytest.mark.parametrize(("script", "says"), [
-    ("import time; time.sleep(60)", "did not start in time"),  # silent: the reader is not blocked
-    ("print('starting', flush=True); raise SystemExit(3)", "exited with status 3"),
+@pytest.mark.parametrize(("script", "says", "lines"), [
+    ("import time; time.sleep(60)", "did not start in time", []),  # silent: the reader is not blocked
+    ("print('starting', flush=True); raise SystemExit(3)", "exited with status 3", ["starting\n"]),
 ])
-def test_a_child_that_never_says_it_is_ready_is_reported_by_its_deadline(tmp_path, script, says):
+def test_a_child_that_never_says_it_is_ready_is_reported_by_its_deadline(tmp_path, script, says, lines):
     """The launcher's reader (client.local_server, also the fleet harness's) ends at the deadline or
     the child's exit, whatever the child prints or does not."""
     from client.local_server import ServerStartError, wait_for_line
@@ -91,7 +91,7 @@ def test_a_child_that_never_says_it_is_ready_is_reported_by_its_deadline(tmp_pat
     finally:
         proc.kill()
         proc.wait(10)
-    assert seen == ([] if "sleep" in script else ["starting\n"])
+    assert seen == lines
 
 
 def test_lines_written_together_are_each_seen_by_the_launcher(tmp_path):

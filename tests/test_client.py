@@ -181,7 +181,6 @@ def test_client_module_does_not_import_torch():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-
 def test_a_client_dropped_unclosed_in_a_reference_cycle_is_collected_without_hanging():
     """A control loop that forgets `close()` (an exception's traceback keeps the client in a cycle):
     the garbage collector must not block on a ZeroMQ context of the client's own. Run in a child
@@ -199,6 +198,7 @@ def test_a_client_dropped_unclosed_in_a_reference_cycle_is_collected_without_han
         "print('collected')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "collected" in done.stdout, done.stderr
+
 
 # ---------------------------------------------------------------------------------------------
 # Against a real `n0-serve --preset tiny`

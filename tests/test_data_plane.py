@@ -151,11 +151,11 @@ def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, re
             else:
                 assert result.extra["replica"] == homes[name]
         assert fleet.door.links.placement.moves == len(on_r0)
-        observer = N0Client(fleet.address)
-        assert observer.info()["fleet"]["session_moves"] == len(on_r0)
-        # r0 counts as UNREACHABLE until discovery stops listing it (the next refresh of the view).
-        _wait(lambda: observer.info()["fleet"]["replica_states"] == {"RUNNING": 2, "UNREACHABLE": 0},
-              "the fleet view to drop r0")
+        with N0Client(fleet.address) as observer:
+            assert observer.info()["fleet"]["session_moves"] == len(on_r0)
+            # r0 counts as UNREACHABLE until discovery stops listing it (the next refresh of the view).
+            _wait(lambda: observer.info()["fleet"]["replica_states"] == {"RUNNING": 2, "UNREACHABLE": 0},
+                  "the fleet view to drop r0")
     finally:
         fleet.stop()
 
