@@ -6,19 +6,24 @@
 Every process is started here (Ray and Redis included); every model process computes with one
 intra-op thread (OMP_NUM_THREADS=1, what Ray gives a replica of one CPU), so n0-serve and the
 replicas compare like for like. The figures, each against the issue's targets:
-  1. round trip, one client: n0-serve and a 1-replica fleet (with Redis) running side by side,
-     predicts sent to each in turn (interleaved rounds, so load on the machine hits both alike);
-     median and p99 of each and the fleet minus n0-serve.                     target: <= +1 ms
+  1. round trip, one client: n0-serve and a 1-replica fleet (with Redis, `--direct`) running side by
+     side, predicts sent to each in turn (interleaved rounds, so load on the machine hits all alike):
+     n0-serve, the fleet through its door, and the fleet with the robot sending its session's requests
+     straight to the replica (the door's offer); median and p99 of each and each minus n0-serve.
+                                                                               target: <= +1 ms
      Then the same against the data plane alone, without Ray: one replica process
      (`server.replica.ReplicaServer`) and one door (`python -m server.front_door --redis`), as a
      KubeRay door pod runs: what the door's hop costs, apart from Ray's processes beside it.
   2. CPU per predict: CPU time of every process of each (the fleet: its Ray cluster, replica,
-     door and redis-server) over a block of predicts to it alone.              target: <= 1.15x
+     door and redis-server) over a block of predicts to it alone, through the door and direct.
+                                                                               target: <= 1.15x
   3. an idle fleet's CPU per second, over `--idle-s` without requests.        target: <= 30 ms/s
   4. affinity: a 2-replica fleet, `--sessions` robots sending `--affinity-predicts` predicts in all,
      concurrently; sessions that changed replica (the door's count and the replies').  target: 0
   5. re-homing: SIGKILL of the replica holding a session mid-episode; that session's next predict
-     (the same observation and noise): its time, chunk difference and step.   target: <= 0.5 s
+     (the same observation and noise): its time, chunk difference and step; for a robot going
+     through the doors, then (once Ray has replaced that replica) for one going direct.
+                                                                               target: <= 0.5 s
 """
 
 from __future__ import annotations
@@ -46,8 +51,9 @@ TICKS = os.sysconf("SC_CLK_TCK")
 
 
 class Robot:
-    def __init__(self, address: str | list[str], session: str, timeout_s: float = 120.0) -> None:
-        self.client = N0Client(address, session=session, timeout_s=timeout_s)
+    def __init__(self, address: str | list[str], session: str, timeout_s: float = 120.0,
+                 direct: bool = False) -> None:
+        self.client = N0Client(address, session=session, timeout_s=timeout_s, direct=direct)
         spec = self.client.describe()
         rng = np.random.default_rng(len(session))
         self.images = {cam: rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for cam in spec.cameras}
@@ -143,13 +149,14 @@ def affinity(addresses: list[str], sessions: int, predicts: int) -> tuple[int, i
     return sum(1 for h in homes if len(h) > 1), moves, elapsed
 
 
-def rehome(addresses: list[str]) -> tuple[float, float, float, int, bool]:
+def rehome(addresses: list[str], direct: bool) -> tuple[float, float, float, int, bool]:
     """(ms of a normal predict, ms of the first predict after the session's replica was killed, max
     |chunk difference|, step advance, answered by another replica)."""
-    robot = Robot(addresses, "rehome")
+    robot = Robot(addresses, f"rehome-{'direct' if direct else 'door'}", direct=direct)
     normal = float(np.median([robot.timed() for _ in range(5)]))
     before = robot.predict()
-    home = call(addresses[0], {"cmd": "info", "session": "rehome"}, 60.0)["replica"]
+    home = call(addresses[0], {"cmd": "info", "session": robot.client.session}, 60.0)["replica"]
+    assert (before.address == home["direct"]) == direct, "the robot did not go where it was meant to"
     os.kill(home["pid"], signal.SIGKILL)
     started = time.perf_counter()
     after = robot.predict()
@@ -205,17 +212,26 @@ def data_plane(source: str, redis_url: str) -> tuple[subprocess.Popen, subproces
     return replica, door, line.split()[-1]
 
 
-def interleaved(a: Robot, b: Robot, rounds: int, warmup: int) -> tuple[np.ndarray, np.ndarray]:
-    """Round trips of `a` and `b` in turns (which goes first alternates), after `warmup` each."""
+def interleaved(robots: list[Robot], rounds: int, warmup: int) -> list[np.ndarray]:
+    """Round trips of each robot in turns (which goes first rotates), after `warmup` each."""
     for _ in range(warmup):
-        a.predict()
-        b.predict()
-    out_a, out_b = [], []
+        for robot in robots:
+            robot.predict()
+    out: list[list[float]] = [[] for _ in robots]
     for i in range(rounds):
-        pair = (a, out_a), (b, out_b)
-        for robot, out in (pair if i % 2 == 0 else pair[::-1]):
-            out.append(robot.timed())
-    return np.asarray(out_a), np.asarray(out_b)
+        for k in range(len(robots)):
+            j = (i + k) % len(robots)
+            out[j].append(robots[j].timed())
+    return [np.asarray(times) for times in out]
+
+
+def wait_for_running(address: str, replicas: int, timeout_s: float = 300.0) -> None:
+    """Until the fleet's door reaches `replicas` replicas again (Ray restarts a killed one)."""
+    deadline = time.monotonic() + timeout_s
+    while call(address, {"cmd": "info"}, 60.0)["fleet"]["replica_states"].get("RUNNING", 0) < replicas:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"fewer than {replicas} replicas running after {timeout_s:.0f} s")
+        time.sleep(1.0)
 
 
 def main() -> int:
@@ -239,11 +255,15 @@ def main() -> int:
     redis = RedisProcess()
     try:
         with start_server(*common) as single:
-            fleet = FleetProcess(*common, "--replicas", "1", "--redis", redis.url, "--bind", "tcp://127.0.0.1:0")
+            fleet = FleetProcess(*common, "--replicas", "1", "--redis", redis.url, "--bind", "tcp://127.0.0.1:0",
+                                 "--direct")
             try:
                 serve_robot = Robot(single.address, "latency")
                 fleet_robot = Robot(fleet.addresses[0], "latency")
-                base_a, via_a = interleaved(serve_robot, fleet_robot, args.rounds, args.warmup)
+                direct_robot = Robot(fleet.addresses[0], "latency-direct", direct=True)
+                assert direct_robot.predict().address != fleet.addresses[0], "the direct robot used the door"
+                base_a, via_a, direct_a = interleaved([serve_robot, fleet_robot, direct_robot], args.rounds,
+                                                      args.warmup)
                 fleet_sid = os.getsid(fleet.proc.pid)
                 serve_cpu = cpu_per_predict(serve_robot, lambda: session_cpu_s(-1, (single.proc.pid,)),
                                             args.cpu_predicts)
@@ -252,6 +272,11 @@ def main() -> int:
                                             args.cpu_predicts)
                 busy = breakdown(busy_before, session_cpu(fleet_sid, (redis.proc.pid,)), args.cpu_predicts,
                                  "per predict")
+                direct_before = session_cpu(fleet_sid, (redis.proc.pid,))
+                fleet_cpu_s = lambda: session_cpu_s(fleet_sid, (redis.proc.pid,))  # noqa: E731
+                direct_cpu = cpu_per_predict(direct_robot, fleet_cpu_s, args.cpu_predicts)
+                direct_busy = breakdown(direct_before, session_cpu(fleet_sid, (redis.proc.pid,)),
+                                        args.cpu_predicts, "per predict")
                 idle_before = session_cpu(fleet_sid, (redis.proc.pid,))
                 time.sleep(args.idle_s)
                 idle_after = session_cpu(fleet_sid, (redis.proc.pid,))
@@ -263,17 +288,19 @@ def main() -> int:
             replica, door, door_address = data_plane(source, redis.url)
             try:
                 plane_robot = Robot(door_address, "latency-data-plane")
-                base_b, plane_a = interleaved(serve_robot, plane_robot, args.rounds, args.warmup)
+                base_b, plane_a = interleaved([serve_robot, plane_robot], args.rounds, args.warmup)
             finally:
                 for proc in (door, replica):
                     proc.terminate()
                     proc.wait(60)
             single.stop()
         fleet = FleetProcess(*common, "--replicas", "2", "--cpus-per-replica", "0.5", "--redis", redis.url,
-                             "--bind", "tcp://127.0.0.1:0", "--front-doors", "2")
+                             "--bind", "tcp://127.0.0.1:0", "--front-doors", "2", "--direct")
         try:
             moved, moves, affinity_s = affinity(fleet.addresses, args.sessions, args.affinity_predicts)
-            normal, took, diff, advance, elsewhere = rehome(fleet.addresses)
+            rehomed = {"through the doors": rehome(fleet.addresses, direct=False)}
+            wait_for_running(fleet.addresses[0], 2)
+            rehomed["direct"] = rehome(fleet.addresses, direct=True)
         finally:
             fleet.stop()
     finally:
@@ -281,23 +308,27 @@ def main() -> int:
 
     print(f"1. round trip, one client, {args.rounds} interleaved rounds after {args.warmup} warm-up:")
     print(f"   n0-serve             {fmt(base_a)}")
-    print(f"   n0-fleet, 1 replica  {fmt(via_a)}")
-    print(f"   fleet - n0-serve     median {np.median(via_a) - np.median(base_a):+8.2f} ms  "
-          f"p99 {np.percentile(via_a, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
+    for name, times in (("n0-fleet, 1 replica ", via_a), ("  ... direct         ", direct_a)):
+        print(f"   {name} {fmt(times)}")
+        print(f"     - n0-serve         median {np.median(times) - np.median(base_a):+8.2f} ms  "
+              f"p99 {np.percentile(times, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
     print(f"   then without Ray, {args.rounds} more rounds: n0-serve {fmt(base_b)}")
     print(f"   replica + door       {fmt(plane_a)}")
     print(f"   door hop - n0-serve  median {np.median(plane_a) - np.median(base_b):+8.2f} ms  "
           f"p99 {np.percentile(plane_a, 99) - np.percentile(base_b, 99):+8.2f} ms")
-    print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet "
-          f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}; target <= 1.15)")
-    print("   the fleet's processes, per predict:", *busy, sep="\n")
+    print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet through the door "
+          f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}), direct {direct_cpu:.1f} ms "
+          f"(x{direct_cpu / serve_cpu:.2f}; target <= 1.15)")
+    print("   the fleet's processes, per predict through the door:", *busy, sep="\n")
+    print("   ... and direct:", *direct_busy, sep="\n")
     print(f"3. idle fleet: {idle:.1f} ms CPU per second over {args.idle_s:.0f} s (target <= 30)")
     print(*quiet, sep="\n")
     print(f"4. affinity: {args.affinity_predicts} predicts over {args.sessions} sessions, 2 replicas, "
           f"{affinity_s:.0f} s: {moved} sessions served by two replicas, {moves} moves counted (target 0)")
-    print(f"5. re-homing: normal predict {normal:.1f} ms; first after SIGKILL of its replica {took:.1f} ms "
-          f"(+{(took - normal) / 1e3:.3f} s; target <= 0.5 s), max |chunk diff| {diff:.2e}, step +{advance}, "
-          f"answered by the other replica: {elsewhere}")
+    for how, (normal, took, diff, advance, elsewhere) in rehomed.items():
+        print(f"5. re-homing, {how}: normal predict {normal:.1f} ms; first after SIGKILL of its replica "
+              f"{took:.1f} ms (+{(took - normal) / 1e3:.3f} s; target <= 0.5 s), max |chunk diff| "
+              f"{diff:.2e}, step +{advance}, answered by the other replica: {elsewhere}")
     return 0
 
 

@@ -24,6 +24,14 @@ One DEALER socket, one request in flight at a time, every wait bounded:
   from the current frames, mid-episode. Set `timeout_s` above the server's worst latency so a
   healthy server never triggers this.
 
+* An `n0-fleet` started with `--direct` names, in its doors' reset and predict replies, the
+  endpoint of the replica that holds the session (`direct`). The client then sends the session's
+  reset, predict and close straight there (`direct=True`, the default), checked once with a ping,
+  and goes back to the doors for the request at hand when that endpoint fails: its connection
+  drops (the replica died: noticed at once, not after `timeout_s`) or it does not answer in time.
+  The door's reply then names the session's new replica. Replies carry the session's episode id,
+  so the resent request needs no restore unless the session itself was lost.
+
 Not thread-safe: use one client per control loop.
 """
 
@@ -88,6 +96,10 @@ class SessionLost(N0ClientError):
         self.reason = reason
 
 
+class _ConnectionLost(Exception):
+    """The direct endpoint's connection dropped while a request waited on it."""
+
+
 class MalformedReply(N0ClientError):
     """A reply that is not what the protocol promises (undecodable, missing or malformed field)."""
 
@@ -115,6 +127,7 @@ class PredictResult:
     baseline_recaptured: bool = False  # ... after the episode had started: baselines captured again
     attempts: int = 1  # requests sent for this call (resends and restore included)
     extra: dict[str, Any] = field(default_factory=dict)  # reply fields not listed above
+    address: str = ""  # the endpoint that answered: a server or door, or a fleet replica's (direct)
 
 
 @dataclass
@@ -124,6 +137,24 @@ class _Reply:
     decode_ms: float
     attempts: int
     reconnected: bool
+    address: str = ""
+
+
+DIRECT_CMDS = ("reset", "predict", "close")  # what goes to the session's replica where a door names it
+DIRECT_RETRY_S = 30.0  # an offered endpoint that failed is not tried again for this long
+
+
+def _disconnected(monitor: zmq.Socket) -> bool:
+    """Whether the monitor has reported a dropped connection (its queued events are read)."""
+    from zmq.utils.monitor import parse_monitor_message
+
+    dropped = False
+    while True:
+        try:
+            event = parse_monitor_message(monitor.recv_multipart(zmq.NOBLOCK))
+        except zmq.Again:
+            return dropped
+        dropped = dropped or event["event"] == zmq.EVENT_DISCONNECTED
 
 
 def _check_image(kind: str, name: Any, frame: Any) -> Any:
@@ -171,13 +202,15 @@ class N0Client:
         (re-issue the episode's reset and ask again: the baseline is captured from the current frames,
         and the result says so) or "raise" (`SessionLost`, with the server's reason: the control loop
         releases contact first, then resets).
+    direct: follow an `n0-fleet --direct` door's offer (the reply field `direct`): the session's
+        requests go straight to its replica, back to the doors when that fails. False: doors only.
     """
 
     def __init__(self, address: str | Sequence[str], session: str | None = None, timeout_s: float = 5.0,
                  retries: int = 3, robot: str | None = None, *, envelope: str = "delimited",
                  curve: tuple[Any, bytes] | None = None, context: zmq.Context | None = None,
                  wire: str = "auto", connect_timeout_s: float | None = 3.0,
-                 on_session_lost: str = "restore") -> None:
+                 on_session_lost: str = "restore", direct: bool = True) -> None:
         addresses = [address] if isinstance(address, str) else list(address) \
             if isinstance(address, (list, tuple)) else [address]
         if not addresses or not all(isinstance(a, str) and "://" in a for a in addresses):
@@ -198,6 +231,10 @@ class N0Client:
         if on_session_lost not in ("restore", "raise"):
             raise ValueError(f"on_session_lost: expected 'restore' or 'raise', got {on_session_lost!r}")
         self.on_session_lost = on_session_lost
+        if not isinstance(direct, bool):
+            raise ValueError(f"direct: expected True or False, got {direct!r}")
+        # The fleet's replicas serve no CURVE: a client that encrypts stays with the doors.
+        self.direct = direct and curve is None
         if wire not in ("auto", *protocol.WIRE_MODES):
             raise ValueError(f"wire: expected 'auto' or one of {protocol.WIRE_MODES}, got {wire!r}")
         self.wire_preference = wire
@@ -230,13 +267,21 @@ class N0Client:
         self.reconnects = 0
         self.discarded_replies = 0
         self.session_resets = 0  # times the client re-issued the episode's reset by itself
+        # The session's replica, where a fleet's door names one (see the module docstring).
+        self._direct_offer: str | None = None  # the endpoint the last door reply named
+        self.direct_address: str | None = None  # the endpoint requests go to directly now
+        self._direct_socket: zmq.Socket | None = None
+        self._direct_monitor: zmq.Socket | None = None
+        self._direct_failed: dict[str, float] = {}  # endpoint -> when it may be tried again
+        self.direct_fallbacks = 0  # requests the direct endpoint failed and a door answered
 
     def companion(self, session: str | None = None) -> N0Client:
         """A new client of the same server with the same settings and its own session (default: a
         random one), e.g. for warm-up or probe requests that must not touch this client's session."""
         return N0Client(list(self.addresses), session, self.timeout_s, self.retries, self.robot,
                         envelope=self.envelope, curve=self._curve, wire=self.wire_preference,
-                        connect_timeout_s=self.connect_timeout_s)
+                        connect_timeout_s=self.connect_timeout_s, on_session_lost=self.on_session_lost,
+                        direct=self.direct)
 
     @property
     def address(self) -> str:
@@ -297,7 +342,11 @@ class N0Client:
             self._first_contact(cmd)
         request_id = next(self._ids)
         body = protocol.encode_body({**message, "id": request_id}, self.wire)
-        reconnected = False
+        reconnected = False  # sent before, unanswered: the server may or may not have acted on it
+        if cmd in DIRECT_CMDS and message.get("session"):
+            direct, reconnected = self._request_direct(cmd, body, request_id)
+            if direct is not None:
+                return direct
         for attempt in range(1, self.retries + 2):
             if self._socket is None:
                 self._socket = self._open_socket()
@@ -311,7 +360,10 @@ class N0Client:
                 roundtrip_ms = (time.perf_counter() - sent_at) * 1e3
                 decoded, decode_ms = reply
                 self._answered = True
-                return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt, reconnected)
+                if cmd in DIRECT_CMDS:
+                    self._take_offer(decoded)
+                return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt + int(reconnected),
+                              reconnected, self.address)
             # No reply in time: the socket may hold a half-delivered request or a late answer.
             # Throw it away and start clean; the session lives on because it is named by string.
             self._drop_socket()
@@ -325,6 +377,100 @@ class N0Client:
                 logger.warning("%s: no reply from %s within %.3g s, reconnecting (retry %d of %d)",
                                cmd, self.address, self.timeout_s, attempt, self.retries)
         raise Timeout(cmd, self.retries + 1, self.timeout_s, self.address)
+
+    # -- the session's replica, where a fleet's door names it ------------------------------------
+
+    def _take_offer(self, reply: dict[str, Any]) -> None:
+        """A door's reply names (or no longer names) the session's replica endpoint."""
+        if not self.direct or reply.get("status") != "ok":
+            return
+        offer = reply.get("direct")
+        offer = offer if isinstance(offer, str) and offer.startswith("tcp://") and len(offer) <= 256 else None
+        if offer != self._direct_offer:
+            self._direct_offer = offer
+            if offer is not None:
+                logger.info("session %r: its replica takes requests directly at %s", self.session, offer)
+
+    def _request_direct(self, cmd: str, body: list[Any], request_id: int) -> tuple[_Reply | None, bool]:
+        """The request sent to the session's replica -> (its reply, or None: the caller asks a door;
+        whether it was sent and left unanswered). None where there is no usable offer or the endpoint
+        failed: its connection dropped, or no reply within `timeout_s`."""
+        sock = self._direct_route(cmd)
+        if sock is None:
+            return None, False
+        assert self._direct_monitor is not None and self.direct_address is not None
+        address = self.direct_address
+        if _disconnected(self._direct_monitor):  # dropped since the last request (e.g. the replica died)
+            self._leave_direct("its connection dropped since the last request")
+            return None, False
+        sent_at = time.perf_counter()
+        deadline = time.monotonic() + self.timeout_s
+        try:
+            reply = self._await_reply(cmd, sock, request_id, deadline, self._direct_monitor) \
+                if self._send_frames(sock, body, deadline) else None
+        except _ConnectionLost:
+            reply = None
+            why = "its connection dropped while it held the request"
+        else:
+            why = f"no reply within {self.timeout_s:.3g} s"
+        if reply is None:
+            self._leave_direct(why)
+            # Unanswered, the request may still have reached the replica: the session's state is
+            # unknown until a reply names its episode.
+            self._session_uncertain = self._session_known
+            return None, True
+        decoded, decode_ms = reply
+        roundtrip_ms = (time.perf_counter() - sent_at) * 1e3
+        return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, 1, False, address), False
+
+    def _direct_route(self, cmd: str) -> zmq.Socket | None:
+        """The socket to the offered endpoint (connected and checked with a ping on first use), or None."""
+        offer = self._direct_offer
+        if offer is None:
+            return None
+        if offer == self.direct_address and self._direct_socket is not None:
+            return self._direct_socket
+        self._close_direct()
+        if time.monotonic() < self._direct_failed.get(offer, 0.0):
+            return None
+        sock = self._context.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+        sock.connect(offer)
+        self._direct_socket, self._direct_monitor, self.direct_address = sock, monitor, offer
+        wait_s = min(self.connect_timeout_s or self.timeout_s, self.timeout_s)
+        request_id = next(self._ids)
+        ping = protocol.encode_body({**protocol.ping_request(), "id": request_id}, "msgpack")
+        deadline = time.monotonic() + wait_s
+        try:
+            answered = self._send_frames(sock, ping, deadline) and \
+                self._await_reply(cmd, sock, request_id, deadline, monitor) is not None
+        except _ConnectionLost:
+            answered = False
+        if not answered:
+            self._leave_direct(f"it did not answer a ping within {wait_s:.3g} s")
+            return None
+        return sock
+
+    def _leave_direct(self, why: str) -> None:
+        """Back to the doors: this endpoint is not tried again for `DIRECT_RETRY_S` unless a door names
+        it anew after that."""
+        address = self.direct_address
+        if address is not None:
+            self._direct_failed[address] = time.monotonic() + DIRECT_RETRY_S
+            self.direct_fallbacks += 1
+            logger.warning("session %r: its replica at %s failed (%s); asking the front door", self.session,
+                           address, why)
+        self._direct_offer = None
+        self._close_direct()
+
+    def _close_direct(self) -> None:
+        if self._direct_socket is not None:
+            self._direct_socket.disable_monitor()
+            self._direct_socket.close(linger=0)
+        if self._direct_monitor is not None:
+            self._direct_monitor.close(linger=0)
+        self._direct_socket = self._direct_monitor = self.direct_address = None
 
     def _first_contact(self, cmd: str) -> None:
         """Ping once with the short connect timeout (each address in turn, where there are several);
@@ -345,12 +491,28 @@ class N0Client:
             self._fail_over()
         raise Unreachable(cmd, ", ".join(self.addresses), wait_s)
 
-    def _await_reply(self, cmd: str, sock: zmq.Socket, request_id: int,
-                     deadline: float) -> tuple[dict[str, Any], float] | None:
+    def _await_reply(self, cmd: str, sock: zmq.Socket, request_id: int, deadline: float,
+                     monitor: zmq.Socket | None = None) -> tuple[dict[str, Any], float] | None:
+        """The reply to `request_id`, or None at the deadline; `_ConnectionLost` where `monitor` (the
+        socket's disconnect events) says the connection dropped first."""
+        poller = None
+        if monitor is not None:
+            poller = zmq.Poller()
+            poller.register(sock, zmq.POLLIN)
+            poller.register(monitor, zmq.POLLIN)
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0 or not sock.poll(remaining * 1e3, zmq.POLLIN):
+            if remaining <= 0:
                 return None
+            if poller is None:
+                if not sock.poll(remaining * 1e3, zmq.POLLIN):
+                    return None
+            else:
+                events = dict(poller.poll(remaining * 1e3))
+                if sock not in events:
+                    if monitor in events and _disconnected(monitor):
+                        raise _ConnectionLost()
+                    continue
             frames = sock.recv_multipart(flags=zmq.NOBLOCK, copy=False)
             if len(frames) > 1 and len(frames[0]) == 0:  # the empty delimiter, when the server sent one
                 frames = frames[1:]
@@ -565,7 +727,7 @@ class N0Client:
             implicit_reset=body.get("implicit_reset") is True, timing=timing, probe=body.get("probe"),
             reconnected=reconnected, session_reset=session_reset,
             baseline_recaptured=session_reset and self._predicts_since_reset > 0, attempts=attempts,
-            extra={k: v for k, v in body.items() if k not in known})
+            extra={k: v for k, v in body.items() if k not in known}, address=reply.address)
 
     def close(self) -> None:
         """Drop the session on the server (one attempt) and close the socket. Idempotent."""
@@ -584,6 +746,7 @@ class N0Client:
         finally:
             self._closed = True
             self._drop_socket()
+            self._close_direct()
 
     def __enter__(self) -> N0Client:
         return self

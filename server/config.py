@@ -141,6 +141,11 @@ class FleetConfig:
                                             "has GPUs, else 0 and the replica runs on CPU)",
                                             type=float)
     cpus_per_replica: float = option(1.0, "CPUs Ray reserves for each replica", type=positive_float)
+    direct: bool = option(False, "robots send their sessions' requests straight to the replica that holds "
+                          "them: each replica also listens for robots (on --replica-host, a free port), a "
+                          "door names the session's replica in its reset and predict replies, and N0Client "
+                          "goes there, back to the doors when it fails. Robots must reach the replicas' "
+                          "hosts")
     replica_host: str | None = option(None, "the address each replica's data endpoint binds and the doors "
                                       "connect to (default: the Ray node's address; 127.0.0.1 for a "
                                       "cluster started here with a loopback --bind)")

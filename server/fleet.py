@@ -60,7 +60,7 @@ def build_app(source: str, load: dict[str, Any], server: ServerConfig, fleet: Fl
         health_check_period_s=10.0, health_check_timeout_s=30.0, graceful_shutdown_timeout_s=5.0,
         logging_config={"enable_access_log": False, "log_level": "INFO"},
     )
-    return deployment.bind(source, load, asdict(server), fleet.redis, token, fleet.replica_host)
+    return deployment.bind(source, load, asdict(server), fleet.redis, token, fleet.replica_host, fleet.direct)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,7 +138,11 @@ def app_builder(args: dict[str, Any]) -> Any:
     doors then run on their own (`python -m server.front_door`)."""
     argv: list[str] = []
     for key, value in args.items():
-        argv += [f"--{key.replace('_', '-')}", str(value)]
+        flag = f"--{key.replace('_', '-')}"
+        if isinstance(value, bool):  # a switch (`direct: true` in YAML)
+            argv += [flag] if value else []
+        else:
+            argv += [flag, str(value)]
     token = os.environ.get(TOKEN_ENV, "")
     if not token:
         raise RuntimeError(f"${TOKEN_ENV} must be set, the same for the replicas and the front doors "

@@ -62,7 +62,7 @@ from server.config import WIRE_FIELDS, ServerConfig
 from server.readers import Message
 from server.service import identity_session, is_control, reply_for
 from server.transport import Transport
-from server.wire import RelayHeader
+from server.wire import RelayHeader, is_tcp_endpoint
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,7 @@ REPLICA_ATTEMPTS = 4  # a request whose replica was lost is sent to this many re
 REPLY_TIMEOUT_S = 120.0  # a replica holding a request longer than this is not answering it
 VIEW_REFRESH_S = 2.0  # discovery and the fleet view `info` answers from
 LINK_HEARTBEAT_MS = 2000  # ZMTP pings on each link: a replica silent for 3 of them is gone
+DIRECT_CMDS = ("reset", "predict")  # replies that name the session's replica's endpoint for robots
 
 
 # ---------------------------------------------------------------------------------------------
@@ -174,10 +175,12 @@ class Pending:
     name: str  # its session
     cmd: str
     request_id: Any
+    named: bool = True  # the request named its session (not a connection's implicit one)
     ref: int = 0
     replica: str | None = None
     attempts: int = 0
     sent: float = 0.0
+    direct: str | None = None  # the answering replica's endpoint for robots, where it has one
 
 
 @dataclass
@@ -189,6 +192,7 @@ class _Link:
     up: bool = False
     info: dict[str, Any] = field(default_factory=dict)
     pid: int | None = None
+    direct: str | None = None  # its endpoint for robots (`n0-fleet --direct`)
 
 
 class ReplicaLinks:
@@ -322,6 +326,8 @@ class ReplicaLinks:
             if link is None:
                 link = self._open(rid, entry["endpoint"], poller)
             link.info, link.pid = entry.get("info") or link.info, entry.get("pid")
+            direct = (link.info.get("replica") or {}).get("direct")
+            link.direct = direct if is_tcp_endpoint(direct) else None
         for rid, link in list(self._links.items()):  # gone from discovery and unreachable: closed
             if rid not in entries and not link.up:
                 self._close(link, poller)
@@ -431,6 +437,7 @@ class ReplicaLinks:
                 reply = reply_for(exc, pending.request_id, "a replica's reply")
             if isinstance(reply, dict):
                 self.placement.answered(pending.name, link.replica, pending.cmd, reply)
+            pending.direct = link.direct
             self._answer(pending, reply)
 
     def _answer(self, pending: Pending, reply: Any) -> None:
@@ -613,7 +620,7 @@ class FrontDoor:
             message.reply(reply_for(exc, request_id_of(msg)))
             return True
         name = request.session or identity_session(message.peer, self.scope)
-        self.links.submit(Pending(message, name, request.cmd, request.id))
+        self.links.submit(Pending(message, name, request.cmd, request.id, named=bool(request.session)))
         return True
 
     def tick(self) -> None:
@@ -640,6 +647,8 @@ class FrontDoor:
                 reply["infer_time_ms"] = timing["total_ms"]
         if pending.cmd == "info" and reply.get("status") == "ok":
             reply = {**reply, **self._fleet_fields(reply)}
+        if pending.direct and pending.named and pending.cmd in DIRECT_CMDS and reply.get("status") == "ok":
+            reply["direct"] = pending.direct  # where this session's next requests may go (docs/scaling.md)
         message.reply(reply)
 
     def _fleet_fields(self, replica_info: dict[str, Any]) -> dict[str, Any]:

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from client.codec import DecodeError, Limits, packb, unpackb
+from server.wire import is_tcp_endpoint
 
 log = logging.getLogger(__name__)
 
@@ -371,8 +372,7 @@ class ReplicaRegistry:
         rid, endpoint = entry["id"], entry["endpoint"]
         if not isinstance(rid, str) or not 0 < len(rid) <= 128 or key != (REGISTRY_PREFIX + rid).encode():
             raise StoredSessionInvalid("its id does not match its key")
-        if not (isinstance(endpoint, str) and endpoint.startswith("tcp://") and len(endpoint) <= 256
-                and endpoint.rsplit(":", 1)[-1].isdigit()):
+        if not is_tcp_endpoint(endpoint):
             raise StoredSessionInvalid("endpoint is not tcp://HOST:PORT")
         if not isinstance(entry["pid"], int) or not isinstance(entry["info"], dict):
             raise StoredSessionInvalid("pid/info have the wrong types")

@@ -141,7 +141,9 @@ class ReplicaServer:
     the fleet's token), the mirror around its sessions and, with Redis, its registry entry."""
 
     def __init__(self, policy: Any, config: ServerConfig, replica_id: str, token: str, host: str,
-                 redis_url: str | None = None) -> None:
+                 redis_url: str | None = None, direct: bool = False) -> None:
+        """`direct`: also serve robots on an endpoint of their own (`host`, a free port), bounded like
+        n0-serve by `config`; doors name it in their replies and `N0Client` sends there."""
         from server.transport import Server
 
         self.config = config
@@ -149,10 +151,12 @@ class ReplicaServer:
         self.pid = os.getpid()
         # Doors are few and trusted: their links are never closed as idle.
         data = dataclasses.replace(config, bind=f"tcp://{host}:0", idle_timeout_s=DOOR_LINK_IDLE_S)
+        robots = dataclasses.replace(config, bind=f"tcp://{host}:0") if direct else None
         self.server = Server(policy, data, relay_token=token, reply_extra={"replica": replica_id},
-                             before_bind=_door_link_buffers, extra_info=self._extra_info)
+                             before_bind=_door_link_buffers, extra_info=self._extra_info, direct=robots)
         self.service = self.server.service
         self.endpoint = self.server.address
+        self.direct_endpoint = self.server.direct.address if self.server.direct is not None else None
         # A different noise stream per replica (seeded like n0-serve's; the id keeps restarts apart).
         salt = int.from_bytes(replica_id.encode()[:8], "little")
         self.service._rng = np.random.default_rng([config.seed, salt])
@@ -187,8 +191,11 @@ class ReplicaServer:
         return {"endpoint": self.endpoint, "pid": self.pid, "info": self.service.info()}
 
     def _extra_info(self) -> dict[str, Any]:
+        direct = self.server.direct
         return {"replica": {"id": self.replica_id, "pid": self.pid, "device": self.service.policy.device,
-                            "endpoint": self.endpoint, "rehomed_sessions": self.keeper.rehomed},
+                            "endpoint": self.endpoint, "rehomed_sessions": self.keeper.rehomed,
+                            "direct": self.direct_endpoint,
+                            "direct_connections": direct.guard.stats()["connections"] if direct else 0},
                 "session_store": self.mirror.describe() if self.mirror is not None
                 else {"url": None, "available": False}}
 
@@ -214,9 +221,9 @@ class PolicyReplica:
     carry only `info` (a door's view, without a registry) and health checks."""
 
     def __init__(self, source: str, load: dict[str, Any], server: dict[str, Any], redis_url: str | None,
-                 token: str, host: str | None = None) -> None:
+                 token: str, host: str | None = None, direct: bool = False) -> None:
         """`host`: where the data endpoint binds and the doors connect (default: the Ray node's
-        address, which other nodes reach)."""
+        address, which other nodes reach); `direct`: robots' endpoint too (`ReplicaServer`)."""
         import ray
         from ray import serve
 
@@ -228,10 +235,11 @@ class PolicyReplica:
         policy.compile(config.compile, config.max_batch)  # --compile: every bucket warmed before serving
         replica_id = serve.get_replica_context().replica_id.unique_id
         host = host or ray.util.get_node_ip_address()
-        self.replica = ReplicaServer(policy, config, replica_id, token, host, redis_url)
+        self.replica = ReplicaServer(policy, config, replica_id, token, host, redis_url, direct)
         self.replica.start()
-        log.info("replica %s (pid %d) serving %s on %s, data endpoint %s", replica_id, self.replica.pid,
-                 policy.name, policy.device, self.replica.endpoint)
+        log.info("replica %s (pid %d) serving %s on %s, data endpoint %s, robots' endpoint %s", replica_id,
+                 self.replica.pid, policy.name, policy.device, self.replica.endpoint,
+                 self.replica.direct_endpoint or "off")
 
     def info(self) -> dict[str, Any]:
         return self.replica.service.info()

@@ -277,11 +277,12 @@ class Service:
     # ---- one message, end to end (reader threads) ----------------------------------------------
     def handle(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
                reply_to: Any = None, wire: str = "msgpack", name: str | None = None,
-               placement: tuple[bool, int, str] = (True, -1, "")) -> Answer | None:
+               placement: tuple[bool, int, str] = (True, -1, ""), implicit: bool = True) -> Answer | None:
         """Decode, validate and answer one message; None when a predict was queued (its reply comes
         through `deliver`, with `reply_to`). `name`: the session, where the shell names it (a fleet
         door routed the message by it), else the request's or the connection's. `placement`: what a
-        fleet door says of the session (just placed here; the last step it saw), for the keeper."""
+        fleet door says of the session (just placed here; the last step it saw), for the keeper.
+        `implicit`: False where a request must name its session (a replica's endpoint for robots)."""
         msg: Any = None
         cmd = "?"
 
@@ -296,7 +297,7 @@ class Service:
             return self._dispatch(request, peer=peer, owner=owner, received=received,
                                   decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
                                   wire=wire, name=name, frames_ms=(time.perf_counter() - decoded) * 1000.0,
-                                  placement=placement)
+                                  placement=placement, implicit=implicit)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -306,7 +307,8 @@ class Service:
         return answer
 
     def control(self, body: list[Any], *, peer: bytes, owner: bytes, received: float,
-                name: str | None = None, placement: tuple[bool, int, str] = (True, -1, "")) -> Answer | None:
+                name: str | None = None, placement: tuple[bool, int, str] = (True, -1, ""),
+                implicit: bool = True) -> Answer | None:
         """A small message answered without preprocessing (`info`, `ping`, `reset`, `close`, or any
         refusal), or None when it is a predict (a general reader reads it)."""
         msg: Any = None
@@ -321,7 +323,7 @@ class Service:
                 return None
             return self._dispatch(request, peer=peer, owner=owner, received=received,
                                   decode_ms=(time.perf_counter() - received) * 1000.0, name=name,
-                                  placement=placement)
+                                  placement=placement, implicit=implicit)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -346,10 +348,14 @@ class Service:
     # ---- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, request: Request, *, peer: bytes, owner: bytes, name: str | None,
                   reply_to: Any = None, placement: tuple[bool, int, str] = (True, -1, ""),
-                  **kwargs: Any) -> Answer | None:
+                  implicit: bool = True, **kwargs: Any) -> Answer | None:
         """`apply`, with the keeper asked around it where there is one: before (bring the session up
         to date; why it is lost, where it is), and after (store what changed) — a predict's reply
         leaves only once its session is stored, so a replica lost after the reply loses nothing."""
+        if not (implicit or name or request.session or request.cmd in ("info", "ping")):
+            raise bad_request(f"session: {request.cmd} on this endpoint must name its session (a "
+                              "connection's implicit session lives at the front door it came through)",
+                              "session")
         name = name or request.session or identity_session(peer)
         if self.keeper is None or request.cmd in ("info", "ping"):
             return self.apply(request, peer=peer, owner=owner, name=name, reply_to=reply_to, **kwargs)

@@ -313,14 +313,17 @@ class Server:
     `on_close(session)` when a session is closed or expires; `before_bind(router)` may configure
     the socket (e.g. CURVE) before it binds; `extra_info()` adds fields to `info` and the summary.
     A fleet replica runs one too, on its data endpoint: `relay_token` set (its clients are the
-    fleet's front doors) and `reply_extra` naming it in every predict reply."""
+    fleet's front doors) and `reply_extra` naming it in every predict reply; `direct` (the robots'
+    endpoint of a replica, `n0-fleet --direct`) adds a second socket loop, bounded by its own config,
+    for robots' requests that name their session, served by the same core."""
 
     def __init__(self, policy: Policy, config: ServerConfig, ctx: zmq.Context | None = None,
                  on_result: Callable[..., None] | None = None,
                  on_close: Callable[[str], None] | None = None,
                  before_bind: Callable[[zmq.Socket], None] | None = None,
                  extra_info: Callable[[], dict[str, Any]] | None = None, curve: bool = False,
-                 relay_token: str | None = None, reply_extra: dict[str, Any] | None = None) -> None:
+                 relay_token: str | None = None, reply_extra: dict[str, Any] | None = None,
+                 direct: ServerConfig | None = None) -> None:
         from server.service import Service
 
         self.config = config
@@ -333,6 +336,9 @@ class Server:
         self.transport.curve = curve
         self.address = self.transport.address
         self.policy = policy
+        self.direct = Transport(direct, _NamedSessionsOnly(self), ctx) if direct is not None else None
+        self._direct_reading = threading.Event()  # set once the robots' endpoint reads no more
+        self._core_stopped = threading.Event()
 
     @property
     def sessions(self):
@@ -342,7 +348,15 @@ class Server:
         self.service.start()
         log.info("serving %s on %s (max batch %d, batch wait %.1f ms)", self.policy.name, self.address,
                  self.config.max_batch, self.config.batch_wait_ms)
-        self.transport.serve()
+        direct = None
+        if self.direct is not None:
+            direct = threading.Thread(target=self.direct.serve, name="direct-endpoint", daemon=True)
+            direct.start()
+        try:
+            self.transport.serve()
+        finally:
+            if direct is not None:
+                direct.join(60)
 
     def stop(self) -> None:
         self.transport.stop()
@@ -369,8 +383,51 @@ class Server:
         self.service.expire()
 
     def shutdown(self) -> None:
+        if self.direct is not None:  # the robots' endpoint stops reading first: nothing new reaches the core
+            self.direct.stop()
+            self._direct_reading.wait(30)
         self.service.stop()
+        self._core_stopped.set()
 
     def _deliver(self, job: Job, reply: dict[str, Any]) -> None:
         message: Message = job.reply_to
         message.reply(reply)
+
+
+class _NamedSessionsOnly:
+    """The handler of a replica's endpoint for robots: the server's own core, for requests that name
+    their session (an implicit session is a front door's: the door scopes it to its connections)."""
+
+    def __init__(self, server: Server) -> None:
+        self.server = server
+
+    def handle(self, message: Message) -> None:
+        answer = self.server.service.handle(message.body, peer=message.peer, owner=message.owner,
+                                            received=message.received, reply_to=message,
+                                            wire=wire_of(message.body), placement=DIRECT_PLACEMENT,
+                                            implicit=False)
+        if answer is not None:
+            message.reply(answer.reply, answer.after)
+
+    def control(self, message: Message) -> bool:
+        answer = self.server.service.control(message.body, peer=message.peer, owner=message.owner,
+                                             received=message.received, placement=DIRECT_PLACEMENT,
+                                             implicit=False)
+        if answer is None:
+            return False
+        message.reply(answer.reply, answer.after)
+        return True
+
+    def tick(self) -> None:
+        pass  # the server's own endpoint ticks the core
+
+    def shutdown(self) -> None:
+        """Replies owed here come from the core, which the server's own endpoint stops: wait for it."""
+        self.server._direct_reading.set()
+        self.server._core_stopped.wait(60)
+
+
+# A robot reaches a replica directly only after a door placed its session there and named the
+# replica in a reply: ownership is unchanged, so the mirror is not asked (a copy another replica has
+# since changed is found stale by the next step write and read back at the following request).
+DIRECT_PLACEMENT = (False, -1, "")

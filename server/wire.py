@@ -110,6 +110,12 @@ def relay_reply_ref(ref: int) -> bytes:
     return packb(ref)
 
 
+def is_tcp_endpoint(value: Any) -> bool:
+    """`tcp://HOST:PORT`, as a replica publishes its endpoints (what a door connects to or hands on)."""
+    return (isinstance(value, str) and value.startswith("tcp://") and len(value) <= 256
+            and value.rsplit(":", 1)[-1].isdigit())
+
+
 def split_envelope(frames: list[Any]) -> tuple[list[bytes], list[Any]]:
     """ROUTER frames (bytes or zmq.Frames) -> (envelope to reply with, as bytes; body frames)."""
     if len(frames) >= 3 and len(frames[1]) == 0:  # a body frame is never empty: the delimiter

@@ -439,3 +439,65 @@ def test_a_lost_session_raises_when_the_loop_asks_to_decide_itself():
         router.close()
     with pytest.raises(ValueError, match="on_session_lost"):
         N0Client("tcp://127.0.0.1:1", on_session_lost="ignore")
+
+
+def _fleet_door(offer: str | None):
+    """A fake front door: answers every request itself and names `offer` as the session's replica."""
+    respond, state = _episode_server(["e1", "e2"], drop_first_predict=False)
+
+    def door(request, n):
+        replies = respond(request, n)
+        if request["cmd"] in ("reset", "predict") and offer is not None:
+            return [codec.packb({**codec.unpackb(body), "direct": offer}) for body in replies]
+        return replies
+
+    return door, state
+
+
+def test_a_session_offered_its_replica_goes_there_and_back_to_the_door_when_the_connection_drops():
+    replica_respond, replica_state = _episode_server(["e1"], drop_first_predict=False)
+    replica_state["episode"] = "e1"  # the door's reset reached it
+    replica = Router(replica_respond, lifetime_s=60)
+    door_respond, door_state = _fleet_door(replica.address)
+    door = Router(door_respond, lifetime_s=60)
+    try:
+        with N0Client(door.address, session="arm", timeout_s=30.0, retries=0) as client:
+            assert client.reset(prompt="insert the peg")["direct"] == replica.address
+            first = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert first.address == replica.address == client.direct_address
+            assert [r["cmd"] for _, r in replica.requests] == ["ping", "predict"]  # checked once, then used
+            client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            assert door_state["predicts"] == 0 and replica_state["predicts"] == 2
+            replica.close()  # the replica's process is gone: its connection drops
+            after = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            # Answered by the door at once (well inside the 30 s timeout, which retries=0 would end in
+            # Timeout), with the episode the client reset: no restore.
+            assert after.address == door.address and not after.session_reset and door_state["resets"] == 1
+            assert client.direct_fallbacks == 1 and door_state["predicts"] == 1
+    finally:
+        replica.close()
+        door.close()
+
+
+def test_an_offered_endpoint_that_does_not_answer_leaves_the_session_with_the_door():
+    silent = Router(lambda request, n: [], lifetime_s=30)
+    door_respond, door_state = _fleet_door(silent.address)
+    door = Router(door_respond, lifetime_s=30)
+    try:
+        with N0Client(door.address, session="arm", timeout_s=5.0, connect_timeout_s=0.3) as client:
+            client.reset(prompt="insert the peg")
+            for _ in range(3):
+                result = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+                assert result.address == door.address and not result.reconnected and result.attempts == 1
+            # One ping, within connect_timeout_s; the endpoint is not tried again while the door names it.
+            assert [r["cmd"] for _, r in silent.requests] == ["ping"] and client.direct_fallbacks == 1
+            assert door_state["predicts"] == 3
+        with N0Client(door.address, session="arm", direct=False) as doors_only:
+            doors_only.reset(prompt="insert the peg")
+            assert doors_only.predict({"base_0_rgb": CAMERA}, TACTILE, STATE).address == door.address
+        assert [r["cmd"] for _, r in silent.requests] == ["ping"]
+        with pytest.raises(ValueError, match="direct"):
+            N0Client(door.address, direct="yes")
+    finally:
+        silent.close()
+        door.close()

@@ -15,13 +15,15 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 
-from client.codec import packb
+from client.codec import packb, unpackb
 from client.n0_client import N0Client
+from client.protocol import encode_body, predict_request
 from server.config import ServerConfig
 
 pytest.importorskip("redis", reason="the mirror needs the fleet extra: pip install -e '.[fleet]'")
@@ -51,10 +53,10 @@ def redis_url() -> Iterator[str]:
 class Fleet:
     """Replicas and one door in this process; `lister` is what discovery sees."""
 
-    def __init__(self, policy, redis_url: str | None, replicas: int) -> None:
+    def __init__(self, policy, redis_url: str | None, replicas: int, direct: bool = False) -> None:
         from server.front_door import FrontDoor
 
-        self.policy, self.redis_url = policy, redis_url
+        self.policy, self.redis_url, self.direct = policy, redis_url, direct
         self.replicas: dict[str, object] = {}
         for i in range(replicas):
             self.add(f"r{i}")
@@ -67,7 +69,8 @@ class Fleet:
     def add(self, rid: str):
         from server.replica import ReplicaServer
 
-        replica = ReplicaServer(self.policy, CONFIG, rid, TOKEN, "127.0.0.1", self.redis_url)
+        replica = ReplicaServer(self.policy, CONFIG, rid, TOKEN, "127.0.0.1", self.redis_url,
+                                direct=getattr(self, "direct", False))
         replica.start()
         self.replicas[rid] = replica
         return replica
@@ -86,8 +89,8 @@ class Fleet:
 
 
 class Robot:
-    def __init__(self, address: str, session: str) -> None:
-        self.client = N0Client(address, session=session, timeout_s=60.0)
+    def __init__(self, address: str, session: str, direct: bool = True) -> None:
+        self.client = N0Client(address, session=session, timeout_s=60.0, direct=direct)
         self.spec = self.client.describe()
         rng = np.random.default_rng(abs(hash(session)) % 2**32)
         self.images = {c: rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) for c in self.spec.cameras}
@@ -160,6 +163,59 @@ def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, re
         fleet.stop()
 
 
+def test_robots_go_straight_to_their_sessions_replica_and_back_through_the_door_when_it_is_gone(
+        policy, redis_url):
+    """`--direct`: a door names the session's replica in its replies; the client sends the session's
+    requests there, and falls back to the door (which re-homes the session) once the replica is gone."""
+    fleet = Fleet(policy, redis_url, replicas=2, direct=True)
+    try:
+        robot = Robot(fleet.address, "straight")
+        assert robot.client.reset(prompt="pick up the ball")["direct"].startswith("tcp://127.0.0.1:")
+        first = robot.predict(False)
+        home = first.extra["replica"]
+        endpoint = fleet.replicas[home].direct_endpoint
+        assert first.address == endpoint and robot.client.direct_address == endpoint
+        assert "replica_ms" not in first.timing  # answered by the replica itself, not through a door
+        before = robot.predict(True)
+        assert before.address == endpoint and before.step == first.step + 1
+
+        # The robots' endpoint serves only named sessions: a connection's implicit one is its door's.
+        anonymous = zmq.Context.instance().socket(zmq.DEALER)
+        anonymous.setsockopt(zmq.LINGER, 0)
+        anonymous.connect(endpoint)
+        try:
+            rest = {v: np.zeros((64, 64, 3), np.uint8) for v in robot.spec.tactile_views}
+            predict = predict_request(None, images=robot.images, state=robot.state, tactile=rest,
+                                      request_id="predict")
+            for cmd in ("reset", "predict", "close"):
+                body = encode_body(predict, "msgpack") if cmd == "predict" else \
+                    [packb({"cmd": cmd, "id": cmd})]
+                anonymous.send_multipart([b"", *body])
+                assert anonymous.poll(60_000), f"{cmd} without a session was not answered"
+                reply = unpackb(anonymous.recv_multipart()[-1])
+                assert (reply["status"], reply["code"], reply["field"], reply["id"]) == \
+                    ("error", "bad_request", "session", cmd), reply
+        finally:
+            anonymous.close()
+        with N0Client(fleet.address) as observer:
+            info = observer.info()
+        assert info["replica"]["direct"] in {r.direct_endpoint for r in fleet.replicas.values()}
+
+        fleet.kill(home)
+        _wait(lambda: fleet.door.links.reachable() == 1, "the door to notice the replica is gone")
+        moved = robot.predict(True)
+        assert moved.address == fleet.address and moved.extra["replica"] != home
+        assert moved.implicit_reset is False and not moved.session_reset and moved.baseline_captured == ()
+        np.testing.assert_allclose(moved.actions, before.actions, atol=1e-5)  # same baseline, same noise
+        assert moved.step == before.step + 1 and robot.client.direct_fallbacks == 1
+        settled = robot.predict(True)  # and straight to the new replica from here on
+        assert settled.address == fleet.replicas[moved.extra["replica"]].direct_endpoint
+        assert settled.step == moved.step + 1
+        robot.client.close()
+    finally:
+        fleet.stop()
+
+
 SLOW_REPLICA = """
 import sys, time
 from server.config import ServerConfig
@@ -167,37 +223,46 @@ from server.policy import Policy
 from server.replica import ReplicaServer
 config = ServerConfig(batch_wait_ms=0.0, log_interval_s=3600)
 policy = Policy.load("tiny", device="cpu")
-replica = ReplicaServer(policy, config, "victim", sys.argv[2], "127.0.0.1", sys.argv[1])
-replica.service.batcher._infer = lambda batch: time.sleep(600)  # never answers a predict
+direct = sys.argv[3] == "1"
+replica = ReplicaServer(policy, config, "victim", sys.argv[2], "127.0.0.1", sys.argv[1], direct=direct)
+def hold(batch):  # never answers a predict
+    print("holding a predict", flush=True)
+    time.sleep(600)
+replica.service.batcher._infer = hold
 replica.start()
-print(replica.endpoint, flush=True)
+print(replica.endpoint, replica.direct_endpoint, flush=True)
 time.sleep(600)
 """
 
 
 @pytest.mark.slow
-def test_a_request_in_flight_on_a_lost_replica_is_answered_by_the_next(policy, redis_url):
-    """A replica process killed (SIGKILL) while it holds a predict: the door sends the predict again,
-    the next replica reads the session back from Redis, and the robot gets its one reply."""
-    from server.front_door import HashRing
+@pytest.mark.parametrize("direct", [False, True], ids=["through-the-door", "direct"])
+def test_a_request_in_flight_on_a_lost_replica_is_answered_by_the_next(policy, redis_url, direct):
+    """A replica process killed (SIGKILL) while it holds a predict: the door sends the predict again
+    (or, where the robot sent it to the replica directly, the robot sends it to the door as soon as
+    the connection drops), the next replica reads the session back from Redis, and the robot gets
+    its one reply."""
+    from client.local_server import wait_for_line
+    from server.front_door import FrontDoor, HashRing
 
-    victim = subprocess.Popen([sys.executable, "-c", SLOW_REPLICA, redis_url, TOKEN], stdout=subprocess.PIPE,
-                              text=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    victim = subprocess.Popen([sys.executable, "-c", SLOW_REPLICA, redis_url, TOKEN, str(int(direct))],
+                              stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "PYTHONPATH": os.getcwd()})
     fleet = None
     try:
-        assert victim.stdout is not None
-        endpoint = victim.stdout.readline().strip()
-        assert endpoint.startswith("tcp://"), endpoint
+        lines: list[str] = []
+        first = wait_for_line(victim, lambda line: line.startswith("tcp://"), time.monotonic() + 120,
+                              Path(os.devnull), "the victim replica", on_line=lines.append)
+        endpoint, direct_endpoint = first.split()
         fleet = Fleet.__new__(Fleet)
-        fleet.policy, fleet.redis_url, fleet.replicas = policy, redis_url, {}
+        fleet.policy, fleet.redis_url, fleet.replicas, fleet.direct = policy, redis_url, {}, direct
         fleet.add("r1")
-        entries = {"victim": {"endpoint": endpoint, "pid": victim.pid, "info": {}}}
+        info = {"replica": {"direct": direct_endpoint}} if direct else {}
+        entries = {"victim": {"endpoint": endpoint, "pid": victim.pid, "info": info}}
         fleet_lister = fleet.lister
 
         def lister() -> dict:
             return {**fleet_lister(), **(entries if victim.poll() is None else {})}
-
-        from server.front_door import FrontDoor
 
         fleet.door = FrontDoor(CONFIG, TOKEN, 2, lister)
         fleet.door.wait_for_replicas(60.0)
@@ -205,19 +270,22 @@ def test_a_request_in_flight_on_a_lost_replica_is_answered_by_the_next(policy, r
         fleet._door_thread.start()
         ring = HashRing(["r1", "victim"])
         name = next(f"held-{i}" for i in range(1000) if ring.owner(f"held-{i}") == "victim")
-        robot = Robot(fleet.door.address, name)
+        robot = Robot(fleet.door.address, name)  # its timeout (60 s) is not what ends the wait below
         robot.client.reset(prompt="pick up the ball")  # stored in Redis by the victim
         result: list = []
         sender = threading.Thread(target=lambda: result.append(robot.predict(False)))
         sender.start()
-        _wait(lambda: fleet.door.links.snapshot()["in_flight"] == 1, "the predict to be held by the victim")
-        time.sleep(0.5)  # let it arrive there
+        _wait(lambda: "holding a predict\n" in lines, "the predict to be held by the victim")
+        assert robot.client.direct_address == (direct_endpoint if direct else None)
         victim.kill()
-        sender.join(60)
-        assert result, "the predict was not answered"
-        assert result[0].extra["replica"] == "r1" and result[0].attempts == 1
+        sender.join(45)
+        assert result, "the predict was not answered before the client's own timeout"
+        assert result[0].extra["replica"] == "r1" and result[0].address == fleet.door.address
         assert result[0].implicit_reset is False  # the reset was read back from Redis
-        assert fleet.door.links.retried == 1 and fleet.door.links.placement.moves == 1
+        assert result[0].attempts == (2 if direct else 1)
+        assert fleet.door.links.placement.moves == 1
+        assert fleet.door.links.retried == (0 if direct else 1)
+        assert robot.client.direct_fallbacks == int(direct)
     finally:
         victim.kill()
         victim.wait(30)

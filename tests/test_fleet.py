@@ -72,7 +72,7 @@ def redis_server():
 def fleet(redis_server):
     f = FleetProcess("--replicas", "2", "--front-doors", "2", "--bind", "tcp://127.0.0.1:0", "--redis",
               redis_server.url, "--cpus-per-replica", "0.5", "--batch-wait-ms", "30",
-              "--log-interval-s", "3600")
+              "--log-interval-s", "3600", "--direct")
     yield f
     f.stop()
 
@@ -81,6 +81,8 @@ class Robot:
     """One session's episode: fixed camera frames, tactile frames at rest or in contact, fixed noise."""
 
     def __init__(self, addresses: list[str] | str, session: str, **kwargs) -> None:
+        """Through the doors unless `direct=True` (the fleet offers its replicas' endpoints: --direct)."""
+        kwargs.setdefault("direct", False)
         self.client = N0Client(addresses, session=session, timeout_s=kwargs.pop("timeout_s", 60.0), **kwargs)
         self.spec = self.client.describe()
         rng = np.random.default_rng(abs(hash(session)) % 2**32)
@@ -219,7 +221,9 @@ def test_a_flood_of_predicts_through_a_door_is_refused_to_the_flooder_alone(flee
         {"rounds": 5, "in_order": 5}
 
 
-def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
+def test_a_replica_killed_mid_episode_loses_no_baseline(fleet, redis_server):
+    import redis
+
     robot = Robot(fleet.addresses, "kill-replica")
     bystander = Robot(fleet.addresses, "kill-bystander")
     for r in (robot, bystander):
@@ -228,6 +232,19 @@ def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
     before = robot.predict(True)  # in contact: the difference against that baseline
     home = robot.replica()
     assert home["id"] == before.extra["replica"]
+    # A robot that sends its session's requests to the same replica directly (--direct).
+    straight = next(r for r in (Robot(fleet.addresses, f"kill-direct-{i}", direct=True) for i in range(40))
+                    if r.client.reset(prompt="pick up the ball") and r.replica()["id"] == home["id"])
+    assert straight.predict(False).address == home["direct"]
+    straight_before = straight.predict(True)
+    assert straight_before.address == home["direct"]
+    # Its step reaches Redis in the background, within 50 ms: the kill comes after it.
+    store = redis.Redis.from_url(redis_server.url)
+    deadline = time.monotonic() + 60
+    while int(store.hget(f"n0:session:{straight.client.session}", "step") or -1) <= straight_before.step:
+        assert time.monotonic() < deadline, "the direct session's step never reached Redis"
+        time.sleep(0.02)
+    store.close()
     os.kill(home["pid"], signal.SIGKILL)
     after = robot.predict(True)
     assert after.extra["replica"] != home["id"]
@@ -238,6 +255,13 @@ def test_a_replica_killed_mid_episode_loses_no_baseline(fleet):
     np.testing.assert_allclose(after.actions, before.actions, atol=1e-5)
     still = bystander.predict(True)
     assert still.implicit_reset is False and still.baseline_captured == ()
+    # The direct robot: back through a door (at once: its connection dropped) to the new replica.
+    moved = straight.predict(True)
+    assert moved.address in fleet.addresses and moved.extra["replica"] != home["id"]
+    assert moved.implicit_reset is False and moved.baseline_captured == () and moved.session_reset is False
+    assert moved.step == straight_before.step + 1
+    np.testing.assert_allclose(moved.actions, straight_before.actions, atol=1e-5)
+    assert straight.predict(True).address == straight.replica()["direct"]  # and straight there again
     # The replica's own log lines reach the fleet's log; the door counted the move.
     deadline = time.monotonic() + 60
     while "taken over from Redis" not in fleet.log():
