@@ -12,10 +12,11 @@ replicas compare like for like. The figures, each against the issue's targets:
      straight to the replica (the door's offer); median and p99 of each and each minus n0-serve.
                                                                                target: <= +1 ms
      Then the same against the data plane alone, without Ray: one replica process
-     (`server.replica.ReplicaServer`) and one door (`python -m server.front_door --redis`), as a
+     (`python -m server.replica --redis`) and one door (`python -m server.front_door --redis`), as a
      KubeRay door pod runs: what the door's hop costs, apart from Ray's processes beside it.
   2. CPU per predict: CPU time of every process of each (the fleet: its Ray cluster, replica,
-     door and redis-server) over a block of predicts to it alone, through the door and direct.
+     door and redis-server) over `--cpu-predicts` predicts to each, sent in five blocks taken in
+     turns (n0-serve, the fleet through the door, the fleet direct), so drift hits all alike.
                                                                                target: <= 1.15x
   3. an idle fleet's CPU per second, over `--idle-s` without requests.        target: <= 30 ms/s
   4. affinity: a 2-replica fleet, `--sessions` robots sending `--affinity-predicts` predicts in all,
@@ -37,6 +38,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,14 +67,17 @@ class Robot:
         self.state = np.zeros(spec.state_dim, np.float32)
         self.client.reset(prompt="pick up the ball")
         self.predict(contact=False)  # captures the baseline
+        self.infer_ms: list[float] = []  # the server's forward pass, per timed predict
 
     def predict(self, contact: bool = True):
         return self.client.predict(self.images, self.tactile[int(contact)], self.state, noise=self.noise)
 
     def timed(self) -> float:
         started = time.perf_counter()
-        self.predict()
-        return (time.perf_counter() - started) * 1e3
+        result = self.predict()
+        took = (time.perf_counter() - started) * 1e3
+        self.infer_ms.append(result.timing["infer_ms"])
+        return took
 
 
 # ---- CPU of a process tree, from /proc --------------------------------------------------------
@@ -116,11 +121,17 @@ def fmt(a: np.ndarray) -> str:
     return f"median {np.median(a):8.2f} ms  p99 {np.percentile(a, 99):8.2f} ms"
 
 
-def cpu_per_predict(robot: Robot, cpu, predicts: int) -> float:
-    before = cpu()
-    for _ in range(predicts):
-        robot.predict()
-    return (cpu() - before) / predicts * 1e3
+def cpu_per_predict(pairs: list[tuple[Robot, Any]], predicts: int, blocks: int = 5) -> list[float]:
+    """CPU ms per predict of each (robot, cpu-seconds function): `predicts` each, sent in `blocks`
+    blocks taken in turns, so that a change of the machine's speed during the run hits all alike."""
+    used = [0.0] * len(pairs)
+    for _ in range(blocks):
+        for i, (robot, cpu) in enumerate(pairs):
+            before = cpu()
+            for _ in range(predicts // blocks):
+                robot.predict()
+            used[i] += cpu() - before
+    return [u / (predicts // blocks * blocks) * 1e3 for u in used]
 
 
 def affinity(addresses: list[str], sessions: int, predicts: int) -> tuple[int, int, float]:
@@ -165,39 +176,24 @@ def rehome(addresses: list[str], direct: bool) -> tuple[float, float, float, int
     return normal, took, diff, after.step - before.step, after.extra.get("replica") != home["id"]
 
 
-REPLICA = """
-import signal, sys, threading
-from server.config import ServerConfig
-from server.policy import Policy
-from server.replica import ReplicaServer
-source, redis_url, token = sys.argv[1:4]
-policy = Policy.load(source, device="cpu")
-config = ServerConfig(batch_wait_ms=2.0, log_interval_s=3600)
-replica = ReplicaServer(policy, config, "bench-r0", token, "127.0.0.1", redis_url)
-replica.start()
-print("replica ready", flush=True)
-done = threading.Event()
-signal.signal(signal.SIGTERM, lambda *_: done.set())
-done.wait()
-replica.stop()
-"""
-
-
-def data_plane(source: str, redis_url: str) -> tuple[subprocess.Popen, subprocess.Popen, str]:
-    """A replica process and a front door process over Redis (no Ray): (replica, door, address)."""
+def data_plane(what: list[str], redis_url: str) -> tuple[subprocess.Popen, subprocess.Popen, str]:
+    """A replica process and a front door process over Redis (no Ray; `python -m server.replica` and
+    `python -m server.front_door`, as two pods run them): (replica, door, the door's address)."""
     from client.local_server import wait_for_line
 
-    token = "bench-data-plane"
-    env = {**os.environ, "N0_FLEET_TOKEN": token, "PYTHONPATH": str(REPO)}
+    env = {**os.environ, "N0_FLEET_TOKEN": "bench-data-plane", "PYTHONPATH": str(REPO)}
     log = Path(tempfile.mkstemp(prefix="n0-bench-dp-", suffix=".log")[1])
     started: list[subprocess.Popen] = []
     with open(log, "w") as err:
         try:
-            replica = subprocess.Popen([sys.executable, "-c", REPLICA, source, redis_url, token],
+            replica = subprocess.Popen([sys.executable, "-m", "server.replica", *what, "--device", "cpu",
+                                        "--redis", redis_url, "--id", "bench-r0", "--direct",
+                                        "--batch-wait-ms", "2", "--log-interval-s", "3600", "--log-level",
+                                        "WARNING"],
                                        stdout=subprocess.PIPE, stderr=err, text=True, env=env)
             started.append(replica)
-            wait_for_line(replica, lambda line: line.startswith("replica ready"), time.monotonic() + 300,
-                          log, "replica")
+            wait_for_line(replica, lambda line: line.startswith("n0-fleet replica bench-r0 serving"),
+                          time.monotonic() + 300, log, "replica")
             door = subprocess.Popen([sys.executable, "-m", "server.front_door", "--redis", redis_url,
                                      "--replicas", "1", "--bind", "tcp://127.0.0.1:0", "--log-level",
                                      "WARNING"], stdout=subprocess.PIPE, stderr=err, text=True, env=env)
@@ -249,7 +245,6 @@ def main() -> int:
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by n0-serve, n0-fleet and its Ray workers
     what = (["--preset", args.preset] if args.preset else
             ["--checkpoint", args.checkpoint] if args.checkpoint else [])
-    source = args.preset or args.checkpoint or str(REPO / "model" / "assets" / "grasp-tiny")
     common = [*what, "--batch-wait-ms", "2", "--log-interval-s", "3600", "--log-level", "WARNING"]
 
     redis = RedisProcess()
@@ -265,16 +260,18 @@ def main() -> int:
                 base_a, via_a, direct_a = interleaved([serve_robot, fleet_robot, direct_robot], args.rounds,
                                                       args.warmup)
                 fleet_sid = os.getsid(fleet.proc.pid)
-                serve_cpu = cpu_per_predict(serve_robot, lambda: session_cpu_s(-1, (single.proc.pid,)),
-                                            args.cpu_predicts)
+                serve_cpu_s = lambda: session_cpu_s(-1, (single.proc.pid,))  # noqa: E731
+                fleet_cpu_s = lambda: session_cpu_s(fleet_sid, (redis.proc.pid,))  # noqa: E731
+                serve_cpu, fleet_cpu, direct_cpu = cpu_per_predict(
+                    [(serve_robot, serve_cpu_s), (fleet_robot, fleet_cpu_s), (direct_robot, fleet_cpu_s)],
+                    args.cpu_predicts)
+                # Where it goes, process by process (one block each, after the interleaved ones).
                 busy_before = session_cpu(fleet_sid, (redis.proc.pid,))
-                fleet_cpu = cpu_per_predict(fleet_robot, lambda: session_cpu_s(fleet_sid, (redis.proc.pid,)),
-                                            args.cpu_predicts)
+                cpu_per_predict([(fleet_robot, fleet_cpu_s)], args.cpu_predicts, blocks=1)
                 busy = breakdown(busy_before, session_cpu(fleet_sid, (redis.proc.pid,)), args.cpu_predicts,
                                  "per predict")
                 direct_before = session_cpu(fleet_sid, (redis.proc.pid,))
-                fleet_cpu_s = lambda: session_cpu_s(fleet_sid, (redis.proc.pid,))  # noqa: E731
-                direct_cpu = cpu_per_predict(direct_robot, fleet_cpu_s, args.cpu_predicts)
+                cpu_per_predict([(direct_robot, fleet_cpu_s)], args.cpu_predicts, blocks=1)
                 direct_busy = breakdown(direct_before, session_cpu(fleet_sid, (redis.proc.pid,)),
                                         args.cpu_predicts, "per predict")
                 idle_before = session_cpu(fleet_sid, (redis.proc.pid,))
@@ -285,10 +282,20 @@ def main() -> int:
                 quiet = breakdown(idle_before, idle_after, args.idle_s, "per second")
             finally:
                 fleet.stop()
-            replica, door, door_address = data_plane(source, redis.url)
+            replica, door, door_address = data_plane(what, redis.url)
             try:
                 plane_robot = Robot(door_address, "latency-data-plane")
-                base_b, plane_a = interleaved([serve_robot, plane_robot], args.rounds, args.warmup)
+                plane_direct = Robot(door_address, "latency-data-plane-direct", direct=True)
+                base_b, plane_a, plane_d = interleaved([serve_robot, plane_robot, plane_direct], args.rounds,
+                                                       args.warmup)
+                plane_pids = (replica.pid, door.pid, redis.proc.pid)
+                plane_cpu_s = lambda: session_cpu_s(-1, plane_pids)  # noqa: E731
+                serve_cpu_b, plane_cpu, plane_direct_cpu = cpu_per_predict(
+                    [(serve_robot, serve_cpu_s), (plane_robot, plane_cpu_s), (plane_direct, plane_cpu_s)],
+                    args.cpu_predicts)
+                plane_idle = session_cpu_s(-1, plane_pids)
+                time.sleep(args.idle_s)
+                plane_idle = (session_cpu_s(-1, plane_pids) - plane_idle) / args.idle_s * 1e3
             finally:
                 for proc in (door, replica):
                     proc.terminate()
@@ -312,10 +319,19 @@ def main() -> int:
         print(f"   {name} {fmt(times)}")
         print(f"     - n0-serve         median {np.median(times) - np.median(base_a):+8.2f} ms  "
               f"p99 {np.percentile(times, 99) - np.percentile(base_a, 99):+8.2f} ms  (target <= +1 ms)")
-    print(f"   then without Ray, {args.rounds} more rounds: n0-serve {fmt(base_b)}")
-    print(f"   replica + door       {fmt(plane_a)}")
-    print(f"   door hop - n0-serve  median {np.median(plane_a) - np.median(base_b):+8.2f} ms  "
-          f"p99 {np.percentile(plane_a, 99) - np.percentile(base_b, 99):+8.2f} ms")
+    print("   the forward pass itself (the replies' infer_ms), median: n0-serve "
+          f"{np.median(serve_robot.infer_ms[:args.rounds]):.2f} ms, the fleet's replica "
+          f"{np.median(fleet_robot.infer_ms):.2f} ms (door) / {np.median(direct_robot.infer_ms):.2f} ms "
+          "(direct)")
+    print(f"   then without Ray (a replica and a door process over Redis), {args.rounds} more rounds:")
+    print(f"   n0-serve             {fmt(base_b)}")
+    for name, times in (("replica + door      ", plane_a), ("  ... direct         ", plane_d)):
+        print(f"   {name}  {fmt(times)}")
+        print(f"     - n0-serve         median {np.median(times) - np.median(base_b):+8.2f} ms  "
+              f"p99 {np.percentile(times, 99) - np.percentile(base_b, 99):+8.2f} ms")
+    print(f"   without Ray, CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu_b:.1f} ms, through "
+          f"the door {plane_cpu:.1f} ms (x{plane_cpu / serve_cpu_b:.2f}), direct {plane_direct_cpu:.1f} ms "
+          f"(x{plane_direct_cpu / serve_cpu_b:.2f}); idle {plane_idle:.1f} ms CPU per second")
     print(f"2. CPU per predict over {args.cpu_predicts}: n0-serve {serve_cpu:.1f} ms, fleet through the door "
           f"{fleet_cpu:.1f} ms (x{fleet_cpu / serve_cpu:.2f}), direct {direct_cpu:.1f} ms "
           f"(x{direct_cpu / serve_cpu:.2f}; target <= 1.15)")

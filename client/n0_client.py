@@ -343,8 +343,9 @@ class N0Client:
         request_id = next(self._ids)
         body = protocol.encode_body({**message, "id": request_id}, self.wire)
         reconnected = False  # sent before, unanswered: the server may or may not have acted on it
+        sent = 0  # requests sent before the doors' attempts (to the session's replica)
         if cmd in DIRECT_CMDS and message.get("session"):
-            direct, reconnected = self._request_direct(cmd, body, request_id)
+            direct, sent, reconnected = self._request_direct(cmd, body, request_id)
             if direct is not None:
                 return direct
         for attempt in range(1, self.retries + 2):
@@ -362,8 +363,8 @@ class N0Client:
                 self._answered = True
                 if cmd in DIRECT_CMDS:
                     self._take_offer(decoded)
-                return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt + int(reconnected),
-                              reconnected, self.address)
+                return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, attempt + sent, reconnected,
+                              self.address)
             # No reply in time: the socket may hold a half-delivered request or a late answer.
             # Throw it away and start clean; the session lives on because it is named by string.
             self._drop_socket()
@@ -391,18 +392,18 @@ class N0Client:
             if offer is not None:
                 logger.info("session %r: its replica takes requests directly at %s", self.session, offer)
 
-    def _request_direct(self, cmd: str, body: list[Any], request_id: int) -> tuple[_Reply | None, bool]:
+    def _request_direct(self, cmd: str, body: list[Any], request_id: int) -> tuple[_Reply | None, int, bool]:
         """The request sent to the session's replica -> (its reply, or None: the caller asks a door;
-        whether it was sent and left unanswered). None where there is no usable offer or the endpoint
-        failed: its connection dropped, or no reply within `timeout_s`."""
+        requests sent; whether one was left unanswered). None where there is no usable offer or the
+        endpoint failed: its connection dropped, no reply within `timeout_s`, or `not_ready`."""
         sock = self._direct_route(cmd)
         if sock is None:
-            return None, False
+            return None, 0, False
         assert self._direct_monitor is not None and self.direct_address is not None
         address = self.direct_address
         if _disconnected(self._direct_monitor):  # dropped since the last request (e.g. the replica died)
             self._leave_direct("its connection dropped since the last request")
-            return None, False
+            return None, 0, False
         sent_at = time.perf_counter()
         deadline = time.monotonic() + self.timeout_s
         try:
@@ -418,10 +419,14 @@ class N0Client:
             # Unanswered, the request may still have reached the replica: the session's state is
             # unknown until a reply names its episode.
             self._session_uncertain = self._session_known
-            return None, True
+            return None, 1, True
         decoded, decode_ms = reply
+        if decoded.get("status") == "error" and decoded.get("code") == protocol.NOT_READY:
+            # The replica is shutting down (scaled down, restarted): it did not act on the request.
+            self._leave_direct(f"it answered not_ready: {decoded.get('message')}")
+            return None, 1, False
         roundtrip_ms = (time.perf_counter() - sent_at) * 1e3
-        return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, 1, False, address), False
+        return _Reply(decoded, roundtrip_ms - decode_ms, decode_ms, 1, False, address), 1, False
 
     def _direct_route(self, cmd: str) -> zmq.Socket | None:
         """The socket to the offered endpoint (connected and checked with a ping on first use), or None."""

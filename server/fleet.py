@@ -170,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fail(parser.prog, f"--bind {args.bind} with --front-doors {args.front_doors}: the last door would "
                           f"listen on port {last_port}, past 65535 (lower the port)")
     if args.redis:
-        _check_redis(parser.prog, args.redis)
+        check_redis(parser.prog, args.redis)
     for name, value in RAY_ENVIRONMENT.items():  # a cluster started here; KubeRay's manifests set them too
         os.environ.setdefault(name, value)
     # Ray's own servers listen on every interface whatever is asked (it replaces a loopback node
@@ -261,7 +261,7 @@ def _missing_resources(resources: dict[str, float], fleet: FleetConfig, gpus: fl
     return None
 
 
-def _check_redis(prog: str, url: str) -> None:
+def check_redis(prog: str, url: str) -> None:
     """Refuse a malformed URL at start; an unreachable Redis is only a warning (the fleet serves on)."""
     import redis
 

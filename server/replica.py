@@ -11,14 +11,21 @@ Around the core the replica keeps the session mirror (`MirrorKeeper`, `server.mi
 read back from Redis when this replica's copy is missing or older, and written there, before the
 reply, whenever its reset or baselines change. With Redis, the replica also publishes its data
 endpoint in the replica registry, where doors find it without Ray.
+
+Without Ray (a pod, a second machine), one replica per process, found by the doors in Redis:
+    N0_FLEET_TOKEN=... python -m server.replica --checkpoint DIR --redis URL --host ADDR [--direct]
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import os
+import signal
+import socket
 import sys
 import threading
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -265,3 +272,87 @@ def _door_link_buffers(router: Any) -> None:
     import zmq
 
     router.setsockopt(zmq.RCVHWM, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# `python -m server.replica`: one replica without Ray
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from client.cli import HelpFormatter, add_options
+    from server.cli import add_model_options
+    from server.config import ServerConfig
+
+    p = argparse.ArgumentParser(prog="python -m server.replica", description=__doc__.split("\n\n")[0],
+                                formatter_class=HelpFormatter,
+                                epilog="The fleet's token comes from $N0_FLEET_TOKEN (never the command "
+                                       "line); docs/scaling.md.")
+    add_model_options(p)
+    # n0-serve's settings but --bind: the endpoints bind --host on free ports and are published in Redis.
+    add_options(p, ServerConfig, only=[f.name for f in dataclasses.fields(ServerConfig) if f.name != "bind"])
+    p.add_argument("--redis", help="the fleet's Redis (required): the session mirror, and the registry where "
+                   "the doors find this replica")
+    p.add_argument("--host", default="127.0.0.1", help="the address the endpoints bind and the doors (with "
+                   "--direct, the robots too) connect to")
+    p.add_argument("--id", help="this replica's id in the registry (default: HOSTNAME-PID)")
+    p.add_argument("--direct", action="store_true", help="also serve robots on an endpoint of their own "
+                   "(n0-fleet --direct)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from client.cli import fail, options_from, require_server_extra
+    from server.cli import check_source
+    from server.config import ServerConfig
+    from server.front_door import TOKEN_ENV
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    prog = parser.prog
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    token = os.environ.get(TOKEN_ENV, "")
+    if not token:
+        fail(prog, f"${TOKEN_ENV} is not set: the fleet's token, the same as its doors' (docs/scaling.md)")
+    if not args.redis:
+        fail(prog, "give --redis: without Ray the doors find a replica only in the registry there")
+    replica_id = args.id or f"{socket.gethostname()}-{os.getpid()}"
+    if not 0 < len(replica_id) <= 128:
+        fail(prog, f"--id: expected 1 to 128 characters, got {len(replica_id)}")
+    source = check_source(prog, args)
+    from server.fleet import check_redis
+
+    check_redis(prog, args.redis)  # a malformed URL is refused; an unreachable Redis is a warning
+    require_server_extra(prog)
+    import zmq
+
+    from server.policy import Policy
+
+    config = ServerConfig(**options_from(args, ServerConfig, only=[f.name for f in dataclasses.fields(
+        ServerConfig) if f.name != "bind"]))
+    try:
+        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed,
+                             tokenizer=args.tokenizer, action_convention=args.action_convention,
+                             action_space=args.action_space)
+        policy.compile(config.compile, config.max_batch)
+    except (ValueError, OSError) as exc:
+        fail(prog, f"cannot load {source}: {exc}")
+    try:
+        replica = ReplicaServer(policy, config, replica_id, token, args.host, args.redis, args.direct)
+    except zmq.ZMQError as exc:
+        fail(prog, f"--host {args.host}: cannot bind: {exc}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    replica.start()
+    print(f"n0-fleet replica {replica_id} serving on {replica.endpoint}, robots' endpoint "
+          f"{replica.direct_endpoint or 'off'}", flush=True)
+    while not stop.wait(1.0) and replica.serving.is_alive():
+        pass
+    replica.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -82,6 +82,14 @@ def identity_session(identity: bytes, scope: str = "") -> str:
     return IMPLICIT_SESSION_PREFIX + (f"{scope}:" if scope else "") + identity.hex()
 
 
+def _require_session(request: Request, implicit: bool) -> None:
+    """Where implicit sessions are not served (a replica's endpoint for robots), a request of a
+    session must name it: a connection's implicit session lives at the front door it came through."""
+    if not (implicit or request.session or request.cmd in ("info", "ping")):
+        raise bad_request(f"session: {request.cmd} on this endpoint must name its session (a connection's "
+                          "implicit session lives at the front door it came through)", "session")
+
+
 def guarded(work: Callable[[], Any], request_id: Any = None, what: str = "request") -> Any:
     """The exception ladder: `work()`'s result, or the error reply its exception stands for."""
     try:
@@ -291,13 +299,14 @@ class Service:
             msg = self._decode(body)
             request = parse_request(msg, self.spec, self.limits)
             cmd = request.cmd
+            _require_session(request, implicit or name is not None)
             decoded = time.perf_counter()
             # The images resized and normalized for the network: preprocessing, timed as such.
             frames = self.policy.frames(request) if isinstance(request, PredictRequest) else None
             return self._dispatch(request, peer=peer, owner=owner, received=received,
                                   decode_ms=(decoded - received) * 1000.0, frames=frames, reply_to=reply_to,
                                   wire=wire, name=name, frames_ms=(time.perf_counter() - decoded) * 1000.0,
-                                  placement=placement, implicit=implicit)
+                                  placement=placement)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -321,9 +330,10 @@ class Service:
             request = parse_request(msg, self.spec, self.limits)
             if isinstance(request, PredictRequest):
                 return None
+            _require_session(request, implicit or name is not None)
             return self._dispatch(request, peer=peer, owner=owner, received=received,
                                   decode_ms=(time.perf_counter() - received) * 1000.0, name=name,
-                                  placement=placement, implicit=implicit)
+                                  placement=placement)
 
         answer = guarded(work, None, "request")
         if isinstance(answer, dict):  # the ladder's error reply
@@ -348,14 +358,10 @@ class Service:
     # ---- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, request: Request, *, peer: bytes, owner: bytes, name: str | None,
                   reply_to: Any = None, placement: tuple[bool, int, str] = (True, -1, ""),
-                  implicit: bool = True, **kwargs: Any) -> Answer | None:
+                  **kwargs: Any) -> Answer | None:
         """`apply`, with the keeper asked around it where there is one: before (bring the session up
         to date; why it is lost, where it is), and after (store what changed) — a predict's reply
         leaves only once its session is stored, so a replica lost after the reply loses nothing."""
-        if not (implicit or name or request.session or request.cmd in ("info", "ping")):
-            raise bad_request(f"session: {request.cmd} on this endpoint must name its session (a "
-                              "connection's implicit session lives at the front door it came through)",
-                              "session")
         name = name or request.session or identity_session(peer)
         if self.keeper is None or request.cmd in ("info", "ping"):
             return self.apply(request, peer=peer, owner=owner, name=name, reply_to=reply_to, **kwargs)

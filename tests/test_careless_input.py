@@ -202,6 +202,20 @@ def test_a_front_door_missing_its_registry_or_token_is_one_line(args, env, needl
     one_line(proc.returncode, proc.stderr, 2, "python -m server.front_door: error:", *needles)
 
 
+@pytest.mark.parametrize("args, env, needles", [
+    (["--preset", "tiny"], {"N0_FLEET_TOKEN": "t"}, ("give --redis",)),
+    (["--preset", "tiny", "--redis", "redis://127.0.0.1:1/0"], {"N0_FLEET_TOKEN": ""},
+     ("$N0_FLEET_TOKEN is not set",)),
+    (["--preset", "tiny", "--redis", "http://127.0.0.1:1/0"], {"N0_FLEET_TOKEN": "t"},
+     ("--redis http://127.0.0.1:1/0",)),
+    (["--preset", "nonesuch", "--redis", "redis://127.0.0.1:1/0"], {"N0_FLEET_TOKEN": "t"},
+     ("--preset 'nonesuch'",)),
+])
+def test_a_replica_started_by_hand_refuses_careless_input_in_one_line(args, env, needles):
+    proc = run([sys.executable, "-m", "server.replica", *args], env=env)
+    one_line(proc.returncode, proc.stderr, 2, "python -m server.replica: error:", *needles)
+
+
 # ------------------------------------------------------------------ the example against a real server
 @pytest.fixture(scope="module")
 def default_server():

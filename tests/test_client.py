@@ -501,3 +501,26 @@ def test_an_offered_endpoint_that_does_not_answer_leaves_the_session_with_the_do
     finally:
         silent.close()
         door.close()
+
+
+def test_a_replica_that_answers_not_ready_hands_the_request_to_the_door():
+    def shutting_down(request, n):
+        if request["cmd"] == "ping":
+            return [_ok(request, time=1.0)]
+        return [codec.packb({"status": "error", "id": request["id"], "code": "not_ready",
+                             "message": "the server is shutting down"})]
+
+    replica = Router(shutting_down, lifetime_s=30)
+    door_respond, door_state = _fleet_door(replica.address)
+    door = Router(door_respond, lifetime_s=30)
+    try:
+        with N0Client(door.address, session="arm", timeout_s=30.0, retries=0) as client:
+            client.reset(prompt="insert the peg")
+            result = client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+            # Not acted on by the replica: the door's answer needs no restore and is no reconnect.
+            assert result.address == door.address and result.attempts == 2 and not result.reconnected
+            assert not result.session_reset and door_state["resets"] == 1 and door_state["predicts"] == 1
+            assert client.direct_fallbacks == 1 and client.direct_address is None
+    finally:
+        replica.close()
+        door.close()

@@ -384,3 +384,45 @@ def test_a_door_runs_without_ray_as_a_pod_would(policy, redis_url):
             door.communicate(timeout=30)
         for replica in replicas:
             replica.stop()
+
+
+@pytest.mark.slow
+def test_a_fleet_without_ray_from_its_two_commands(redis_url, tmp_path):
+    """`python -m server.replica` and `python -m server.front_door`, as two pods would run them: the
+    door finds the replica in Redis, names its robots' endpoint, and the robot goes there; SIGTERM
+    ends the replica cleanly and takes it out of the registry."""
+    from client.local_server import wait_for_line
+    from server.mirror import ReplicaRegistry
+
+    env = {**os.environ, "N0_FLEET_TOKEN": TOKEN, "PYTHONPATH": os.getcwd()}
+    log = tmp_path / "fleet.log"
+    procs: list[subprocess.Popen] = []
+    try:
+        with open(log, "w") as err:
+            replica = subprocess.Popen(
+                [sys.executable, "-m", "server.replica", "--preset", "tiny", "--device", "cpu", "--redis",
+                 redis_url, "--id", "cmd-0", "--direct", "--batch-wait-ms", "0", "--log-interval-s", "3600"],
+                stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+            procs.append(replica)
+            line = wait_for_line(replica, lambda text: text.startswith("n0-fleet replica cmd-0 serving on"),
+                                 time.monotonic() + 180, log, "python -m server.replica")
+            robots_endpoint = line.split()[-1]
+            door = subprocess.Popen(
+                [sys.executable, "-m", "server.front_door", "--redis", redis_url, "--replicas", "1",
+                 "--bind", "tcp://127.0.0.1:0"], stdout=subprocess.PIPE, stderr=err, text=True, env=env)
+            procs.append(door)
+            line = wait_for_line(door, lambda text: "front door listening on" in text, time.monotonic() + 180,
+                                 log, "python -m server.front_door")
+        robot = Robot(line.split()[-1], "two-commands")
+        assert robot.client.reset(prompt="pick up the ball")["direct"] == robots_endpoint
+        result = robot.predict(False)
+        assert result.address == robots_endpoint and result.extra["replica"] == "cmd-0"
+        robot.client.close()
+        assert "cmd-0" in ReplicaRegistry(redis_url).entries()
+        replica.send_signal(signal.SIGTERM)
+        assert replica.wait(60) == 0, log.read_text()
+        assert "cmd-0" not in ReplicaRegistry(redis_url).entries()
+    finally:
+        for proc in procs:
+            proc.kill()
+            proc.wait(30)
