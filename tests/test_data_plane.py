@@ -216,6 +216,45 @@ def test_robots_go_straight_to_their_sessions_replica_and_back_through_the_door_
         fleet.stop()
 
 
+@pytest.fixture(scope="module")
+def direct_fleet(policy, redis_url):
+    fleet = Fleet(policy, redis_url, replicas=1, direct=True)
+    yield fleet
+    fleet.stop()
+
+
+@pytest.mark.parametrize(("name", "codes", "says"), [
+    ("heavy-images", {"ok": 3}, None),
+    ("nil-lists", {"bad_request": 2}, "unexpected field 'junk'"),
+    ("nested-list-image", {"bad_request": 1}, ("items in its maps and lists", "of CPU to decode")),
+    ("million-frames", {"too_large": 1}, "more than 256 array frames"),
+    ("predict-flood", None, None),
+])
+def test_a_replicas_endpoint_for_robots_keeps_n0_serves_bounds(direct_fleet, name, codes, says):
+    """The attacks of tests/test_hostile.py straight at a replica's endpoint for robots, a bystander
+    robot on the same endpoint beside each: refused as n0-serve refuses them, the bystander served."""
+    from tests.attacks import ATTACKS, Bystander
+
+    (replica,) = direct_fleet.replicas.values()
+    endpoint = replica.direct_endpoint
+    bystander = Bystander(zmq.Context.instance(), endpoint)
+    bystander.calibrate()
+    bystander.start()
+    try:
+        seen = next(a for a in ATTACKS if a.name == name).run(zmq.Context.instance(), endpoint)
+        _wait(lambda: bool(bystander.predicts), "a bystander predict during the attack")
+    finally:
+        bystander.stop()
+    if codes is None:  # the flood: refused to the flooder alone
+        assert seen["replies"] == 2_000 and seen["codes"].get("overloaded", 0) > 0, seen
+    else:
+        message = seen["messages"][0]
+        assert seen["codes"] == codes, seen
+        assert says is None or any(s in message for s in ((says,) if isinstance(says, str) else says)), seen
+    assert bystander.refused == [] and bystander.lost == [], (bystander.refused, bystander.lost)
+    assert bystander.max_action_diff < 1e-4 and bystander.pings
+
+
 SLOW_REPLICA = """
 import sys, time
 from server.config import ServerConfig
