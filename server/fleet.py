@@ -11,7 +11,9 @@ reach, and moved only when that replica is gone. A session's state (robot, promp
 baselines, step) is also written to Redis, fenced by version, whenever it changes, so the replica
 a session moves to reads it back and the episode goes on; without Redis, or with Redis down, that
 session starts again with `implicit_reset`, and the reply says why. With Redis the replicas also
-publish their endpoints there (the replica registry), and the doors need no Ray at all.
+publish their endpoints there (the replica registry), and the doors need no Ray at all. With
+`--direct` each replica also serves robots on an endpoint of its own, which the doors name in their
+replies, and `N0Client` sends its session's requests there (back to a door when it fails).
 
 Ray and Redis are the `fleet` extra (`pip install -e '.[fleet]'`), imported only once a fleet starts.
 """

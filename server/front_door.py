@@ -251,7 +251,8 @@ class ReplicaLinks:
                                "UNREACHABLE": sum(1 for link in links if not link.up)},
             "replicas_seen": sorted(({"id": link.replica, "pid": link.pid, "reachable": link.up,
                                       "device": (link.info.get("replica") or {}).get("device"),
-                                      "sessions": link.info.get("sessions")} for link in links),
+                                      "sessions": link.info.get("sessions"), "direct": link.direct}
+                                     for link in links),
                                     key=lambda r: r["id"]),
             "retried_requests": self.retried, "session_moves": self.placement.moves,
             "requests_timed_out": self.timed_out, "in_flight": len(self._pending),

@@ -10,7 +10,9 @@ the doors ask it for `info` where there is no registry.
 Around the core the replica keeps the session mirror (`MirrorKeeper`, `server.mirror`): a session
 read back from Redis when this replica's copy is missing or older, and written there, before the
 reply, whenever its reset or baselines change. With Redis, the replica also publishes its data
-endpoint in the replica registry, where doors find it without Ray.
+endpoint in the replica registry, where doors find it without Ray. With `direct` (`n0-fleet
+--direct`), a second socket loop serves robots themselves over the same core: protocol v1 with
+n0-serve's bounds, named sessions only.
 
 Without Ray (a pod, a second machine), one replica per process, found by the doors in Redis:
     N0_FLEET_TOKEN=... python -m server.replica --checkpoint DIR --redis URL --host ADDR [--direct]

@@ -200,6 +200,8 @@ def test_robots_go_straight_to_their_sessions_replica_and_back_through_the_door_
         with N0Client(fleet.address) as observer:
             info = observer.info()
         assert info["replica"]["direct"] in {r.direct_endpoint for r in fleet.replicas.values()}
+        assert {r["id"]: r["direct"] for r in info["fleet"]["replicas_seen"]} == \
+            {rid: r.direct_endpoint for rid, r in fleet.replicas.items()}
 
         fleet.kill(home)
         _wait(lambda: fleet.door.links.reachable() == 1, "the door to notice the replica is gone")
@@ -217,8 +219,8 @@ def test_robots_go_straight_to_their_sessions_replica_and_back_through_the_door_
 
 
 @pytest.fixture(scope="module")
-def direct_fleet(policy, redis_url):
-    fleet = Fleet(policy, redis_url, replicas=1, direct=True)
+def direct_fleet(policy):
+    fleet = Fleet(policy, None, replicas=1, direct=True)  # no registry entry outlives a test
     yield fleet
     fleet.stop()
 
@@ -383,11 +385,18 @@ def _namespaces_work() -> bool:
     return probe.returncode == 0
 
 
+def _own_database(redis_url: str, db: int) -> str:
+    """The same Redis, another database: a registry no other test's replica is listed in."""
+    return f"{redis_url.rsplit('/', 1)[0]}/{db}"
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not _namespaces_work(), reason="needs Linux PID and mount namespaces (unshare as root)")
 def test_a_door_runs_without_ray_as_a_pod_would(policy, redis_url):
     """No raylet, no Ray session directory, no Ray import: the door finds the replicas in Redis."""
     from server.replica import ReplicaServer
+
+    redis_url = _own_database(redis_url, 1)
 
     replicas = [ReplicaServer(policy, CONFIG, f"pod-{i}", TOKEN, "127.0.0.1", redis_url) for i in range(2)]
     for replica in replicas:
@@ -433,6 +442,7 @@ def test_a_fleet_without_ray_from_its_two_commands(redis_url, tmp_path):
     from client.local_server import wait_for_line
     from server.mirror import ReplicaRegistry
 
+    redis_url = _own_database(redis_url, 2)
     env = {**os.environ, "N0_FLEET_TOKEN": TOKEN, "PYTHONPATH": os.getcwd()}
     log = tmp_path / "fleet.log"
     procs: list[subprocess.Popen] = []
