@@ -171,9 +171,12 @@ def wait_for_line(proc: subprocess.Popen, done: Callable[[str], bool], deadline:
 def call(address_or_socket: str | zmq.Socket, msg: Any, timeout_s: float = 30.0, raw: bool = False) -> Any:
     """Send one request (a message to encode, or raw bytes with raw=True) and return the decoded reply.
 
-    With an address, a fresh DEALER is used and closed; raises TimeoutError when no reply comes."""
+    With an address, a fresh DEALER on a context of its own is used and closed (a one-shot request
+    does not depend on the state of the process's shared context); raises TimeoutError when no reply
+    comes."""
     own = isinstance(address_or_socket, str)
-    sock = zmq.Context.instance().socket(zmq.DEALER) if own else address_or_socket
+    ctx = zmq.Context() if own else None
+    sock = ctx.socket(zmq.DEALER) if ctx is not None else address_or_socket
     try:
         if own:
             sock.setsockopt(zmq.LINGER, 0)
@@ -187,5 +190,6 @@ def call(address_or_socket: str | zmq.Socket, msg: Any, timeout_s: float = 30.0,
             raise TimeoutError(f"no reply within {timeout_s} s")
         return unpackb(sock.recv())
     finally:
-        if own:
-            sock.close()
+        if ctx is not None:
+            sock.close(linger=0)
+            ctx.term()

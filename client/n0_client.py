@@ -41,6 +41,7 @@ import itertools
 import logging
 import time
 import uuid
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -142,6 +143,14 @@ class _Reply:
 
 DIRECT_CMDS = ("reset", "predict", "close")  # what goes to the session's replica where a door names it
 DIRECT_RETRY_S = 30.0  # an offered endpoint that failed is not tried again for this long
+
+
+def _close_monitored(sock: zmq.Socket, monitor: zmq.Socket) -> None:
+    """Close a monitored socket and its monitor: monitoring off first."""
+    if not sock.closed:
+        sock.disable_monitor()
+        sock.close(linger=0)
+    monitor.close(linger=0)
 
 
 def _disconnected(monitor: zmq.Socket) -> bool:
@@ -272,6 +281,7 @@ class N0Client:
         self.direct_address: str | None = None  # the endpoint requests go to directly now
         self._direct_socket: zmq.Socket | None = None
         self._direct_monitor: zmq.Socket | None = None
+        self._direct_finalizer: weakref.finalize | None = None
         self._direct_failed: dict[str, float] = {}  # endpoint -> when it may be tried again
         self.direct_fallbacks = 0  # requests the direct endpoint failed and a door answered
 
@@ -443,6 +453,10 @@ class N0Client:
         monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
         sock.connect(offer)
         self._direct_socket, self._direct_monitor, self.direct_address = sock, monitor, offer
+        # Closed in this order even when the client is dropped unclosed (in whatever order a garbage
+        # collection would finalize the two): monitoring stops before its socket closes, so libzmq's
+        # I/O thread never sends an event to a monitor that is gone.
+        self._direct_finalizer = weakref.finalize(self, _close_monitored, sock, monitor)
         wait_s = min(self.connect_timeout_s or self.timeout_s, self.timeout_s)
         request_id = next(self._ids)
         ping = protocol.encode_body({**protocol.ping_request(), "id": request_id}, "msgpack")
@@ -470,11 +484,10 @@ class N0Client:
         self._close_direct()
 
     def _close_direct(self) -> None:
-        if self._direct_socket is not None:
-            self._direct_socket.disable_monitor()
-            self._direct_socket.close(linger=0)
-        if self._direct_monitor is not None:
-            self._direct_monitor.close(linger=0)
+        finalizer = getattr(self, "_direct_finalizer", None)
+        if finalizer is not None:
+            finalizer()  # once: disable the monitor, close both sockets
+        self._direct_finalizer = None
         self._direct_socket = self._direct_monitor = self.direct_address = None
 
     def _first_contact(self, cmd: str) -> None:

@@ -339,6 +339,7 @@ class ConnectionGuard:
         endpoint = router.getsockopt_string(zmq.LAST_ENDPOINT)
         # Only connections accepted on this TCP port are ever closed (a descriptor number is reused).
         self._port = int(endpoint.rsplit(":", 1)[1]) if endpoint.startswith("tcp://") else None
+        self._router = router
         self.monitor = router.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         self._peers: dict[int, _Peer] = {}
         self.refused = 0  # connections closed over the limit
@@ -437,6 +438,10 @@ class ConnectionGuard:
                 "connections_refused": self.refused, "connections_timed_out": self.timed_out}
 
     def close(self) -> None:
+        # Monitoring stops before its socket closes: libzmq's I/O thread would otherwise block for
+        # good sending the router's next event (a connection dropped as it closes) to a closed monitor,
+        # and with it every socket of the process's context.
+        self._router.disable_monitor()
         self.monitor.close(linger=0)
 
 

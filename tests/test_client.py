@@ -9,6 +9,7 @@ the server in the middle of an episode.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import subprocess
 import sys
 import threading
@@ -521,6 +522,36 @@ def test_a_replica_that_answers_not_ready_hands_the_request_to_the_door():
             assert result.address == door.address and result.attempts == 2 and not result.reconnected
             assert not result.session_reset and door_state["resets"] == 1 and door_state["predicts"] == 1
             assert client.direct_fallbacks == 1 and client.direct_address is None
+    finally:
+        replica.close()
+        door.close()
+
+
+def test_a_client_dropped_unclosed_on_its_replica_route_leaves_the_shared_context_working():
+    """A client going direct (a socket and its monitor), dropped unclosed in a reference cycle: the
+    collection closes both with monitoring off, and the process's other sockets go on working."""
+    replica_respond, replica_state = _episode_server(["e1"], drop_first_predict=False)
+    replica_state["episode"] = "e1"
+    replica = Router(replica_respond, lifetime_s=60)
+    door_respond, _ = _fleet_door(replica.address)
+    door = Router(door_respond, lifetime_s=60)
+    try:
+        class Loop:
+            def __init__(self) -> None:
+                self.client = N0Client(door.address, session="arm", timeout_s=30.0)
+                self.client.reset(prompt="insert the peg")
+                self.client.predict({"base_0_rgb": CAMERA}, TACTILE, STATE)
+                self.me = self
+
+        loop = Loop()
+        sockets = (loop.client._direct_socket, loop.client._direct_monitor)
+        assert loop.client.direct_address == replica.address and not any(s.closed for s in sockets)
+        del loop
+        gc.collect()
+        assert all(s.closed for s in sockets)
+        replica.close()  # its connection drops after the monitor is gone: nothing may block on it
+        with N0Client(door.address, session="after", timeout_s=30.0, direct=False) as after:
+            assert after.ping()["status"] == "ok"
     finally:
         replica.close()
         door.close()
