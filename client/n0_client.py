@@ -484,9 +484,8 @@ class N0Client:
         self._close_direct()
 
     def _close_direct(self) -> None:
-        finalizer = getattr(self, "_direct_finalizer", None)
-        if finalizer is not None:
-            finalizer()  # once: disable the monitor, close both sockets
+        if self._direct_finalizer is not None:
+            self._direct_finalizer()  # once: disable the monitor, close both sockets
         self._direct_finalizer = None
         self._direct_socket = self._direct_monitor = self.direct_address = None
 
