@@ -482,13 +482,20 @@ class Discovery:
         self.lister = lister
         self.kind = kind  # "redis", "ray" or "redis, then ray"
         self.failing = False
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="discovery", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
+    def stop(self) -> None:
+        """Stop listing (a round under way finishes first: its lister has its own timeouts)."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(30.0)
+
     def _run(self) -> None:
-        while True:
+        while not self._stop.is_set():
             try:
                 self.links.update(self.lister())
                 if self.failing:
@@ -499,7 +506,7 @@ class Discovery:
                     log.warning("listing the replicas failed (%s: %s); keeping the links there are",
                                 type(exc).__name__, exc)
                 self.failing = True
-            time.sleep(VIEW_REFRESH_S)
+            self._stop.wait(VIEW_REFRESH_S)
 
 
 def registry_lister(redis_url: str) -> Lister:
@@ -630,6 +637,7 @@ class FrontDoor:
     def shutdown(self, timeout_s: float = 10.0) -> None:
         """Let the requests in flight finish (up to `timeout_s`); the rest are answered `not_ready`,
         so every request still gets its one reply."""
+        self.discovery.stop()  # no new links while the old ones wind down
         for pending in self.links.stop(timeout_s):
             pending.message.reply(ProtocolError(NOT_READY, "the front door is shutting down; request not "
                                                 "answered by its replica in time").reply(pending.request_id))

@@ -362,21 +362,29 @@ class Server:
         self.transport.stop()
 
     # ---- the Handler -----------------------------------------------------------------------
-    def handle(self, message: Message) -> None:
+    def handle(self, message: Message, named_only: bool = False) -> None:
         answer = self.service.handle(message.body, peer=message.peer, owner=message.owner,
                                      received=message.received, reply_to=message, wire=wire_of(message.body),
-                                     name=message.session, placement=message.placement)
+                                     **self._scope(message, named_only))
         if answer is not None:
             message.reply(answer.reply, answer.after)
 
-    def control(self, message: Message) -> bool:
+    def control(self, message: Message, named_only: bool = False) -> bool:
         answer: Answer | None = self.service.control(message.body, peer=message.peer, owner=message.owner,
-                                                     received=message.received, name=message.session,
-                                                     placement=message.placement)
+                                                     received=message.received,
+                                                     **self._scope(message, named_only))
         if answer is None:
             return False
         message.reply(answer.reply, answer.after)
         return True
+
+    @staticmethod
+    def _scope(message: Message, named_only: bool) -> dict[str, Any]:
+        """Which session a request may address: on the robots' endpoint only one it names (with
+        ownership as a door left it); otherwise the door's relayed name and placement, if any."""
+        if named_only:
+            return {"placement": DIRECT_PLACEMENT, "implicit": False}
+        return {"name": message.session, "placement": message.placement}
 
     def tick(self) -> None:
         self.service.batcher.watch()
@@ -402,21 +410,10 @@ class _NamedSessionsOnly:
         self.server = server
 
     def handle(self, message: Message) -> None:
-        answer = self.server.service.handle(message.body, peer=message.peer, owner=message.owner,
-                                            received=message.received, reply_to=message,
-                                            wire=wire_of(message.body), placement=DIRECT_PLACEMENT,
-                                            implicit=False)
-        if answer is not None:
-            message.reply(answer.reply, answer.after)
+        self.server.handle(message, named_only=True)
 
     def control(self, message: Message) -> bool:
-        answer = self.server.service.control(message.body, peer=message.peer, owner=message.owner,
-                                             received=message.received, placement=DIRECT_PLACEMENT,
-                                             implicit=False)
-        if answer is None:
-            return False
-        message.reply(answer.reply, answer.after)
-        return True
+        return self.server.control(message, named_only=True)
 
     def tick(self) -> None:
         pass  # the server's own endpoint ticks the core

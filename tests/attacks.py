@@ -501,3 +501,14 @@ ATTACKS = [
     Attack("slowloris", "a ZMTP peer trickling one 100 MB frame a byte a second (--idle-timeout-s 3)",
            slowloris),
 ]
+
+
+BY_NAME = {a.name: a for a in ATTACKS}
+
+
+def answered_as(seen: dict[str, Any], codes: dict[str, int], says: str | tuple[str, ...] | None) -> bool:
+    """The attacker's replies counted `codes`, and the first one's message holds `says` (one of
+    them, for a request refused by whichever bound it meets first; None: any message)."""
+    message = seen["messages"][0] if seen["messages"] else ""
+    expected = (says,) if isinstance(says, str) else says
+    return seen["codes"] == codes and (expected is None or any(s in message for s in expected))

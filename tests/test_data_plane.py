@@ -161,6 +161,8 @@ def test_sessions_stay_on_their_replica_and_move_only_when_it_is_gone(policy, re
                   "the fleet view to drop r0")
     finally:
         fleet.stop()
+    # A stopped door lists replicas no more (doors in one process do not leave threads behind).
+    assert not fleet.door.discovery._thread.is_alive()
 
 
 def test_robots_go_straight_to_their_sessions_replica_and_back_through_the_door_when_it_is_gone(
@@ -235,7 +237,7 @@ def direct_fleet(policy):
 def test_a_replicas_endpoint_for_robots_keeps_n0_serves_bounds(direct_fleet, name, codes, says):
     """The attacks of tests/test_hostile.py straight at a replica's endpoint for robots, a bystander
     robot on the same endpoint beside each: refused as n0-serve refuses them, the bystander served."""
-    from tests.attacks import ATTACKS, Bystander
+    from tests.attacks import BY_NAME, Bystander, answered_as
 
     (replica,) = direct_fleet.replicas.values()
     endpoint = replica.direct_endpoint
@@ -243,16 +245,14 @@ def test_a_replicas_endpoint_for_robots_keeps_n0_serves_bounds(direct_fleet, nam
     bystander.calibrate()
     bystander.start()
     try:
-        seen = next(a for a in ATTACKS if a.name == name).run(zmq.Context.instance(), endpoint)
+        seen = BY_NAME[name].run(zmq.Context.instance(), endpoint)
         _wait(lambda: bool(bystander.predicts), "a bystander predict during the attack")
     finally:
         bystander.stop()
     if codes is None:  # the flood: refused to the flooder alone
         assert seen["replies"] == 2_000 and seen["codes"].get("overloaded", 0) > 0, seen
     else:
-        message = seen["messages"][0]
-        assert seen["codes"] == codes, seen
-        assert says is None or any(s in message for s in ((says,) if isinstance(says, str) else says)), seen
+        assert answered_as(seen, codes, says), seen
     assert bystander.refused == [] and bystander.lost == [], (bystander.refused, bystander.lost)
     assert bystander.max_action_diff < 1e-4 and bystander.pings
 

@@ -17,11 +17,8 @@ import zmq
 
 from client.local_server import call
 from client.n0_client import N0Client
-from tests.attacks import ATTACKS, Bystander
+from tests.attacks import BY_NAME, Bystander, answered_as
 from tests.fleet_harness import START_TIMEOUT_S, FleetProcess, RedisProcess
-
-BY_NAME = {a.name: a for a in ATTACKS}
-
 
 pytestmark = pytest.mark.slow
 
@@ -190,7 +187,7 @@ def test_a_front_door_keeps_the_transports_bounds(fleet, bystander, name, codes,
             time.sleep(0.05)
     finally:
         bystander.stop()
-    assert seen["codes"] == codes and _says(seen["messages"][0], says), seen
+    assert answered_as(seen, codes, says), seen
     assert bystander.refused == [] and bystander.lost == [], (bystander.refused, bystander.lost)
     assert bystander.predicts
     assert bystander.max_action_diff < 1e-4, bystander.max_action_diff
@@ -307,7 +304,3 @@ def test_without_redis_the_fleet_serves_on_with_implicit_resets(fleet, redis_ser
     # Nobody holds the baseline any more: the server says so, and the client restores the episode.
     assert moved.session_reset or moved.implicit_reset
     assert "Redis at" in fleet.log() and "implicit_reset" in fleet.log()
-
-
-def _says(message: str, says: str | tuple[str, ...] | None) -> bool:
-    return says is None or any(s in message for s in ((says,) if isinstance(says, str) else says))

@@ -14,11 +14,10 @@ import zmq
 
 from client.codec import packb
 from client.local_server import call, start_server
-from tests.attacks import ATTACKS, Bystander, dealer, receive
+from tests.attacks import BY_NAME, Bystander, answered_as, dealer, receive
 
 pytestmark = pytest.mark.slow
 
-BY_NAME = {a.name: a for a in ATTACKS}
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +71,7 @@ def test_heavy_but_valid_images_do_not_hold_up_anyone(server, bystander):
 ])
 def test_costly_requests_are_refused_before_their_cost_is_paid(server, bystander, name, codes, says):
     seen = attack(name, server, bystander)
-    assert seen["codes"] == codes and _says(seen["messages"][0], says), seen
+    assert answered_as(seen, codes, says), seen
     assert bystander.pings, "no ping was answered during the attack"
 
 
@@ -198,7 +197,3 @@ def test_overloaded_says_which_bound_and_order_holds_for_the_rest(server):
     refusals = [r for r in replies if r["status"] == "error"]
     assert refusals and all(r["code"] == "overloaded" for r in refusals)
     assert all("this connection" in r["message"] for r in refusals), {r["message"] for r in refusals}
-
-
-def _says(message: str, says: str | tuple[str, ...] | None) -> bool:
-    return says is None or any(s in message for s in ((says,) if isinstance(says, str) else says))
