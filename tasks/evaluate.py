@@ -25,18 +25,20 @@ from typing import Any
 from client.cli import HelpFormatter, fail, interrupted
 from client.local_server import ServerStartError, start_server
 from client.n0_client import N0ClientError
-from tasks.grasp import closed_loop_eval, evaluate_scripted, squeeze_eval
+from tasks.grasp import GraspConfig, closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
 def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
-             squeeze: int = 0, progress: bool | None = None,
+             squeeze: int = 0, progress: bool | None = None, config: GraspConfig | None = None,
              report: dict[str, Any] | None = None,
              on_result: Callable[[str, dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """The report of `main`; `progress`: bars on stderr (None: on a terminal only). `report`: a dict
+    """The report of `main`; `config`: the task's (default the published one); `progress`: bars on
+    stderr (None: on a terminal only). `report`: a dict
     filled as each policy finishes (what an interrupted run keeps); `on_result(name, result)` is
     called then too."""
     report = {} if report is None else report
-    report.update({"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {}})
+    report.update({"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {},
+                   "end_at_completion": bool(config and config.end_at_completion)})
 
     def done(name: str, result: dict[str, Any]) -> None:
         report["policies"][name] = result
@@ -44,10 +46,11 @@ def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float 
             on_result(name, result)
 
     for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
-        done(name, evaluate_scripted(episodes, seed, use_touch=use_touch, progress=progress))
+        done(name, evaluate_scripted(episodes, seed, config, use_touch=use_touch, progress=progress))
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
-            result = closed_loop_eval(server.address, episodes, seed, timeout_s=timeout_s, progress=progress)
+            result = closed_loop_eval(server.address, episodes, seed, config=config, timeout_s=timeout_s,
+                                      progress=progress)
             if squeeze:
                 result["squeeze"] = squeeze_eval(server.address, squeeze, seed, timeout_s=timeout_s,
                                                  progress=progress)
@@ -83,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--squeeze", type=int, default=0, metavar="N",
                         help="also the squeeze each checkpoint picks at the expert's probe, on the "
                              "first N scenes (squeeze_eval)")
+    parser.add_argument("--end-at-completion", action="store_true",
+                        help="end each scene once the task is complete (success: completed), as "
+                             "n0-make-task-data --end-at-completion records them; default: success "
+                             "at the last tick")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (they are shown when stderr is a terminal)")
     args = parser.parse_args(argv)
@@ -91,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
             fail(parser.prog, f"--checkpoint {checkpoint}: no such directory")
     report: dict[str, Any] = {}
     try:
-        evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze,
+        config = GraspConfig(end_at_completion=True) if args.end_at_completion else None
+        evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze, config=config,
                  progress=False if args.no_progress else None, report=report,
                  on_result=lambda name, result: print_result(name, result, args.episodes, args.seed))
     except (ServerStartError, N0ClientError) as exc:  # e.g. a checkpoint that does not load

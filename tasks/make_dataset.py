@@ -426,6 +426,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="first training seed (default 0)")
     parser.add_argument("--holdout", type=int, default=0,
                         help="held-out episodes, on the seeds after the training ones (default 0)")
+    parser.add_argument("--end-at-completion", action="store_true",
+                        help=f"end an episode once the task is complete (a successful grasp held with the "
+                             f"arm still for {GraspConfig().completion_s} s) instead of at --episode-ticks")
     parser.add_argument("--episode-ticks", type=int, default=None,
                         help=f"ticks per episode at 30 fps (default {GraspConfig().episode_ticks})")
     parser.add_argument("--prompt", default=DEFAULT_PROMPT, help=f"task prompt (default {DEFAULT_PROMPT!r})")
@@ -475,6 +478,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.episode_ticks < config.fps:
             parser.error(f"--episode-ticks: expected at least {config.fps} (1 s), got {args.episode_ticks}")
         config = replace(config, episode_ticks=args.episode_ticks)
+    if args.end_at_completion:
+        config = replace(config, end_at_completion=True)
     splits = {"train": list(range(args.seed, args.seed + args.episodes))}
     if args.holdout:
         start = args.seed + args.episodes

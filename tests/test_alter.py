@@ -131,7 +131,11 @@ def test_event_pairs_rank_before_a_drop_and_the_end_of_a_correction_higher():
     pairs = event_pairs(signals)
     drop = [p for p in pairs if p.kind == "drop"]
     fix = [p for p in pairs if p.kind == "correction"]
-    assert [(p.a, p.b, p.y) for p in drop] == [(97, 103, 1)]
+    # Contact never comes back: the frame before the drop also ranks above the episode's end.
+    assert [(p.a, p.b, p.y) for p in drop] == [(97, 103, 1), (97, 119, 1)]
+    regrasped = _signals()
+    regrasped.contact[100:110] = False  # lost at 100, back at 110
+    assert [(p.a, p.b) for p in event_pairs(regrasped) if p.kind == "drop"] == [(97, 103)]
     assert len(fix) == 1 and 30 <= fix[0].b < fix[0].a < 45 and fix[0].y == 1
     # The same loss of contact with a planned release (gripper opening) is no drop.
     released = _signals()
@@ -213,6 +217,18 @@ def test_auc_is_the_chance_a_success_scores_above_a_failure():
         auc([], [0.1])
 
 
+def test_the_auc_interval_holds_the_auc_and_narrows_with_more_episodes():
+    from training.alter import auc, auc_interval
+
+    rng = np.random.default_rng(3)
+    few_won, few_lost = rng.normal(1.0, 1.0, 8), rng.normal(0.0, 1.0, 8)
+    lo, hi = auc_interval(few_won, few_lost)
+    assert lo <= auc(few_won, few_lost) <= hi and 0.0 <= lo < hi <= 1.0
+    many_lo, many_hi = auc_interval(rng.normal(1.0, 1.0, 200), rng.normal(0.0, 1.0, 200))
+    assert many_hi - many_lo < (hi - lo) / 2
+    assert auc_interval([0.9, 0.8], [0.1, 0.2]) == (1.0, 1.0)  # separated in every resample
+
+
 def test_the_label_check_refuses_labels_that_favour_failures_or_do_not_separate_outcomes():
     from training.alter import check_labels
 
@@ -225,6 +241,7 @@ def test_the_label_check_refuses_labels_that_favour_failures_or_do_not_separate_
     result = check_labels(good, min_auc=0.7)
     assert result["passed"] and result["reasons"] == []
     assert result["auc_final_progress"] == 1.0 and result["positive_share"]["demonstration"] == 0.4
+    assert result["auc_final_progress_95"] == (1.0, 1.0)
     assert result["positive_share"]["policy_failure"] == pytest.approx(0.225)
     # The shipped corpus's failure: demonstrations fewer positives than failing rollouts, and a final
     # progress that does not tell a crushed ball from a held one.
@@ -234,5 +251,10 @@ def test_the_label_check_refuses_labels_that_favour_failures_or_do_not_separate_
     assert not result["passed"] and len(result["reasons"]) == 2
     assert "fewer positives (0.23) than failing policy episodes (0.31)" in result["reasons"][1]
     assert "AUC 0.25 < 0.7" in result["reasons"][0]
+    # With per-stage counts, each group's share per stage (None where a group has no frame there).
+    staged = [{**r, "stage_frames": [60, 40, 0], "stage_positive": [r["positive"], 0, 0]} for r in good]
+    by_stage = check_labels(staged, min_auc=0.7)["positive_share_by_stage"]
+    assert by_stage["demonstration"] == [pytest.approx(40 / 60), 0.0, None]
+    assert by_stage["policy_failure"] == [pytest.approx(45 / 120), 0.0, None]
     only_demos = check_labels([row("demonstration", True, 40, 1.0)], min_auc=0.7)
     assert not only_demos["passed"] and "both outcomes" in only_demos["reasons"][0]

@@ -14,8 +14,11 @@ from model.checkpoint import build_model
 from model.config import preset
 from model.preprocess import Preprocessor, PromptTokenizer
 from tests.synthetic import write_synthetic_dataset
+from training import alter
 from training.progress import (
+    ANCHOR_FRACTION,
     EVENT_FRACTION,
+    EVENT_WEIGHT,
     MARGIN,
     Observations,
     PairwiseProgress,
@@ -87,6 +90,24 @@ def test_pairs_mix_events_at_their_rate_and_reverse_them_at_random():
     assert all((p.a, p.b, p.y) in ((10, 20, 1), (20, 10, -1)) for p in events_drawn)
     demo = [p for p in pairs if not p.is_event][:100]
     assert all(p.target == pytest.approx((p.a - p.b) / 49) for p in demo)
+
+
+def test_anchored_pairs_put_the_episode_start_in_either_slot_at_their_rate():
+    rng = np.random.default_rng(1)
+    phi = np.linspace(0, 1, 300)
+    pairs = sample_pairs(rng, [(0, 0, phi)], [], 20_000, event_fraction=0.0, anchor_fraction=0.4)
+    at_start = [p for p in pairs if 0 in (p.a, p.b)]
+    # Uniform frames meet the start in 2/300 of the pairs; anchoring adds the share asked for.
+    assert len(at_start) / len(pairs) == pytest.approx(0.4 + 0.6 * 2 / 300, abs=0.015)
+    assert sum(p.b == 0 for p in at_start) / len(at_start) == pytest.approx(0.5, abs=0.03)
+    assert all(p.target == pytest.approx(phi[p.a] - phi[p.b]) for p in pairs)
+    with pytest.raises(ValueError, match="anchor_fraction"):
+        train_progress_model(None, None, [(0, 0, phi)], [], steps=1, anchor_fraction=1.5)
+
+
+def test_the_command_line_defaults_are_the_models():
+    assert (alter.EVENT_FRACTION, alter.MARGIN, alter.EVENT_WEIGHT, alter.ANCHOR_FRACTION) == (
+        EVENT_FRACTION, MARGIN, EVENT_WEIGHT, ANCHOR_FRACTION)
 
 
 def test_training_fits_progress_and_the_saved_model_scores_the_same(corpus, tmp_path):

@@ -283,6 +283,33 @@ def test_dataset_passes_n0_check_and_reads_back(tmp_path):
     np.testing.assert_array_equal(plans.actions, episode.actions)  # labelling never changes the episode
 
 
+def test_an_episode_can_end_where_the_task_is_complete(tmp_path):
+    from training.stages import EpisodeSignals, TaskTemplate, annotate, stage_weights
+    from training.stages import progress as stage_progress
+
+    full = run_scripted_episode(3)
+    assert full["ticks"] == CONFIG.episode_ticks and full["success"]
+    # Complete once the held ball has been still for completion_s; by default the episode goes on.
+    assert full["completed_tick"] is not None and full["completed_tick"] < CONFIG.episode_ticks - 60
+    ending = replace(CONFIG, end_at_completion=True)
+    outcome = run_scripted_episode(3, ending)
+    assert outcome["success"] and outcome["ticks"] == outcome["completed_tick"] == full["completed_tick"]
+    summary = write_dataset(tmp_path / "demo", [3], ending)
+    assert summary["successes"] == 1 and summary["frames"] == outcome["ticks"]
+    assert check_dataset(tmp_path / "demo") == []
+    episode = open_dataset(tmp_path / "demo").episode(0)
+    assert episode.length == outcome["ticks"]
+    # The stage template's hold fits inside: progress reaches 1 a few frames before the end.
+    template = TaskTemplate.load("tasks/grasp/stages.json")
+    intervals = annotate(EpisodeSignals.from_episode(episode), template)
+    phi = stage_progress(intervals, stage_weights([intervals], len(template.names)), episode.length)
+    assert phi[-1] == 1.0 and 0 < int(np.sum(phi == 1.0)) <= round(CONFIG.fps * CONFIG.completion_s)
+    # A failing scene runs to the last tick, complete or not.
+    vision = [run_scripted_episode(seed, ending, use_touch=False) for seed in range(1000, 1012)]
+    failed = [o for o in vision if not o["success"]]
+    assert failed and all(o["ticks"] == CONFIG.episode_ticks and o["completed_tick"] is None for o in failed)
+
+
 def test_make_task_data_cli(tmp_path, capsys):
     out = tmp_path / "data"
     assert make_task_data([str(out), "--episodes", "1", "--holdout", "1", "--seed", "40",

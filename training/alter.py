@@ -31,8 +31,8 @@ import numpy as np
 from client.cli import HelpFormatter, fail, interrupted, progress
 from episodes.layout import category_from_notes
 
-# L_prog's event settings (training.progress; repeated so that --help needs no torch)
-EVENT_FRACTION, MARGIN, EVENT_WEIGHT = 0.05, 0.02, 0.1
+# L_prog's pair settings (training.progress; repeated so that --help needs no torch)
+EVENT_FRACTION, MARGIN, EVENT_WEIGHT, ANCHOR_FRACTION = 0.05, 0.02, 0.1, 0.0
 
 # ---------------------------------------------------------------------------------------------
 # annotate
@@ -157,6 +157,7 @@ def train_progress_command(args: argparse.Namespace) -> int:
         event_fraction=args.event_fraction,
         margin=args.margin,
         event_weight=args.event_weight,
+        anchor_fraction=args.anchor_fraction,
         progress=None if args.bar else False,
     )
     info = {
@@ -173,6 +174,7 @@ def train_progress_command(args: argparse.Namespace) -> int:
         "event_fraction": args.event_fraction,
         "margin": args.margin,
         "event_weight": args.event_weight,
+        "anchor_fraction": args.anchor_fraction,
         "final_loss": float(np.mean([r["loss"] for r in log[-20:]])),
     }
     save_progress_model(model, args.out, info)
@@ -273,6 +275,17 @@ def auc(positives: Sequence[float], negatives: Sequence[float]) -> float:
     return float(above / (p.size * n.size))
 
 
+def auc_interval(positives: Sequence[float], negatives: Sequence[float], level: float = 0.95,
+                 resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """A percentile bootstrap interval of `auc`, each class resampled on its own: with a few dozen
+    episodes an AUC is coarse, and the interval says how coarse."""
+    p, n = np.asarray(positives, np.float64), np.asarray(negatives, np.float64)
+    rng = np.random.default_rng(seed)
+    values = [auc(rng.choice(p, p.size), rng.choice(n, n.size)) for _ in range(resamples)]
+    tail = 100 * (1 - level) / 2
+    return float(np.percentile(values, tail)), float(np.percentile(values, 100 - tail))
+
+
 POLICY_CATEGORIES = ("autonomous", "hil")  # episodes a policy drove: the ones success must be told from
 
 
@@ -292,13 +305,23 @@ def check_labels(rows: Sequence[dict[str, Any]], min_auc: float) -> dict[str, An
         "episodes": {"demonstration": len(demos), "policy_success": len(won), "policy_failure": len(lost)},
         "positive_share": {"demonstration": share(demos), "policy_success": share(won),
                            "policy_failure": share(lost)},
-        "auc_final_progress": None, "auc_mean_local_change": None, "auc_positive_share": None,
-        "min_auc": min_auc,
+        "auc_final_progress": None, "auc_final_progress_95": None, "auc_mean_local_change": None,
+        "auc_positive_share": None, "min_auc": min_auc,
     }
+    if all("stage_frames" in r for r in rows):  # where the positives fall: each group's share per stage
+        result["positive_share_by_stage"], result["frames_by_stage"] = {}, {}
+        for name, group in (("demonstration", demos), ("policy_success", won), ("policy_failure", lost)):
+            frames = np.sum([r["stage_frames"] for r in group], axis=0).astype(int) if group else []
+            positive = np.sum([r["stage_positive"] for r in group], axis=0) if group else []
+            result["frames_by_stage"][name] = [int(f) for f in frames]
+            result["positive_share_by_stage"][name] = [None if not f else float(n / f)
+                                                       for f, n in zip(frames, positive, strict=True)]
     reasons = []
     if won and lost:
         result["auc_final_progress"] = auc([r["final_progress"] for r in won],
                                            [r["final_progress"] for r in lost])
+        result["auc_final_progress_95"] = auc_interval([r["final_progress"] for r in won],
+                                                       [r["final_progress"] for r in lost])
         result["auc_mean_local_change"] = auc([r["mean_local_change"] for r in won],
                                               [r["mean_local_change"] for r in lost])
         result["auc_positive_share"] = auc([r["positive"] / r["frames"] for r in won],
@@ -341,6 +364,9 @@ def check_command(args: argparse.Namespace) -> int:
                          "category": category_from_notes(meta.get("notes")),
                          "success": meta.get("outcome") == "success",
                          "positive": int(label_of(sc, q).sum()), "frames": int(sc.progress.size),
+                         "stage_frames": np.bincount(sc.stage, minlength=len(names)).tolist(),
+                         "stage_positive": np.bincount(sc.stage, weights=label_of(sc, q),
+                                                       minlength=len(names)).astype(int).tolist(),
                          "final_progress": float(sc.progress[-last:].mean()),
                          "mean_local_change": float(sc.local_change.mean())})
     result = check_labels(rows, args.min_auc)
@@ -350,9 +376,17 @@ def check_command(args: argparse.Namespace) -> int:
     shares = result["positive_share"]
     print("positive share: " + ", ".join(
         f"{k} {'-' if v is None else f'{v:.2f}'} ({result['episodes'][k]} ep)" for k, v in shares.items()))
+    print("positive share per stage (frames): demonstration / policy success / policy failure")
+    for k, name in enumerate(names):
+        cells = []
+        for group in ("demonstration", "policy_success", "policy_failure"):
+            share, frames = result["positive_share_by_stage"][group], result["frames_by_stage"][group]
+            cells.append("-" if not frames or share[k] is None else f"{share[k]:.2f} ({frames[k]})")
+        print(f"  {name:12s} " + " / ".join(cells))
     for key in ("auc_final_progress", "auc_mean_local_change", "auc_positive_share"):
-        value = result[key]
-        print(f"{key}: {'-' if value is None else f'{value:.3f}'} (policy successes vs failures)")
+        value, interval = result[key], result.get(f"{key}_95")
+        span = f", 95 % bootstrap interval {interval[0]:.2f}-{interval[1]:.2f}" if interval else ""
+        print(f"{key}: {'-' if value is None else f'{value:.3f}'} (policy successes vs failures{span})")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
@@ -630,6 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--event-weight", type=float, default=EVENT_WEIGHT,
                    help=f"weight of an event sample's loss beside a demonstration pair's "
                         f"(default {EVENT_WEIGHT})")
+    t.add_argument("--anchor-fraction", type=float, default=ANCHOR_FRACTION,
+                   help="share of the demonstration pairs with one observation at the episode's first "
+                        f"frame, as the labels read global progress (default {ANCHOR_FRACTION}: uniform)")
     t.add_argument("--targets", choices=("alter", "chi0"), default="alter",
                    help="progress targets: ALTER's (duration-calibrated stages and event pairs) or the "
                         "chi0-style stage-advantage baseline's (every stage an equal share, elapsed time "

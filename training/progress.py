@@ -39,6 +39,7 @@ from model.n0vtla import N0VTLA
 MARGIN = 0.02
 EVENT_FRACTION = 0.05
 EVENT_WEIGHT = 0.1
+ANCHOR_FRACTION = 0.0  # uniform pairs, as before; `n0-alter train-progress --anchor-fraction`
 
 
 class PairwiseProgress(nn.Module):
@@ -148,10 +149,13 @@ class Pair:
 
 def sample_pairs(rng: np.random.Generator, demos: Sequence[tuple[int, int, np.ndarray]],
                  events: Sequence[tuple[int, int, int, int, int]], count: int,
-                 event_fraction: float = EVENT_FRACTION) -> list[Pair]:
+                 event_fraction: float = EVENT_FRACTION, anchor_fraction: float = ANCHOR_FRACTION
+                 ) -> list[Pair]:
     """`count` pairs: demonstration pairs (dataset, episode, φ per frame) drawn uniformly within an
     episode, and about `event_fraction` event pairs (dataset, episode, a, b, y), each reversed at
-    random."""
+    random. A share `anchor_fraction` of the demonstration pairs has one observation at the
+    episode's first frame (in either slot at random): the labels read φ̂_t as A(x_t, x_0), and two
+    uniform frames are rarely a start and a completed hold."""
     pairs: list[Pair] = []
     for _ in range(count):
         if events and rng.random() < event_fraction:
@@ -162,6 +166,8 @@ def sample_pairs(rng: np.random.Generator, demos: Sequence[tuple[int, int, np.nd
         else:
             d, e, phi = demos[int(rng.integers(len(demos)))]
             a, b = (int(v) for v in rng.integers(0, phi.size, 2))
+            if rng.random() < anchor_fraction:
+                a, b = (a, 0) if rng.random() < 0.5 else (0, b)
             pairs.append(Pair(d, e, a, b, float(phi[a] - phi[b])))
     return pairs
 
@@ -281,11 +287,12 @@ def train_progress_model(model: PairwiseProgress, obs: Observations,
                          events: Sequence[tuple[int, int, int, int, int]], *, steps: int,
                          batch_size: int = 16, lr: float = 1e-4, seed: int = 0,
                          event_fraction: float = EVENT_FRACTION, margin: float = MARGIN,
-                         event_weight: float = EVENT_WEIGHT,
+                         event_weight: float = EVENT_WEIGHT, anchor_fraction: float = ANCHOR_FRACTION,
                          progress: bool | None = None) -> list[dict[str, float]]:
     """Optimize L_prog for `steps` steps (AdamW; the encoder and the head train); returns the log."""
-    if not 0.0 <= event_fraction <= 1.0:
-        raise ValueError(f"event_fraction: expected a share in [0, 1], got {event_fraction}")
+    for name, share in (("event_fraction", event_fraction), ("anchor_fraction", anchor_fraction)):
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(f"{name}: expected a share in [0, 1], got {share}")
     for name, value in (("margin", margin), ("event_weight", event_weight)):
         if not value >= 0.0:
             raise ValueError(f"{name}: expected a number >= 0, got {value}")
@@ -300,7 +307,7 @@ def train_progress_model(model: PairwiseProgress, obs: Observations,
     bar = tqdm(range(steps), desc="progress model", disable=True if progress is False else None)
     started = time.perf_counter()
     for step in bar:
-        batch = obs.batch(sample_pairs(rng, demos, events, batch_size, event_fraction))
+        batch = obs.batch(sample_pairs(rng, demos, events, batch_size, event_fraction, anchor_fraction))
         a = model(batch["images_a"], batch["masks_a"], batch["images_b"], batch["masks_b"], batch["tokens"],
                   batch["token_mask"])
         loss, terms = progress_loss(a, batch["target"], batch["is_event"], batch["y"], margin, event_weight)

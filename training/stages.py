@@ -310,10 +310,15 @@ def corrections(signals: EpisodeSignals) -> list[tuple[int, int]]:
 
 
 def event_pairs(signals: EpisodeSignals, offset: int = 3) -> list[EventPair]:
-    """Before/after preferences: just before a drop over just after it; near a correction's end
-    over near its start (`offset` frames in from each side)."""
+    """Before/after preferences: just before a drop over just after it (and over the episode's end
+    when contact never comes back); just before a crush over just after it and over the end; near a
+    correction's end over near its start (`offset` frames in from each side)."""
     last = signals.length - 1
-    pairs = [EventPair(max(0, t - offset), min(last, t + offset), +1, "drop") for t in drops(signals)]
+    pairs = []
+    for t in drops(signals):
+        pairs.append(EventPair(max(0, t - offset), min(last, t + offset), +1, "drop"))
+        if t + offset < last and not signals.contact[t + offset:].any():  # the ball is lost for good
+            pairs.append(EventPair(max(0, t - offset), last, +1, "drop"))
     # A crush does not recover: just before it ranks above just after it and above the episode's end.
     for t in signals.crushes:
         if t - offset >= 0:

@@ -4,6 +4,7 @@ package docstring), observed through ``tasks.grasp.rendering``."""
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,9 @@ from tasks.grasp.scene import (
     SceneParams,
     container,
 )
+
+STILL_SPEED = 0.02  # m/s: the arm counts as still below it (the stage annotation's motion threshold),
+STILL_TICKS = 10  # measured over this many ticks (a tick's command noise alone moves it ~0.02 m/s)
 
 
 class GraspTask:
@@ -68,10 +72,15 @@ class GraspTask:
         self.crush_tick: int | None = None  # the tick the pads' force first passed the crush force
         self.peak_force = 0.0
         self.max_lift = 0.0
+        self._still_success = 0  # ticks the grasp has been a success with the arm still, so far
+        self._recent_ee: deque[np.ndarray] = deque(maxlen=STILL_TICKS)
+        self.completed_tick: int | None = None  # the tick the task became complete (`completion_s`)
         return self.observation()
 
     @property
     def done(self) -> bool:
+        if self.config.end_at_completion and self.completed_tick is not None:
+            return True
         return self.tick >= self.config.episode_ticks
 
     @property
@@ -101,6 +110,7 @@ class GraspTask:
             "ever_slipped": self.ever_slipped,
             "crushed": self.crushed,
             "crush_tick": self.crush_tick,
+            "completed_tick": self.completed_tick,
             "peak_force_n": round(self.peak_force, 3),
             "width_m": round(self.params.width, 4),
             "stiffness_n_per_m": round(self.params.stiffness, 1),
@@ -134,6 +144,12 @@ class GraspTask:
         self._contact_and_motion(previous_ee, acceleration_z)
         self.max_lift = max(self.max_lift, self.lift_height)
         self.tick += 1
+        self._recent_ee.append(self.ee.copy())  # the arm's speed over the last STILL_TICKS, not its jitter
+        moved = float(np.linalg.norm(self._recent_ee[-1] - self._recent_ee[0]))
+        still = len(self._recent_ee) == STILL_TICKS and moved < STILL_SPEED * (STILL_TICKS - 1) * dt
+        self._still_success = self._still_success + 1 if self.success and still else 0
+        if self.completed_tick is None and self._still_success >= round(cfg.completion_s * cfg.fps):
+            self.completed_tick = self.tick
         return self.observation()
 
     def _parse_action(self, action: np.ndarray) -> tuple[np.ndarray, float]:

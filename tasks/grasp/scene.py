@@ -59,6 +59,12 @@ class GraspConfig:
     friction_kinetic: float = 0.5
     crush_force: float = 5.0  # N per finger
     lift_success_m: float = 0.05
+    # The task is complete once a successful grasp has been held with the arm still this long (a
+    # second of hold, the template's `complete_after_s`, and half a second after it). With
+    # `end_at_completion` an episode ends there, as a demonstration or a rollout of a real robot
+    # does, instead of filling the rest of `episode_ticks` with frames where nothing is left to do.
+    completion_s: float = 1.5
+    end_at_completion: bool = False
     # Start pose of the arm: above the placement area, so the wrist camera sees the ball from the
     # first frame. (A start anywhere in a wider box, 0.32-0.40 x +/-0.08 m, with balls over
     # 0.40-0.50 x +/-0.06 m, left small models trained here unable to localize the ball at all.)
