@@ -32,7 +32,7 @@ from client.cli import HelpFormatter, fail, interrupted, progress
 from episodes.layout import category_from_notes
 
 # L_prog's pair settings (training.progress; repeated so that --help needs no torch)
-EVENT_FRACTION, MARGIN, EVENT_WEIGHT, ANCHOR_FRACTION = 0.05, 0.02, 0.1, 0.0
+EVENT_FRACTION, MARGIN, EVENT_WEIGHT, ANCHOR_FRACTION = 0.05, 0.02, 0.1, 0.25
 
 # ---------------------------------------------------------------------------------------------
 # annotate
@@ -666,7 +666,8 @@ def build_parser() -> argparse.ArgumentParser:
                         f"(default {EVENT_WEIGHT})")
     t.add_argument("--anchor-fraction", type=float, default=ANCHOR_FRACTION,
                    help="share of the demonstration pairs with one observation at the episode's first "
-                        f"frame, as the labels read global progress (default {ANCHOR_FRACTION}: uniform)")
+                        f"frame, as the labels read global progress (default {ANCHOR_FRACTION}; 0: "
+                        "uniform pairs)")
     t.add_argument("--targets", choices=("alter", "chi0"), default="alter",
                    help="progress targets: ALTER's (duration-calibrated stages and event pairs) or the "
                         "chi0-style stage-advantage baseline's (every stage an equal share, elapsed time "

@@ -13,7 +13,8 @@ The loss (the report's L_prog):
 
     L = E_stage[(A(x_a, x_b) - (φ_a - φ_b))²] + λ_event · E_event[max(0, m - y A(x_a, x_b))²]
 
-with demonstration pairs drawn uniformly within a clean demonstration, event pairs about
+with demonstration pairs drawn uniformly within a clean demonstration (a quarter of them with one
+observation at the episode's start, where the labels anchor global progress), event pairs about
 `event_fraction` = 5 % of the pairs with λ_event = 0.1 per sample and m = 0.02, and each event
 pair's input order reversed at random (y flips with it) so no input slot becomes a shortcut.
 """
@@ -39,7 +40,7 @@ from model.n0vtla import N0VTLA
 MARGIN = 0.02
 EVENT_FRACTION = 0.05
 EVENT_WEIGHT = 0.1
-ANCHOR_FRACTION = 0.0  # uniform pairs, as before; `n0-alter train-progress --anchor-fraction`
+ANCHOR_FRACTION = 0.25  # measured on the grasp task's validation range (docs/training.md)
 
 
 class PairwiseProgress(nn.Module):

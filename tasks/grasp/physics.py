@@ -23,7 +23,7 @@ from tasks.grasp.scene import (
     container,
 )
 
-STILL_SPEED = 0.02  # m/s: the arm counts as still below it (the stage annotation's motion threshold),
+STILL_SPEED = 0.02  # m/s: the arm counts as still below it (the stage annotation's motion threshold)
 STILL_TICKS = 10  # measured over this many ticks (a tick's command noise alone moves it ~0.02 m/s)
 
 
