@@ -310,6 +310,16 @@ def test_an_episode_can_end_where_the_task_is_complete(tmp_path):
     assert failed and all(o["ticks"] == CONFIG.episode_ticks and o["completed_tick"] is None for o in failed)
 
 
+def test_the_evaluation_can_end_scenes_at_completion():
+    from tasks.evaluate import evaluate
+
+    report = evaluate([], episodes=3, seed=0, config=replace(CONFIG, end_at_completion=True), progress=False)
+    assert report["end_at_completion"] is True
+    expert = report["policies"]["scripted expert"]["episodes"]
+    assert all(o["success"] and o["ticks"] == o["completed_tick"] < CONFIG.episode_ticks for o in expert)
+    assert evaluate([], episodes=1, seed=0, progress=False)["end_at_completion"] is False
+
+
 def test_make_task_data_cli(tmp_path, capsys):
     out = tmp_path / "data"
     assert make_task_data([str(out), "--episodes", "1", "--holdout", "1", "--seed", "40",
