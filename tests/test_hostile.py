@@ -19,7 +19,6 @@ from tests.attacks import BY_NAME, Bystander, answered_as, dealer, receive
 pytestmark = pytest.mark.slow
 
 
-
 @pytest.fixture(scope="module")
 def server():
     proc = start_server("--preset", "tiny", "--log-interval-s", "3600", "--batch-wait-ms", "1")

@@ -250,6 +250,8 @@ def test_check_refuses_labels_it_cannot_vouch_for(alter_env, tmp_path):
     result = json.loads(report.read_text())
     assert not result["passed"] and result["episodes"]["demonstration"] == 3 and len(result["rows"]) == 3
     assert all(0 <= r["positive"] <= r["frames"] == 170 for r in result["rows"])
+    assert all(sum(r["stage_frames"]) == r["frames"] and sum(r["stage_positive"]) == r["positive"]
+               for r in result["rows"])
 
 
 def test_a_stage_no_frame_reached_says_no_samples():

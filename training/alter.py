@@ -318,10 +318,9 @@ def check_labels(rows: Sequence[dict[str, Any]], min_auc: float) -> dict[str, An
                                                        for f, n in zip(frames, positive, strict=True)]
     reasons = []
     if won and lost:
-        result["auc_final_progress"] = auc([r["final_progress"] for r in won],
-                                           [r["final_progress"] for r in lost])
-        result["auc_final_progress_95"] = auc_interval([r["final_progress"] for r in won],
-                                                       [r["final_progress"] for r in lost])
+        won_final, lost_final = [r["final_progress"] for r in won], [r["final_progress"] for r in lost]
+        result["auc_final_progress"] = auc(won_final, lost_final)
+        result["auc_final_progress_95"] = auc_interval(won_final, lost_final)
         result["auc_mean_local_change"] = auc([r["mean_local_change"] for r in won],
                                               [r["mean_local_change"] for r in lost])
         result["auc_positive_share"] = auc([r["positive"] / r["frames"] for r in won],
@@ -360,12 +359,13 @@ def check_command(args: argparse.Namespace) -> int:
         last = max(1, round(ds.fps))  # the final second
         for sc in scores:
             meta = ds.episode_meta(sc.episode)
+            positive = label_of(sc, q)
             rows.append({"dataset": str(ds.root), "episode": sc.episode,
                          "category": category_from_notes(meta.get("notes")),
                          "success": meta.get("outcome") == "success",
-                         "positive": int(label_of(sc, q).sum()), "frames": int(sc.progress.size),
+                         "positive": int(positive.sum()), "frames": int(sc.progress.size),
                          "stage_frames": np.bincount(sc.stage, minlength=len(names)).tolist(),
-                         "stage_positive": np.bincount(sc.stage, weights=label_of(sc, q),
+                         "stage_positive": np.bincount(sc.stage, weights=positive,
                                                        minlength=len(names)).astype(int).tolist(),
                          "final_progress": float(sc.progress[-last:].mean()),
                          "mean_local_change": float(sc.local_change.mean())})
