@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,13 +15,14 @@ import torch
 
 import model as n0
 from episodes.dataset import open_dataset
+from episodes.labels import LABELS_PARQUET, write_labels
 from kinematics.relative import to_relative
 from model.checkpoint import build_model
 from model.config import preset
 from model.preprocess import Preprocessor, PromptTokenizer, read_norm_stats_file
 from tests.synthetic import SyntheticConfig, write_synthetic_dataset, write_v21_dataset
 from training.cli import TrainConfig, main, stats_main
-from training.data import TrainingData, compute_norm_stats, contact_change_field
+from training.data import TrainingData, compute_norm_stats, contact_change_field, dataset_fingerprint
 from training.losses import (
     LossSettings,
     TrainStep,
@@ -133,6 +137,26 @@ def test_disk_cache_matches_memory(env, tmp_path):
     mem = TrainingData(env.ds, env.pre, ROBOT, episodes=[1], future=True, future_offset=FUTURE)
     for key, value in disk[5].items():
         np.testing.assert_array_equal(value, mem[5][key])
+
+
+def test_cache_key_ignores_the_advantage_labels_but_not_the_data(env, tmp_path):
+    """Labels change no frame: a dataset labelled afterwards (or a hard-linked copy labelled by
+    another progress model) keeps its decoded frames; a changed data file does not."""
+    root = Path(shutil.copytree(env.ds.root, tmp_path / "ds"))
+    before = dataset_fingerprint(root)
+    n = sum(env.ds.episode(e).length for e in env.ds.episodes)
+    write_labels(root, {"episode_index": np.zeros(n, np.int64), "frame_index": np.arange(n),
+                        "advantage": np.ones(n, bool), "progress": np.zeros(n, np.float32),
+                        "local_change": np.zeros(n, np.float32), "stage": np.zeros(n, np.int64)},
+                 {"rho": 0.3})
+    assert (root / LABELS_PARQUET).is_file() and dataset_fingerprint(root) == before
+    linked = tmp_path / "copy" / "ds"
+    shutil.copytree(root, linked, copy_function=os.link)
+    (linked / LABELS_PARQUET).unlink()
+    assert dataset_fingerprint(linked) == before
+    data = next(p for p in (root / "data").rglob("*.parquet"))
+    os.utime(data, ns=(data.stat().st_atime_ns, data.stat().st_mtime_ns + 10**9))
+    assert dataset_fingerprint(root) != before
 
 
 # ------------------------------------------------------------------------------ losses

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from episodes.dataset import DatasetError, Episode, LeRobotDataset, open_dataset
+from episodes.labels import LABELS_JSON, LABELS_PARQUET, check_labels, read_labels
 from episodes.layout import CHUNK_KEY, CHUNK_VALID_KEY
 from kinematics.relative import DEFAULT_CONVENTION, check_convention, to_absolute, to_relative
 from model.preprocess import NormStats, Preprocessor, resize_with_pad
@@ -44,12 +45,16 @@ from training.cli import ADVANTAGE_DROPOUT, RECON_MODES, TARGETS, targets_for
 
 # ------------------------------------------------------------------------------ frame cache
 def dataset_fingerprint(root: str | Path) -> str:
-    """Hash of every file's relative path, size and mtime under meta/, data/, videos/ and images/."""
+    """Hash of every file's relative path, size and mtime under meta/, data/, videos/ and images/.
+
+    The advantage labels (n0-alter label) are left out: they change no frame, so labelling a
+    dataset, or a hard-linked copy labelled by another model, keeps its decoded-frame cache."""
     root = Path(root)
+    labels = {root / LABELS_PARQUET, root / LABELS_JSON}
     h = hashlib.sha1()
     for sub in ("meta", "data", "videos", "images"):
         for path in sorted((root / sub).rglob("*")):
-            if path.is_file():
+            if path.is_file() and path not in labels:
                 st = path.stat()
                 h.update(f"{path.relative_to(root)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
     return h.hexdigest()[:16]
@@ -452,8 +457,6 @@ class TrainingData(torch.utils.data.Dataset):
 
 def _advantage_labels(ds: LeRobotDataset) -> dict[tuple[int, int], bool]:
     """Every frame's advantage label, from the dataset's label sidecar (checked against it)."""
-    from episodes.labels import LABELS_PARQUET, check_labels, read_labels
-
     if not (ds.root / LABELS_PARQUET).is_file():
         raise DatasetError(f"{ds.root}: no {LABELS_PARQUET}; label the dataset first (n0-alter label)")
     problems = check_labels(ds.root, {i: int(ds.episode_meta(i)["length"]) for i in ds.episodes})

@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import asdict
+from math import comb
 from typing import Any
 
 import numpy as np
@@ -195,3 +196,29 @@ def squeeze_eval(server_address: str, episodes: int, seed: int, *, config: Grasp
             "expert_in_window": sum(window[0] <= s["expert_force_n"] <= window[1] for s in scenes),
             "median_gripper_error": float(np.median([abs(s["gripper"] - s["expert_gripper"])
                                                      for s in scenes]))}
+
+
+# ------------------------------------------------------------------------------ comparing success rates
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % by default); (0, 1) with no trials."""
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes: expected 0..{trials}, got {successes}")
+    if trials == 0:
+        return 0.0, 1.0
+    p, z2 = successes / trials, z * z
+    centre = (p + z2 / (2 * trials)) / (1 + z2 / trials)
+    half = z * np.sqrt(p * (1 - p) / trials + z2 / (4 * trials * trials)) / (1 + z2 / trials)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def fisher_greater(a_successes: int, a_trials: int, b_successes: int, b_trials: int) -> float:
+    """One-sided Fisher exact test that A's success rate is greater than B's: the probability, with
+    both margins fixed, of A getting at least ``a_successes`` of all successes (hypergeometric tail;
+    exact integer arithmetic)."""
+    for name, k, n in (("a_successes", a_successes, a_trials), ("b_successes", b_successes, b_trials)):
+        if not 0 <= k <= n:
+            raise ValueError(f"{name}: expected 0..{n}, got {k}")
+    total = a_successes + b_successes
+    tail = sum(comb(a_trials, x) * comb(b_trials, total - x)
+               for x in range(a_successes, min(total, a_trials) + 1))
+    return tail / comb(a_trials + b_trials, total)
