@@ -68,11 +68,13 @@ VARIANTS = {
     "n0-notag": Variant("s2", CORPUS, None, "N0-VTLA, the corpus without tags (control)"),
     "n0-chi0": Variant("s2", CORPUS, "chi0", "N0-VTLA + the χ0-style baseline's labels"),
 }
-# (better, worse): the report's orderings and the controls; "reference" is --reference,
-# "vision-only" the scripted vision-only baseline on the same scenes
+# (better, worse): the report's orderings, the tags against their no-tag controls, touch at equal
+# data, and what the corpus alone does; the best variant is also tested against each --reference
+# and the scripted vision-only baseline on the same scenes
 ORDERINGS = (("n0-alter", "n0-sft"), ("n0-sft", "pi05-sft"), ("pi05-alter", "pi05-sft"),
              ("n0-alter", "n0-chi0"), ("n0-alter", "n0-notag"), ("pi05-alter", "pi05-notag"),
-             ("n0-alter", "pi05-alter"))
+             ("n0-alter", "pi05-alter"), ("n0-notag", "pi05-notag"), ("n0-notag", "n0-sft"),
+             ("pi05-notag", "pi05-sft"))
 
 
 def train_command(name: str, variant: Variant, seed: int, args: argparse.Namespace, out: Path) -> list[str]:
@@ -188,10 +190,12 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     tests = []
     for a, b in orderings:
         if rows.get(a, {}).get("episodes") and rows.get(b, {}).get("episodes"):
-            p = fisher_greater(rows[a]["successes"], rows[a]["episodes"],
-                               rows[b]["successes"], rows[b]["episodes"])
+            counts = (rows[a]["successes"], rows[a]["episodes"], rows[b]["successes"], rows[b]["episodes"])
+            p = fisher_greater(*counts)
             tests.append({"better": a, "worse": b, "p_one_sided": p,
-                          "holds": rows[a]["rate"] > rows[b]["rate"] and p < 0.05})
+                          "holds": rows[a]["rate"] > rows[b]["rate"] and p < 0.05,
+                          # the opposite ordering's test: does the claimed-worse one do significantly better?
+                          "p_reverse": fisher_greater(*counts[2:], *counts[:2])})
     return {"steps": args.steps, "seeds": args.seeds, "episodes": args.episodes, "eval_seed": args.eval_seed,
             "rows": rows, "tests": tests, "best": best}
 
@@ -208,9 +212,11 @@ def print_table(result: dict[str, Any]) -> None:
         fails = " / ".join(str(sum(m[k] for m in modes)) for k in modes[0]) if modes[0] else "-"
         print(f"| {name} | {seeds} | {row['successes']}/{row['episodes']} | {row['rate']:.2f} "
               f"({lo:.2f}-{hi:.2f}) | {fails} |")
-    print("\n| ordering | one-sided Fisher p | holds (p < 0.05) |\n|---|---|---|")
+    print("\n| ordering | one-sided Fisher p | holds (p < 0.05) | p of the reverse ordering |\n"
+          "|---|---|---|---|")
     for t in result["tests"]:
-        print(f"| {t['better']} > {t['worse']} | {t['p_one_sided']:.3g} | {'yes' if t['holds'] else 'no'} |")
+        print(f"| {t['better']} > {t['worse']} | {t['p_one_sided']:.3g} | {'yes' if t['holds'] else 'no'} "
+              f"| {t['p_reverse']:.3g} |")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -124,6 +124,8 @@ def test_the_table_pools_seeds_and_tests_each_ordering_on_real_reports(tmp_path,
     (test,) = [t for t in table["tests"] if (t["better"], t["worse"]) == ("n0-alter", "n0-sft")]
     assert test["p_one_sided"] == pytest.approx(fisher_greater(
         rows["n0-alter"]["successes"], 8, rows["n0-sft"]["successes"], 8))
+    assert test["p_reverse"] == pytest.approx(fisher_greater(
+        rows["n0-sft"]["successes"], 8, rows["n0-alter"]["successes"], 8))
     assert table["best"] == max(("n0-alter", "n0-sft"), key=lambda n: rows[n]["rate"])
     driver.print_table(table)
     out = capsys.readouterr().out
