@@ -19,7 +19,8 @@ recorded chunks at every frame; autonomous rollouts and HIL episodes on the exec
 frames where a chunk began (``--frames chunk-starts``: the policy's decisions, each takeover tick).
 Then ``python -m tasks.evaluate --end-at-completion`` on ``--episodes`` scenes from ``--eval-seed``.
 Each run's checkpoint and ``eval.json`` are kept under ``--out/<variant>-s<seed>``; a run already
-finished is not repeated, so an interrupted comparison continues where it stopped. Up to ``--jobs``
+trained for ``--steps`` is not trained again, nor is a complete report of the same scenes redone, so
+an interrupted comparison continues where it stopped. Up to ``--jobs``
 runs go side by side, each with ``--threads`` threads.
 """
 
@@ -38,6 +39,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from tasks.grasp import SCRIPTED_NAMES
 from tasks.grasp.evaluation import fisher_greater, wilson_interval
 
 # (category folder, --target, --frames) of every dataset a corpus-trained variant sees
@@ -102,6 +104,19 @@ def eval_command(checkpoint: Path, report: Path, args: argparse.Namespace) -> li
             "--no-progress"]
 
 
+def reference_report(args: argparse.Namespace, checkpoint: str | Path) -> Path:
+    return args.out / f"reference-{Path(checkpoint).name}.json"
+
+
+def evaluated(report: Path, args: argparse.Namespace) -> bool:
+    """`report` exists and is of the scenes asked for (an earlier --episodes or --eval-seed is rerun)."""
+    if not report.is_file():
+        return False
+    done = json.loads(report.read_text())
+    return (not done.get("interrupted") and done.get("end_at_completion") is True
+            and done.get("seeds") == [args.eval_seed, args.eval_seed + args.episodes - 1])
+
+
 def trained(out: Path, steps: int) -> bool:
     """The run in `out` finished `steps` steps (its last log line) and saved its model."""
     log = out / "train_log.jsonl"
@@ -131,7 +146,7 @@ def job(name: str, seed: int, args: argparse.Namespace) -> tuple[str, float]:
     commands = []
     if not trained(out, args.steps):
         commands.append(train_command(name, VARIANTS[name], seed, args, out))
-    if not (out / "eval.json").is_file():
+    if not evaluated(out / "eval.json", args):
         commands.append(eval_command(out, out / "eval.json", args))
     label = f"{name}-s{seed}"
     return label, run(label, commands, args.out / "logs" / f"{label}.log", args.threads) if commands else 0.0
@@ -140,7 +155,7 @@ def job(name: str, seed: int, args: argparse.Namespace) -> tuple[str, float]:
 def successes(report_path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(the checkpoint's result, the report's scripted references) of one tasks.evaluate report."""
     policies = json.loads(report_path.read_text())["policies"]
-    scripted = {k: v for k, v in policies.items() if k in ("scripted expert", "vision-only baseline")}
+    scripted = {k: v for k, v in policies.items() if k in SCRIPTED_NAMES.values()}
     (model,) = [v for k, v in policies.items() if k not in scripted]
     return model, scripted
 
@@ -168,7 +183,7 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
                                  "episodes": len(result["episodes"]), "failures": failure_modes(result)})
         rows[name] = {"about": VARIANTS[name].about, "seeds": per_seed}
     for ref in args.reference:
-        path = args.out / f"reference-{Path(ref).name}.json"
+        path = reference_report(args, ref)
         if path.is_file():
             result, scripted = successes(path)
             rows[Path(ref).name] = {"about": f"reference checkpoint {ref}", "seeds": [
@@ -186,7 +201,7 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     best = max((n for n in args.variants if rows[n]["episodes"]), key=lambda n: rows[n]["rate"], default=None)
     if best:
         orderings += [(best, Path(ref).name) for ref in args.reference]
-        orderings += [(best, "vision-only baseline")]
+        orderings += [(best, SCRIPTED_NAMES[False])]
     tests = []
     for a, b in orderings:
         if rows.get(a, {}).get("episodes") and rows.get(b, {}).get("episodes"):
@@ -251,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
         with ThreadPoolExecutor(args.jobs) as pool:
             futures = [pool.submit(job, n, s, args) for n, s in work]
             for ref in map(Path, args.reference):
-                report = args.out / f"reference-{ref.name}.json"
-                if not report.is_file():
+                report = reference_report(args, ref)
+                if not evaluated(report, args):
                     futures.append(pool.submit(run, f"reference {ref}", [eval_command(ref, report, args)],
                                                args.out / "logs" / f"reference-{ref.name}.log", args.threads))
             for f in futures:

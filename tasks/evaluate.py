@@ -25,7 +25,7 @@ from typing import Any
 from client.cli import HelpFormatter, fail, interrupted
 from client.local_server import ServerStartError, start_server
 from client.n0_client import N0ClientError
-from tasks.grasp import GraspConfig, closed_loop_eval, evaluate_scripted, squeeze_eval
+from tasks.grasp import SCRIPTED_NAMES, GraspConfig, closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
 def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
@@ -45,7 +45,7 @@ def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float 
         if on_result is not None:
             on_result(name, result)
 
-    for use_touch, name in ((True, "scripted expert"), (False, "vision-only baseline")):
+    for use_touch, name in SCRIPTED_NAMES.items():
         done(name, evaluate_scripted(episodes, seed, config, use_touch=use_touch, progress=progress))
     for checkpoint in checkpoints:
         with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:

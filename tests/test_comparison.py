@@ -114,6 +114,14 @@ def test_the_table_pools_seeds_and_tests_each_ordering_on_real_reports(tmp_path,
     args = argparse.Namespace(
         out=tmp_path, variants=["n0-alter", "n0-sft"], seeds=[0, 1], reference=[], steps=10,
         episodes=4, eval_seed=1000)
+    report_path = tmp_path / "n0-sft-s0" / "eval.json"
+    assert driver.evaluated(report_path, args)  # these scenes: not evaluated again
+    assert not driver.evaluated(report_path, argparse.Namespace(eval_seed=1000, episodes=5))
+    assert not driver.evaluated(report_path, argparse.Namespace(eval_seed=2000, episodes=4))
+    assert not driver.evaluated(tmp_path / "missing.json", args)
+    cut = tmp_path / "interrupted.json"
+    cut.write_text(json.dumps({**report, "interrupted": True}, default=str))
+    assert not driver.evaluated(cut, args)
     table = driver.table(args)
     rows = table["rows"]
     assert rows["n0-alter"]["successes"] == 2 * expert["successes"] and rows["n0-alter"]["episodes"] == 8

@@ -40,7 +40,13 @@ Modules: ``scene`` (constants, ``GraspConfig``, ``SceneParams``, ``ContactReadin
 from __future__ import annotations
 
 from tasks.grasp.evaluation import ServedPolicy, closed_loop_eval, squeeze_eval
-from tasks.grasp.expert import ScriptedExpert, evaluate_scripted, run_scripted_episode, task_description
+from tasks.grasp.expert import (
+    SCRIPTED_NAMES,
+    ScriptedExpert,
+    evaluate_scripted,
+    run_scripted_episode,
+    task_description,
+)
 from tasks.grasp.physics import GraspTask
 from tasks.grasp.rendering import MARKER_REACH_PX
 from tasks.grasp.scene import (
@@ -55,7 +61,7 @@ from tasks.grasp.scene import (
     container,
 )
 
-__all__ = ["CAMERAS", "DEFAULT_PROMPT", "GRIPPER_DOWN", "MARKER_REACH_PX", "ROBOT_NAME", "TACTILE_VIEWS",
-           "ContactReading", "GraspConfig", "GraspTask", "SceneParams", "ScriptedExpert", "ServedPolicy",
-           "closed_loop_eval", "container", "evaluate_scripted", "run_scripted_episode", "squeeze_eval",
-           "task_description"]
+__all__ = ["CAMERAS", "DEFAULT_PROMPT", "GRIPPER_DOWN", "MARKER_REACH_PX", "ROBOT_NAME", "SCRIPTED_NAMES",
+           "TACTILE_VIEWS", "ContactReading", "GraspConfig", "GraspTask", "SceneParams", "ScriptedExpert",
+           "ServedPolicy", "closed_loop_eval", "container", "evaluate_scripted", "run_scripted_episode",
+           "squeeze_eval", "task_description"]

@@ -193,13 +193,17 @@ def run_scripted_episode(seed: int, config: GraspConfig | None = None, use_touch
     return env.outcome()
 
 
+# the scripted references' names in reports and on progress bars, by use_touch
+SCRIPTED_NAMES = {True: "scripted expert", False: "vision-only baseline"}
+
+
 def evaluate_scripted(episodes: int, seed: int, config: GraspConfig | None = None,
                       use_touch: bool = True, progress: bool | None = None) -> dict[str, Any]:
     """Success rate of the scripted expert (``use_touch``) or the vision-only baseline over seeds
     ``seed .. seed + episodes - 1``. ``progress``: a bar on stderr (None: on a terminal only)."""
     from client.cli import progress as bar
 
-    name = "scripted expert" if use_touch else "vision-only baseline"
+    name = SCRIPTED_NAMES[use_touch]
     outcomes = [run_scripted_episode(seed + i, config, use_touch)
                 for i in bar(range(episodes), name, progress, unit="ep")]
     successes = sum(o["success"] for o in outcomes)
