@@ -119,8 +119,12 @@ def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
     assert info["fleet"]["replicas"] == 2 and "sticky" in info["fleet"]["placement"]
     assert info["replica"]["device"] == "cpu" and info["session_store"]["available"] is True
     assert [r["device"] for r in info["fleet"]["replicas_seen"]] == ["cpu", "cpu"]
+    for address in fleet.addresses:  # a loaded machine may bring a replica up after the doors
+        _wait_for_replicas(address)
     homes = {}
-    for i in range(8):
+    for i in range(40):  # until both replicas own one: 8 sessions all hash to one ~1 time in 128
+        if i >= 8 and len(set(homes.values())) == 2:
+            break
         name = f"affinity-{i}"
         seen = set()
         for address in fleet.addresses:  # the same session through each door
@@ -132,7 +136,7 @@ def test_every_request_of_a_session_reaches_one_replica_from_any_door(fleet):
                 seen.add(result.extra["replica"])
         assert len(seen) == 1, f"{name} was served by {seen}"
         homes[name] = seen.pop()
-    assert len(set(homes.values())) == 2, f"8 sessions all on one replica: {homes}"
+    assert len(set(homes.values())) == 2, f"{len(homes)} sessions all on one replica: {homes}"
     for address in fleet.addresses:  # both doors placed every session alike, and moved none
         fleet_info = N0Client(address).info()["fleet"]
         assert fleet_info["session_moves"] == 0 and fleet_info["replica_states"]["RUNNING"] == 2
