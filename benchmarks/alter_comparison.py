@@ -22,6 +22,10 @@ Each run's checkpoint and ``eval.json`` are kept under ``--out/<variant>-s<seed>
 trained for ``--steps`` is not trained again, nor is a complete report of the same scenes redone, so
 an interrupted comparison continues where it stopped. Up to ``--jobs``
 runs go side by side, each with ``--threads`` threads.
+
+Every tag-trained variant is also evaluated served with each of ``--served-tags`` in place of the
+positive tag (``n0-serve --advantage-tag``; ``eval-<tag>.json`` beside ``eval.json``): whether the
+policy learned what the tags say shows as positive > negative on the same weights.
 """
 
 from __future__ import annotations
@@ -98,23 +102,35 @@ def train_command(name: str, variant: Variant, seed: int, args: argparse.Namespa
     return cmd
 
 
-def eval_command(checkpoint: Path, report: Path, args: argparse.Namespace) -> list[str]:
+def eval_command(checkpoint: Path, report: Path, args: argparse.Namespace,
+                 advantage_tag: str = "checkpoint") -> list[str]:
     return [sys.executable, "-m", "tasks.evaluate", "--checkpoint", str(checkpoint), "--end-at-completion",
             "--episodes", str(args.episodes), "--seed", str(args.eval_seed), "--report", str(report),
-            "--no-progress"]
+            "--advantage-tag", advantage_tag, "--no-progress"]
+
+
+def served_report(out: Path, advantage_tag: str) -> Path:
+    """Where a run's evaluation with `advantage_tag` served goes (the checkpoint's own: eval.json)."""
+    return out / ("eval.json" if advantage_tag == "checkpoint" else f"eval-{advantage_tag}.json")
+
+
+def served_row(name: str, advantage_tag: str) -> str:
+    return f"{name}, served {advantage_tag}"
 
 
 def reference_report(args: argparse.Namespace, checkpoint: str | Path) -> Path:
     return args.out / f"reference-{Path(checkpoint).name}.json"
 
 
-def evaluated(report: Path, args: argparse.Namespace) -> bool:
-    """`report` exists and is of the scenes asked for (an earlier --episodes or --eval-seed is rerun)."""
+def evaluated(report: Path, args: argparse.Namespace, advantage_tag: str = "checkpoint") -> bool:
+    """`report` exists, is of the scenes asked for (an earlier --episodes or --eval-seed is rerun)
+    and served `advantage_tag`."""
     if not report.is_file():
         return False
     done = json.loads(report.read_text())
     return (not done.get("interrupted") and done.get("end_at_completion") is True
-            and done.get("seeds") == [args.eval_seed, args.eval_seed + args.episodes - 1])
+            and done.get("seeds") == [args.eval_seed, args.eval_seed + args.episodes - 1]
+            and done.get("advantage_tag", "checkpoint") == advantage_tag)
 
 
 def trained(out: Path, steps: int) -> bool:
@@ -146,8 +162,10 @@ def job(name: str, seed: int, args: argparse.Namespace) -> tuple[str, float]:
     commands = []
     if not trained(out, args.steps):
         commands.append(train_command(name, VARIANTS[name], seed, args, out))
-    if not evaluated(out / "eval.json", args):
-        commands.append(eval_command(out, out / "eval.json", args))
+    tags = ["checkpoint", *(args.served_tags if VARIANTS[name].labels else ())]
+    for tag in tags:
+        if not evaluated(served_report(out, tag), args, tag):
+            commands.append(eval_command(out, served_report(out, tag), args, tag))
     label = f"{name}-s{seed}"
     return label, run(label, commands, args.out / "logs" / f"{label}.log", args.threads) if commands else 0.0
 
@@ -173,15 +191,23 @@ def failure_modes(result: dict[str, Any]) -> dict[str, int]:
 def table(args: argparse.Namespace) -> dict[str, Any]:
     rows: dict[str, dict[str, Any]] = {}
     scripted: dict[str, Any] = {}
+    served: list[tuple[str, str]] = []  # (variant, the tag served in place of the positive one)
     for name in args.variants:
-        per_seed = []
-        for seed in args.seeds:
-            path = args.out / f"{name}-s{seed}" / "eval.json"
-            if path.is_file():
-                result, scripted = successes(path)
-                per_seed.append({"seed": seed, "successes": result["successes"],
-                                 "episodes": len(result["episodes"]), "failures": failure_modes(result)})
-        rows[name] = {"about": VARIANTS[name].about, "seeds": per_seed}
+        tags = ["checkpoint", *(args.served_tags if VARIANTS[name].labels else ())]
+        for tag in tags:
+            per_seed = []
+            for seed in args.seeds:
+                path = served_report(args.out / f"{name}-s{seed}", tag)
+                if path.is_file():
+                    result, scripted = successes(path)
+                    per_seed.append({"seed": seed, "successes": result["successes"],
+                                     "episodes": len(result["episodes"]), "failures": failure_modes(result)})
+            if tag == "checkpoint":
+                rows[name] = {"about": VARIANTS[name].about, "seeds": per_seed}
+            else:
+                rows[served_row(name, tag)] = {"about": f"{name}'s weights, prompts tagged {tag}",
+                                               "seeds": per_seed}
+                served.append((name, tag))
     for ref in args.reference:
         path = reference_report(args, ref)
         if path.is_file():
@@ -198,6 +224,8 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
         row.update(successes=k, episodes=n, rate=k / n if n else None,
                    interval=wilson_interval(k, n) if n else None)
     orderings = [(a, b) for a, b in ORDERINGS if a in args.variants and b in args.variants]
+    # the tags learned: the positive tag served does better than the same weights otherwise prompted
+    orderings += [(name, served_row(name, tag)) for name, tag in served]
     best = max((n for n in args.variants if rows[n]["episodes"]), key=lambda n: rows[n]["rate"], default=None)
     if best:
         orderings += [(best, Path(ref).name) for ref in args.reference]
@@ -247,6 +275,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-seed", type=int, default=1000, help="first evaluation scene")
     parser.add_argument("--reference", nargs="*", default=["model/assets/grasp-tiny"],
                         help="checkpoints evaluated as they are on the same scenes")
+    parser.add_argument("--served-tags", nargs="*", default=["none", "negative"],
+                        choices=["none", "negative"],
+                        help="tags each tag-trained variant is also served with, in place of the positive "
+                             "one (none: the plain prompt)")
     parser.add_argument("--cache-dir", type=Path, default=None, help="n0-train's decoded-frame cache")
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side")
     parser.add_argument("--threads", type=int, default=1, help="threads of each run")

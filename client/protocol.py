@@ -139,6 +139,7 @@ class ModelSpec:
     checkpoint_format: str = "preset"  # the directory family it was read from (model.formats)
     action_convention: str = DEFAULT_CONVENTION  # kinematics.relative's names
     action_space: str = "ee_pose"  # ee_pose | joint | unspecified
+    advantage_tag: str | None = None  # the ALTER tag ending every served prompt: positive, negative
     num_steps: int = 10  # flow-matching integration steps per chunk
     device: str = "cpu"
     dtype: str = "float32"
@@ -155,8 +156,8 @@ class ModelSpec:
                 "cameras": list(self.cameras), "tactile_views": list(self.tactile_views),
                 "state_dim": self.state_dim, "robots": list(self.robots), "default_robot": self.default_robot,
                 "action_convention": self.action_convention, "action_space": self.action_space,
-                "num_steps": self.num_steps, "device": self.device, "dtype": self.dtype,
-                "tactile": self.tactile}
+                "advantage_tag": self.advantage_tag, "num_steps": self.num_steps, "device": self.device,
+                "dtype": self.dtype, "tactile": self.tactile}
 
     @classmethod
     def from_info(cls, info: Mapping[str, Any]) -> ModelSpec:
@@ -196,11 +197,15 @@ class ModelSpec:
             convention = check_convention(convention)
         except ValueError as exc:
             raise ValueError(f"info.action_convention: {exc}") from None
+        tag = get("advantage_tag", str)
+        if tag not in (None, "positive", "negative"):
+            raise ValueError(f"info.advantage_tag: expected 'positive', 'negative' or null, got {tag!r}")
         return cls(cameras=names("cameras"), tactile_views=views, state_dim=get("state_dim", int),
                    action_horizon=horizon, action_dim=dim, robots=names("robots"),
                    default_robot=get("default_robot", str), model=get("model", str),
                    checkpoint_format=get("checkpoint_format", str), action_convention=convention,
-                   action_space=get("action_space", str), num_steps=get("num_steps", int),
+                   action_space=get("action_space", str), advantage_tag=tag,
+                   num_steps=get("num_steps", int),
                    device=get("device", str), dtype=get("dtype", str))
 
 

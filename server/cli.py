@@ -10,6 +10,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zmq
@@ -23,7 +24,7 @@ from client.cli import (
     options_from,
     require_server_extra,
 )
-from server.config import ServerConfig
+from server.config import ADVANTAGE_TAGS, ServerConfig
 
 log = logging.getLogger(__name__)
 
@@ -78,9 +79,21 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--action-space", choices=("ee_pose", "joint"),
                    help="what the checkpoint's actions are where its files do not say: end-effector poses "
                         "(clients run IK) or joint targets")
+    p.add_argument("--advantage-tag", default="checkpoint", choices=ADVANTAGE_TAGS,
+                   help="the tag ending every prompt (ALTER, docs/training.md): checkpoint (the positive tag "
+                        "where the checkpoint was trained advantage-conditioned, else none), positive, "
+                        "negative (the behaviour ALTER ranked low: a diagnostic) or none (the plain prompt, "
+                        "seen in the tag-dropout share of training)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"),
                    help="backbone compute dtype; auto = bfloat16 on CUDA, float32 on CPU")
+
+
+def load_options(args: argparse.Namespace) -> dict[str, Any]:
+    """`Policy.load`'s keyword arguments from the options of `add_model_options` (and --seed)."""
+    return {"device": args.device, "dtype": args.dtype, "seed": args.seed, "tokenizer": args.tokenizer,
+            "action_convention": args.action_convention, "action_space": args.action_space,
+            "advantage_tag": args.advantage_tag}
 
 
 def default_source() -> str:
@@ -178,9 +191,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
     log.info("loading %s (device %s, dtype %s)", source, args.device, args.dtype)
     try:
-        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed,
-                             tokenizer=args.tokenizer, action_convention=args.action_convention,
-                             action_space=args.action_space)
+        policy = Policy.load(source, **load_options(args))
     except (ValueError, OSError) as exc:  # CheckpointError is a ValueError; both carry the reason
         fail(parser.prog, f"cannot load {source}: {exc}")
     if policy.module.checkpoint_info is not None:

@@ -18,6 +18,10 @@ from client.protocol import PROBE_MODES
 # to): stated here too, so a fleet's front door, which reads this config, imports nothing of the model.
 COMPILE_MODES = ("off", "default", "max-autotune")
 
+# What ends every served prompt (`n0-serve --advantage-tag`; model.preprocess writes the tags):
+# "checkpoint" is what the checkpoint says (DeployConfig.advantage_tag: the positive tag or none).
+ADVANTAGE_TAGS = ("checkpoint", "positive", "negative", "none")
+
 MIB = 1 << 20
 
 

@@ -35,7 +35,7 @@ from dataclasses import asdict
 from typing import Any
 
 from client.cli import HelpFormatter, add_options, fail, options_from, require_server_extra
-from server.cli import default_source
+from server.cli import default_source, load_options
 from server.config import WIRE_FIELDS, FleetConfig, ServerConfig
 from server.front_door import APP_NAME, DEPLOYMENT, TOKEN_ENV
 
@@ -124,8 +124,7 @@ def _plan(args: argparse.Namespace) -> tuple[str, dict[str, Any], ServerConfig, 
     server = ServerConfig(**options_from(args, ServerConfig))
     fleet = FleetConfig(**options_from(args, FleetConfig))
     source = args.checkpoint or args.preset or default_source()
-    load = {"device": args.device, "dtype": args.dtype, "seed": args.seed, "tokenizer": args.tokenizer,
-            "action_convention": args.action_convention, "action_space": args.action_space}
+    load = load_options(args)
     gpus = fleet.gpus_per_replica
     if gpus is None:
         gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0

@@ -28,6 +28,7 @@ from model.checkpoint import resolve_dtype
 from model.compiled import CompiledSampler, buckets_for
 from model.config import COMPILE_MODES
 from model.preprocess import Preprocessor
+from server.config import ADVANTAGE_TAGS
 from server.sessions import TactileDifferences
 
 log = logging.getLogger(__name__)
@@ -84,7 +85,10 @@ def resolve_device(device: str) -> str:
 
 class Policy:
     def __init__(self, module: Any, preprocessor: Preprocessor, name: str, device: str,
-                 dtype: torch.dtype) -> None:
+                 dtype: torch.dtype, advantage_tag: str = "checkpoint") -> None:
+        """`advantage_tag`: ADVANTAGE_TAGS, the tag ending every prompt."""
+        if advantage_tag not in ADVANTAGE_TAGS:
+            raise ValueError(f"advantage_tag: expected one of {list(ADVANTAGE_TAGS)}, got {advantage_tag!r}")
         self.module = module
         self.pre = preprocessor
         self.config = module.config
@@ -97,6 +101,10 @@ class Policy:
             self.deploy.action_convention = check_convention(self.deploy.action_convention)
         except ValueError as exc:
             raise ValueError(f"config.json action_convention: {exc}") from None
+        if advantage_tag == "checkpoint":
+            advantage_tag = "positive" if module.deploy.advantage_tag else "none"
+        # model.preprocess's form: the tag's name, or False for the plain prompt
+        self.advantage: str | bool = False if advantage_tag == "none" else advantage_tag
         self.spec = ModelSpec(
             cameras=tuple(self.config.cameras),
             tactile_views=tuple(self.config.tactile_views) if self.tactile_enabled else (),
@@ -111,6 +119,7 @@ class Policy:
                                else "preset"),
             action_convention=self.deploy.action_convention,
             action_space=self.deploy.action_space,
+            advantage_tag=self.advantage or None,
             num_steps=self.config.num_steps,
             device=device,
             dtype=str(dtype).removeprefix("torch."),
@@ -123,9 +132,10 @@ class Policy:
     @classmethod
     def load(cls, source: str, device: str = "auto", dtype: str = "auto", seed: int = 0, *,
              tokenizer: str | None = None, action_convention: str | None = None,
-             action_space: str | None = None) -> Policy:
+             action_space: str | None = None, advantage_tag: str = "checkpoint") -> Policy:
         """`source`: a checkpoint folder (any family model.formats reads) or a preset name;
-        `tokenizer`, `action_convention`, `action_space`: what the folder does not hold or say."""
+        `tokenizer`, `action_convention`, `action_space`: what the folder does not hold or say;
+        `advantage_tag`: the tag ending every prompt (ADVANTAGE_TAGS)."""
         device = resolve_device(device)
         torch_dtype = resolve_dtype(dtype, device)
         if action_convention is not None:
@@ -143,7 +153,7 @@ class Policy:
                                            tokenizer=tokenizer,
                                            norm_stats=info.norm_stats if info is not None else None)
         name = Path(source).name if module.checkpoint_dir is not None else source
-        return cls(module, pre, name, device, torch_dtype)
+        return cls(module, pre, name, device, torch_dtype, advantage_tag)
 
     def compile(self, mode: str, max_batch: int) -> dict[int, float]:
         """Serve through the compiled sampler (`mode`: COMPILE_MODES; "off" keeps the eager one):
@@ -188,7 +198,7 @@ class Policy:
         state, for that schema (default: the checkpoint's). Raises `bad_request` naming the field."""
         try:
             robot = self.pre.resolve_robot(robot)
-            tokens, token_mask = self.pre.tokens(prompt, state, robot)
+            tokens, token_mask = self.pre.tokens(prompt, state, robot, advantage=self.advantage)
         except ValueError as exc:
             raise _preprocess_error(exc) from None
         return robot, tokens, token_mask

@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from client.cli import fail, options_from, require_server_extra
-    from server.cli import check_source
+    from server.cli import check_source, load_options
     from server.config import ServerConfig
     from server.front_door import TOKEN_ENV
 
@@ -334,9 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = ServerConfig(**options_from(args, ServerConfig, only=[f.name for f in dataclasses.fields(
         ServerConfig) if f.name != "bind"]))
     try:
-        policy = Policy.load(source, device=args.device, dtype=args.dtype, seed=args.seed,
-                             tokenizer=args.tokenizer, action_convention=args.action_convention,
-                             action_space=args.action_space)
+        policy = Policy.load(source, **load_options(args))
         policy.compile(config.compile, config.max_batch)
     except (ValueError, OSError) as exc:
         fail(prog, f"cannot load {source}: {exc}")

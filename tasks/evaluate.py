@@ -25,20 +25,24 @@ from typing import Any
 from client.cli import HelpFormatter, fail, interrupted
 from client.local_server import ServerStartError, start_server
 from client.n0_client import N0ClientError
+from server.config import ADVANTAGE_TAGS
 from tasks.grasp import SCRIPTED_NAMES, GraspConfig, closed_loop_eval, evaluate_scripted, squeeze_eval
 
 
 def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float = 60.0,
              squeeze: int = 0, progress: bool | None = None, config: GraspConfig | None = None,
              report: dict[str, Any] | None = None,
-             on_result: Callable[[str, dict[str, Any]], None] | None = None) -> dict[str, Any]:
+             on_result: Callable[[str, dict[str, Any]], None] | None = None,
+             advantage_tag: str = "checkpoint") -> dict[str, Any]:
     """The report of `main`; `config`: the task's (default the published one); `progress`: bars on
-    stderr (None: on a terminal only). `report`: a dict
+    stderr (None: on a terminal only); `advantage_tag`: n0-serve's --advantage-tag for every
+    checkpoint. `report`: a dict
     filled as each policy finishes (what an interrupted run keeps); `on_result(name, result)` is
     called then too."""
     report = {} if report is None else report
     report.update({"episodes": episodes, "seeds": [seed, seed + episodes - 1], "policies": {},
-                   "end_at_completion": bool(config and config.end_at_completion)})
+                   "end_at_completion": bool(config and config.end_at_completion),
+                   "advantage_tag": advantage_tag})
 
     def done(name: str, result: dict[str, Any]) -> None:
         report["policies"][name] = result
@@ -48,7 +52,8 @@ def evaluate(checkpoints: list[str], episodes: int, seed: int, timeout_s: float 
     for use_touch, name in SCRIPTED_NAMES.items():
         done(name, evaluate_scripted(episodes, seed, config, use_touch=use_touch, progress=progress))
     for checkpoint in checkpoints:
-        with start_server("--checkpoint", checkpoint, "--log-interval-s", "3600") as server:
+        with start_server("--checkpoint", checkpoint, "--advantage-tag", advantage_tag,
+                          "--log-interval-s", "3600") as server:
             result = closed_loop_eval(server.address, episodes, seed, config=config, timeout_s=timeout_s,
                                       progress=progress)
             if squeeze:
@@ -90,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="end each scene once the task is complete (success: completed), as "
                              "n0-make-task-data --end-at-completion records them; default: success "
                              "at the last tick")
+    parser.add_argument("--advantage-tag", default="checkpoint", choices=ADVANTAGE_TAGS,
+                        help="the tag ending every prompt the checkpoints are served (n0-serve "
+                             "--advantage-tag): checkpoint, positive, negative or none")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (they are shown when stderr is a terminal)")
     args = parser.parse_args(argv)
@@ -101,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         config = GraspConfig(end_at_completion=True) if args.end_at_completion else None
         evaluate(args.checkpoint, args.episodes, args.seed, squeeze=args.squeeze, config=config,
                  progress=False if args.no_progress else None, report=report,
+                 advantage_tag=args.advantage_tag,
                  on_result=lambda name, result: print_result(name, result, args.episodes, args.seed))
     except (ServerStartError, N0ClientError) as exc:  # e.g. a checkpoint that does not load
         fail(parser.prog, str(exc))

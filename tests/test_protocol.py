@@ -264,8 +264,8 @@ def test_a_peer_cannot_name_another_connections_implicit_session():
 def test_model_spec_round_trips_through_the_info_reply():
     spec = ModelSpec(cameras=CAMERAS, tactile_views=VIEWS, action_horizon=10, robots=("ur5e",),
                      default_robot="ur5e", model="grasp-tiny", checkpoint_format="n0-vtla",
-                     action_convention="elementwise:6,-1", action_space="joint", num_steps=5,
-                     device="cuda:0", dtype="bfloat16")
+                     action_convention="elementwise:6,-1", action_space="joint", advantage_tag="negative",
+                     num_steps=5, device="cuda:0", dtype="bfloat16")
     info = spec.to_info()
     assert info["tactile"] is True and info["cameras"] == list(CAMERAS)
     assert ModelSpec.from_info({**info, "protocol_version": 1, "wire_modes": ["msgpack"]}) == spec
@@ -282,6 +282,7 @@ def test_model_spec_round_trips_through_the_info_reply():
     ({"tactile_views": [1, 2]}, r"info.tactile_views: expected a list of names"),
     ({"action_convention": "sideways"}, r"info.action_convention: .*sideways"),
     ({"default_robot": 3}, r"info.default_robot: expected str, got 3"),
+    ({"advantage_tag": "neutral"}, r"info.advantage_tag: expected 'positive', 'negative' or null"),
 ])
 def test_model_spec_names_the_malformed_info_field(change, message):
     info = {**ModelSpec(cameras=CAMERAS, tactile_views=VIEWS).to_info(), **change}
@@ -293,6 +294,7 @@ def test_model_spec_defaults_what_a_minimal_server_leaves_out():
     spec = ModelSpec.from_info({"action_horizon": 50, "action_dim": 32})
     assert (spec.cameras, spec.tactile_views, spec.action_convention, spec.action_space) == \
         ((), (), "world_delta", "ee_pose")
+    assert spec.advantage_tag is None
 
 
 @pytest.mark.parametrize("convention", ["world_delta", "body"])

@@ -554,8 +554,13 @@ def _tokens(sample):
     return sample["tokens"], sample["token_mask"]
 
 
-def test_an_advantage_trained_checkpoint_asks_for_the_positive_tag_when_served(env, tmp_path):
-    import shutil
+@pytest.mark.slow
+def test_an_advantage_trained_checkpoint_is_served_with_the_positive_tag_unless_told_otherwise(env, tmp_path):
+    """Real `n0-serve` processes: the tag the checkpoint asks for (positive) by default, or the one
+    `--advantage-tag` names, ends every prompt; `info` says which, and the chunks follow it."""
+    from episodes.replay import replay
+    from server.policy import Policy
+    from tests.conftest import call, start_server
 
     root = tmp_path / "labelled"
     shutil.copytree(env.root, root)
@@ -565,7 +570,20 @@ def test_an_advantage_trained_checkpoint_asks_for_the_positive_tag_when_served(e
     main(["--data", str(root), "--out", str(out), "--stage", "3", "--init", str(init), "--steps", "2",
           "--batch-size", "4", "--warmup", "1", "--advantage"])
     assert json.loads((out / "config.json").read_text())["advantage_tag"] is True
-    m = n0.load(out)
-    pre = Preprocessor.from_checkpoint(out, m.config, m.deploy)
-    tokens, mask = pre.tokens("pick up the cup", np.zeros(10, np.float32), None)
-    assert ", Advantage: positive, State: " in pre.tokenizer.decode(tokens, mask)
+    for tag, text in (("checkpoint", ", Advantage: positive, State: "), ("none", "pick up the cup, State: "),
+                      ("negative", ", Advantage: negative, State: ")):
+        policy = Policy.load(str(out), device="cpu", advantage_tag=tag)
+        _, tokens, mask = policy.tokens("pick up the cup", np.zeros(10, np.float32), None)
+        assert text in policy.pre.tokenizer.decode(tokens, mask), tag
+    errors = {}
+    for tag in ("checkpoint", "positive", "none", "negative"):
+        with start_server("--checkpoint", str(out), "--advantage-tag", tag) as server:
+            info = call(server.address, {"cmd": "info"})
+            report = replay(root, server.address, episodes=[0], seed=0, progress=False)
+        assert info["advantage_tag"] == {"checkpoint": "positive", "none": None}.get(tag, tag)
+        assert report["errors"] == []
+        errors[tag] = report["overall"]["pos_err_mm"]["median"]
+    assert errors["checkpoint"] == errors["positive"]  # the same prompts, the same noise: the same chunks
+    assert len({errors["positive"], errors["none"], errors["negative"]}) == 3, errors
+    with pytest.raises(ValueError, match="advantage_tag: expected one of"):
+        Policy.load(str(out), device="cpu", advantage_tag="neutral")
