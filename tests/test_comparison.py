@@ -111,9 +111,22 @@ def test_the_table_pools_seeds_and_tests_each_ordering_on_real_reports(tmp_path,
             run.mkdir()
             (run / "eval.json").write_text(json.dumps(
                 {**report, "policies": {**report["policies"], str(run): result}}, default=str))
+    # the tag-trained variant's weights served with the negative tag: the vision-only scenes
+    for seed in (0, 1):
+        run = tmp_path / f"n0-alter-s{seed}"
+        (run / "eval-negative.json").write_text(json.dumps(
+            {**report, "advantage_tag": "negative", "policies": {**report["policies"], str(run): vision}},
+            default=str))
     args = argparse.Namespace(
         out=tmp_path, variants=["n0-alter", "n0-sft"], seeds=[0, 1], reference=[], steps=10,
-        episodes=4, eval_seed=1000)
+        episodes=4, eval_seed=1000, served_tags=["negative"])
+    negative = tmp_path / "n0-alter-s0" / "eval-negative.json"
+    assert driver.served_report(tmp_path / "n0-alter-s0", "negative") == negative
+    assert driver.evaluated(negative, args, "negative")
+    assert not driver.evaluated(negative, args)  # not the checkpoint's own tag
+    assert not driver.evaluated(tmp_path / "n0-alter-s0" / "eval.json", args, "negative")
+    cmd = driver.eval_command(tmp_path / "n0-alter-s0", tmp_path / "r.json", args, "negative")
+    assert cmd[cmd.index("--advantage-tag") + 1] == "negative"
     report_path = tmp_path / "n0-sft-s0" / "eval.json"
     assert driver.evaluated(report_path, args)  # these scenes: not evaluated again
     assert not driver.evaluated(report_path, argparse.Namespace(eval_seed=1000, episodes=5))
@@ -135,6 +148,10 @@ def test_the_table_pools_seeds_and_tests_each_ordering_on_real_reports(tmp_path,
     assert test["p_reverse"] == pytest.approx(fisher_greater(
         rows["n0-sft"]["successes"], 8, rows["n0-alter"]["successes"], 8))
     assert table["best"] == max(("n0-alter", "n0-sft"), key=lambda n: rows[n]["rate"])
+    assert rows["n0-alter, served negative"]["successes"] == 2 * vision["successes"]
+    assert "n0-sft, served negative" not in rows  # a variant trained without tags is served as it is
+    (tags,) = [t for t in table["tests"] if t["worse"] == "n0-alter, served negative"]
+    assert tags["better"] == "n0-alter" and tags["p_one_sided"] == test["p_one_sided"]
     driver.print_table(table)
     out = capsys.readouterr().out
     assert f"| n0-alter | {expert['successes']}/4, {expert['successes']}/4 |" in out
