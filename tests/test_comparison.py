@@ -156,3 +156,56 @@ def test_the_table_pools_seeds_and_tests_each_ordering_on_real_reports(tmp_path,
     out = capsys.readouterr().out
     assert f"| n0-alter | {expert['successes']}/4, {expert['successes']}/4 |" in out
     assert "| n0-alter > n0-sft |" in out
+
+
+def load_confound():
+    path = ROOT / "benchmarks" / "alter_label_confound.py"
+    spec = importlib.util.spec_from_file_location("alter_label_confound", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow
+def test_the_label_confound_check_reads_real_episodes_notes_and_actions(tmp_path, capsys):
+    """Three real grasp-task demonstrations, labelled so that the hold frames of wider balls are
+    positive: the check finds the share following width_m, by tercile too."""
+    import numpy as np
+
+    from episodes.dataset import open_dataset
+    from episodes.labels import write_labels
+    from tasks.make_dataset import write_dataset
+
+    root = tmp_path / "demos"
+    write_dataset(root, seeds=[0, 1, 2], config=GraspConfig(end_at_completion=True), progress=False)
+    ds = open_dataset(root)
+    widths = {e: json.loads(ds.episode_meta(e)["notes"])["width_m"] for e in ds.episodes}
+    rank = {e: r for r, e in enumerate(sorted(widths, key=widths.get))}
+    rows = {k: [] for k in ("episode_index", "frame_index", "advantage", "progress", "local_change", "stage")}
+    for e in ds.episodes:
+        n = ds.episode(e).length
+        stage = np.where(np.arange(n) < n // 2, 0, 1).astype(np.int16)  # "reach", then "hold"
+        # hold: the widest ball's frames all positive, the middle one's every other, the narrowest none
+        positive = (stage == 1) & (np.arange(n) % 2 < rank[e])
+        rows["episode_index"].append(np.full(n, e))
+        rows["frame_index"].append(np.arange(n))
+        rows["advantage"].append(positive)
+        rows["progress"].append(np.linspace(0, 1, n, dtype=np.float32))
+        rows["local_change"].append(np.zeros(n, np.float32))
+        rows["stage"].append(stage)
+    write_labels(root, {k: np.concatenate(v) for k, v in rows.items()},
+                 {"stages": ["reach", "hold"], "rho": 0.3})
+    confound = load_confound()
+    shares = confound.episode_shares(root, "width_m", ["hold"])
+    assert np.allclose(sorted(shares["in_stages"]), [0.0, 0.5, 1.0], atol=0.01)
+    s = confound.summary(shares)
+    assert s["episodes"] == 3 and s["r_in_stages"] > 0.95
+    assert [t["in_stages"] for t in s["terciles"]] == sorted(t["in_stages"] for t in s["terciles"])
+    gripper = confound.episode_shares(root, "action[9].max", ["hold"])["value"]
+    assert np.allclose(gripper, [np.asarray(ds.episode(e).actions)[:, 9].max() for e in ds.episodes])
+    with pytest.raises(ValueError, match="notes hold no number 'colour'"):
+        confound.episode_shares(root, "colour", ["hold"])
+    with pytest.raises(ValueError, match=r"--stages: \['lift'\] are not stages"):
+        confound.episode_shares(root, "width_m", ["lift"])
+    assert confound.main([str(root), "--stages", "hold"]) == 0
+    assert "3 episodes; r(width_m, positive share)" in capsys.readouterr().out
