@@ -9,9 +9,38 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from episodes.dataset import LeRobotDataset
+
+
+class TactileReference:
+    """A contact-free tactile frame, and how far later frames have moved from it. n0-check's
+    baseline test and ALTER's contact signal (training.stages) are this one test.
+
+    Frames are compared after a 5x5 mean: lossy encoding leaves scattered pixel errors around fine
+    gel texture (LeRobot's h264 at crf 30, keyframes every 2 frames: 0.6 % of the pixels of a still
+    gel off by more than 25), which the mean spreads out; a touch moves a contiguous patch, which it
+    keeps. A frame differs when its mean change exceeds `MAX_MEAN` grey levels or more than
+    `MAX_CHANGED` of its pixels changed by more than `LEVEL`."""
+
+    BLUR, LEVEL, MAX_MEAN, MAX_CHANGED = 5, 25, 3.0, 0.002
+
+    def __init__(self, frame: np.ndarray) -> None:
+        self._reference = self._smooth(frame)
+
+    def _smooth(self, frame: np.ndarray) -> np.ndarray:
+        return cv2.blur(np.asarray(frame, np.float32), (self.BLUR, self.BLUR))
+
+    def change(self, frame: np.ndarray) -> tuple[float, float]:
+        """(mean |difference|, the fraction of pixels changed by more than LEVEL)."""
+        diff = np.abs(self._smooth(frame) - self._reference)
+        return float(diff.mean()), float(np.mean(diff > self.LEVEL))
+
+    def differs(self, frame: np.ndarray) -> bool:
+        mean, changed = self.change(frame)
+        return mean > self.MAX_MEAN or changed > self.MAX_CHANGED
 
 # add(code, message, episode, file): how a check reports a violation
 Report = Callable[..., None]
@@ -190,15 +219,15 @@ def check_tactile(add: Report, fps: int, key: str, index: int, path: Path, basel
             path,
         )
         return
-    reference = baseline[0].astype(np.float32)
+    reference = TactileReference(baseline[0])
     for j, frame in enumerate(baseline[1:], start=1):
-        diff = np.abs(frame.astype(np.float32) - reference)
-        changed = float(np.mean(diff > 25))
-        if diff.mean() > 3.0 or changed > 0.002:
+        if reference.differs(frame):
+            mean, changed = reference.change(frame)
             add(
                 "missing_baseline",
                 f"{key}: frame {j} ({j / fps:.2f}s) differs from frame 0 "
-                f"(mean |diff| {diff.mean():.1f}, {changed:.1%} of pixels changed > 25): no static "
+                f"(mean |diff| {mean:.1f}, {changed:.1%} of pixels changed > {reference.LEVEL}, "
+                f"{reference.BLUR}x{reference.BLUR} means): no static "
                 f"contact-free {baseline_s}s baseline at the episode start",
                 index,
                 path,

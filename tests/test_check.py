@@ -168,3 +168,50 @@ def test_not_a_dataset(tmp_path):
 
 def test_every_code_has_a_symptom():
     assert all(isinstance(text, str) and text for text in SYMPTOMS.values())
+
+
+@pytest.fixture(scope="module")
+def grasp_episode(tmp_path_factory) -> Path:
+    """One real grasp-task demonstration: the gel renderer's fine texture, touched from frame ~90."""
+    from tasks.grasp import GraspConfig
+    from tasks.make_dataset import write_dataset
+
+    root = tmp_path_factory.mktemp("grasp") / "ds"
+    write_dataset(root, seeds=[0], config=GraspConfig(end_at_completion=True), progress=False)
+    return root
+
+
+def _as_lerobot_h264_writes_it(root: Path, baseline_from: int | None = None) -> None:
+    """Re-encode every tactile stream as LeRobot's own encoder does with vcodec h264 (crf 30,
+    keyframes every 2 frames, yuv420p); `baseline_from`: a frame copied over frames 5-14 first."""
+    from tests.synthetic import decode_video, encode_video
+
+    for video in sorted(root.glob("videos/observation.tactile.*/chunk-*/file-*.mp4")):
+        frames = decode_video(video)
+        if baseline_from is not None:
+            frames[5:15] = [frames[baseline_from]] * 10
+        encode_video(video, frames, 30, "libx264", "yuv420p", {"g": "2", "crf": "30"})
+        assert len(decode_video(video)) == len(frames)
+
+
+def test_a_still_gel_through_lossy_h264_keeps_its_baseline_and_a_touch_does_not(grasp_episode, tmp_path):
+    """The lossy encoding leaves ~0.6 % of a still gel's pixels off by more than 25 (n0-check's
+    old per-pixel test called that a missing baseline); the 5x5-mean test passes it, and still
+    catches a touch in the first 0.5 s through the same encoding. ALTER's contact signal is the
+    same test: contact starts where the gel is touched, not at frame 1."""
+    from episodes.dataset import open_dataset
+    from training.stages import EpisodeSignals
+
+    lossy = tmp_path / "lossy"
+    shutil.copytree(grasp_episode, lossy)
+    _as_lerobot_h264_writes_it(lossy)
+    assert "missing_baseline" not in codes(lossy)
+    contact = EpisodeSignals.from_episode(open_dataset(lossy).episode(0)).contact
+    exact = EpisodeSignals.from_episode(open_dataset(grasp_episode).episode(0)).contact
+    assert not contact[:60].any() and contact[-1]
+    assert abs(int(contact.argmax()) - int(exact.argmax())) <= 2
+    touched = tmp_path / "touched"
+    shutil.copytree(grasp_episode, touched)
+    _as_lerobot_h264_writes_it(touched, baseline_from=int(exact.argmax()) + 10)
+    violations = [v for v in check_dataset(touched) if v.code == "missing_baseline"]
+    assert violations and "frame 5 (0.17s) differs from frame 0" in violations[0].message

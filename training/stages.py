@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from episodes.check_video import TactileReference
+
 SIGNAL_KINDS = ("motion_onset", "motion_stop", "descent_onset", "gripper_closing", "contact_onset",
                 "lift_onset", "contact_loss", "gripper_opening")
 
@@ -117,11 +119,11 @@ class EpisodeSignals:
         return int(self.position.shape[0])
 
     @classmethod
-    def from_episode(cls, episode: Any, view: str | None = None, changed_level: int = 25,
-                     changed_fraction: float = 0.002) -> EpisodeSignals:
+    def from_episode(cls, episode: Any, view: str | None = None) -> EpisodeSignals:
         """Read them from an `episodes.dataset.Episode`: state/action columns and one tactile view
-        (default the first), decoded frame by frame; contact = more than `changed_fraction` of the
-        pixels changed by more than `changed_level` from frame 0 (n0-check's baseline test)."""
+        (default the first), decoded frame by frame; contact = the frame differs from frame 0 by
+        n0-check's baseline test (`episodes.check_video.TactileReference`)."""
+
         for name, column in (("state", episode.state), ("action", episode.actions)):
             if column is None:
                 raise ValueError(f"episode {episode.index}: the dataset has no {name} column (the feature "
@@ -132,13 +134,12 @@ class EpisodeSignals:
         view = view or (views[0] if views else None)
         contact = np.zeros(episode.length, bool)
         if view is not None:
-            baseline = None
+            reference = None
             for frame in episode.frames(streams=[view]):
-                image = frame["tactile"][view].astype(np.int16)
-                if baseline is None:
-                    baseline = image
-                changed = np.mean(np.abs(image - baseline) > changed_level)
-                contact[frame["index"]] = changed > changed_fraction
+                image = frame["tactile"][view]
+                if reference is None:
+                    reference = TactileReference(image)
+                contact[frame["index"]] = reference.differs(image)
         intervention = np.zeros(episode.length, bool)
         if "intervention" in episode.columns:
             intervention = np.asarray(episode.column("intervention"), bool).reshape(episode.length)
