@@ -2,7 +2,7 @@
 `lerobot.datasets.lerobot_dataset.LeRobotDataset` writes (create, add_frame, save_episode,
 finalize), then read it back with `episodes.dataset` and run n0-check on it.
 
-    python benchmarks/lerobot_written.py SRC OUT [--vcodec libsvtav1|h264] [--episodes 2]
+    python benchmarks/lerobot_written.py SRC OUT [--vcodec libsvtav1|h264 | --images] [--episodes 2]
 
 Needs `lerobot` installed (it is not a dependency of this project). Prints, per episode, whether
 state and actions came back bit for bit, and the mean absolute pixel difference of sampled frames
@@ -24,7 +24,8 @@ from episodes.check import check_dataset
 from episodes.dataset import open_dataset
 
 
-def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int) -> None:
+def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int, images: bool = False) -> None:
+    """`images`: every stream as dtype `image` (PNG in the parquet files, LeRobot's use_videos=False)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     src = open_dataset(src_root)
@@ -37,10 +38,11 @@ def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int) ->
     }
     for name, key in streams.items():
         image = first["cameras"].get(name, first["tactile"].get(name))
-        features[key] = {"dtype": "video", "shape": image.shape, "names": ["height", "width", "channels"]}
+        features[key] = {"dtype": "image" if images else "video", "shape": image.shape,
+                         "names": ["height", "width", "channels"]}
     shutil.rmtree(out, ignore_errors=True)
     ds = LeRobotDataset.create("local/round-trip", fps=int(src.fps), features=features, root=out,
-                               robot_type=src.info.get("robot_type"), use_videos=True, vcodec=vcodec)
+                               robot_type=src.info.get("robot_type"), use_videos=not images, vcodec=vcodec)
     for index in src.episodes[:episodes]:
         ep = src.episode(index)
         for t in range(ep.length):
@@ -81,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("src", type=Path, help="a dataset this project reads")
     parser.add_argument("out", type=Path, help="where LeRobot writes the copy (replaced)")
     parser.add_argument("--vcodec", default="libsvtav1", help="LeRobot's vcodec (its default: libsvtav1)")
+    parser.add_argument("--images", action="store_true", help="streams as dtype image instead of video")
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args(argv)
-    write_with_lerobot(args.src, args.out, args.vcodec, args.episodes)
+    write_with_lerobot(args.src, args.out, args.vcodec, args.episodes, args.images)
     compare(args.src, args.out)
     return 0
 
