@@ -114,6 +114,11 @@ def served_report(out: Path, advantage_tag: str) -> Path:
     return out / ("eval.json" if advantage_tag == "checkpoint" else f"eval-{advantage_tag}.json")
 
 
+def served_tags(name: str, args: argparse.Namespace) -> list[str]:
+    """The tags a variant's weights are evaluated with: its own, and --served-tags if tag-trained."""
+    return ["checkpoint", *(args.served_tags if VARIANTS[name].labels else ())]
+
+
 def served_row(name: str, advantage_tag: str) -> str:
     return f"{name}, served {advantage_tag}"
 
@@ -162,8 +167,7 @@ def job(name: str, seed: int, args: argparse.Namespace) -> tuple[str, float]:
     commands = []
     if not trained(out, args.steps):
         commands.append(train_command(name, VARIANTS[name], seed, args, out))
-    tags = ["checkpoint", *(args.served_tags if VARIANTS[name].labels else ())]
-    for tag in tags:
+    for tag in served_tags(name, args):
         if not evaluated(served_report(out, tag), args, tag):
             commands.append(eval_command(out, served_report(out, tag), args, tag))
     label = f"{name}-s{seed}"
@@ -193,8 +197,7 @@ def table(args: argparse.Namespace) -> dict[str, Any]:
     scripted: dict[str, Any] = {}
     served: list[tuple[str, str]] = []  # (variant, the tag served in place of the positive one)
     for name in args.variants:
-        tags = ["checkpoint", *(args.served_tags if VARIANTS[name].labels else ())]
-        for tag in tags:
+        for tag in served_tags(name, args):
             per_seed = []
             for seed in args.seeds:
                 path = served_report(args.out / f"{name}-s{seed}", tag)

@@ -24,6 +24,11 @@ from episodes.check import check_dataset
 from episodes.dataset import open_dataset
 
 
+def stream(frame: dict, name: str) -> np.ndarray:
+    """A camera's or a tactile view's image in an `episodes.dataset` frame."""
+    return frame["cameras"][name] if name in frame["cameras"] else frame["tactile"][name]
+
+
 def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int, images: bool = False) -> None:
     """`images`: every stream as dtype `image` (PNG in the parquet files, LeRobot's use_videos=False)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -37,7 +42,7 @@ def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int, im
         "action": {"dtype": "float32", "shape": (sample.actions.shape[1],), "names": None},
     }
     for name, key in streams.items():
-        image = first["cameras"].get(name, first["tactile"].get(name))
+        image = stream(first, name)
         features[key] = {"dtype": "image" if images else "video", "shape": image.shape,
                          "names": ["height", "width", "channels"]}
     shutil.rmtree(out, ignore_errors=True)
@@ -50,7 +55,7 @@ def write_with_lerobot(src_root: Path, out: Path, vcodec: str, episodes: int, im
             row = {"observation.state": np.asarray(ep.state[t], np.float32),
                    "action": np.asarray(ep.actions[t], np.float32), "task": ep.task}
             for name, key in streams.items():
-                row[key] = frame["cameras"].get(name, frame["tactile"].get(name))
+                row[key] = stream(frame, name)
             ds.add_frame(row)
         ds.save_episode()
     ds.finalize()
